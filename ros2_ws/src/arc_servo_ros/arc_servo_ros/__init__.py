@@ -1,0 +1,1 @@
+"""ROS 2 node wrappers around the arc_servo library."""

@@ -1,0 +1,1 @@
+# ROS 2 parameters for the arc_servo_ros nodes (filled in later).

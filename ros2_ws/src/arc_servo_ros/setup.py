@@ -1,0 +1,31 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "arc_servo_ros"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="arc-servo maintainers",
+    maintainer_email="arc-servo@example.invalid",
+    description="ROS 2 nodes for the arc-servo servo-loop emulation",
+    license="Apache-2.0",
+    tests_require=["pytest"],
+    entry_points={
+        "console_scripts": [
+            "plant_sim = arc_servo_ros.plant_sim:main",
+            "arc_controller = arc_servo_ros.arc_controller:main",
+            "trajectory = arc_servo_ros.trajectory:main",
+            "recorder = arc_servo_ros.recorder:main",
+        ],
+    },
+)

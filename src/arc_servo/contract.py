@@ -1,0 +1,268 @@
+"""Topic contract of the arc-servo servo loop.
+
+This module is the interface a hardware driver (or any other node) has to
+meet to take part in the servo loop or to be recorded and evaluated.
+
+Message type
+    Every servo topic uses ``std_msgs/msg/Float64MultiArray`` (:data:`MSGTYPE`)
+    with exactly one layout dimension:
+
+    - ``layout.dim[0].label``: the field names, in order, comma-separated,
+      without spaces, e.g. ``'t,x1,x2'``.
+    - ``layout.dim[0].size``: the number of fields (= ``len(data)``).
+    - ``layout.dim[0].stride``: equal to ``size``.
+    - ``layout.data_offset``: 0.
+    - ``data``: one float64 value per field, in label order.
+
+    The first field is always ``t``: seconds since the experiment started.
+
+Symbols
+    ``n`` is the plant order (number of states), ``p`` the number of
+    regressors of the controller.
+
+Topics
+    =================================  ===================================================
+    topic                              fields
+    =================================  ===================================================
+    ``/servo/desired``                 ``t,yd,yd_d1,...,yd_d{n}``: desired output y_d and
+                                       its derivatives y_d^(1) ... y_d^(n)
+    ``/servo/state``                   ``t,x1,...,x{n}``: measured plant state
+    ``/servo/command``                 ``t,u,t_state``: control input u and the ``t`` of
+                                       the state sample it was computed from
+    ``/servo/controller/diagnostics``  ``t,s,u_a,u_s1,u_s2,theta1,...,theta{p+2},envelope``:
+                                       error variable s, model compensation u_a, robust
+                                       terms u_s1 and u_s2, parameter estimates
+                                       theta_hat_1 ... theta_hat_{p+2}, and the
+                                       guaranteed error envelope
+    ``/servo/plant/truth``             ``t,u_applied,w,d_b,Delta``: input actually applied
+                                       and the ground-truth disturbance / uncertainty
+                                       terms of the plant model (simulation only; a
+                                       hardware driver does not publish it)
+    ``/clock``                         ``rosgraph_msgs/msg/Clock`` (simulated time only)
+    =================================  ===================================================
+
+A hardware driver publishes ``/servo/state`` and subscribes to
+``/servo/command``; everything else is produced by the arc-servo nodes.
+
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from .errors import ContractError
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+MSGTYPE = 'std_msgs/msg/Float64MultiArray'
+"""Message type of every servo topic."""
+
+CLOCK_MSGTYPE = 'rosgraph_msgs/msg/Clock'
+"""Message type of :data:`TOPIC_CLOCK`."""
+
+TOPIC_DESIRED = '/servo/desired'
+TOPIC_STATE = '/servo/state'
+TOPIC_COMMAND = '/servo/command'
+TOPIC_DIAGNOSTICS = '/servo/controller/diagnostics'
+TOPIC_TRUTH = '/servo/plant/truth'
+TOPIC_CLOCK = '/clock'
+
+SEPARATOR = ','
+"""Separator of the field names in ``layout.dim[0].label``."""
+
+
+def _check_order(name: str, value: int, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        msg = f'{name} must be an integer >= {minimum}, got {value!r}.'
+        raise ContractError(msg)
+
+
+def desired_fields(n: int) -> tuple[str, ...]:
+    """Fields of :data:`TOPIC_DESIRED`.
+
+    Args:
+        n: Plant order.
+
+    Returns:
+        ``('t', 'yd', 'yd_d1', ..., 'yd_d{n}')``.
+
+    Raises:
+        ContractError: n is not a positive integer.
+
+    """
+    _check_order('n', n, 1)
+    return ('t', 'yd', *(f'yd_d{i}' for i in range(1, n + 1)))
+
+
+def state_fields(n: int) -> tuple[str, ...]:
+    """Fields of :data:`TOPIC_STATE`.
+
+    Args:
+        n: Plant order.
+
+    Returns:
+        ``('t', 'x1', ..., 'x{n}')``.
+
+    Raises:
+        ContractError: n is not a positive integer.
+
+    """
+    _check_order('n', n, 1)
+    return ('t', *(f'x{i}' for i in range(1, n + 1)))
+
+
+def command_fields() -> tuple[str, ...]:
+    """Fields of :data:`TOPIC_COMMAND`.
+
+    Returns:
+        ``('t', 'u', 't_state')``.
+
+    """
+    return ('t', 'u', 't_state')
+
+
+def diagnostics_fields(p: int) -> tuple[str, ...]:
+    """Fields of :data:`TOPIC_DIAGNOSTICS`.
+
+    Args:
+        p: Number of regressors.
+
+    Returns:
+        ``('t', 's', 'u_a', 'u_s1', 'u_s2', 'theta1', ..., 'theta{p+2}', 'envelope')``.
+
+    Raises:
+        ContractError: p is not a non-negative integer.
+
+    """
+    _check_order('p', p, 0)
+    return (
+        't',
+        's',
+        'u_a',
+        'u_s1',
+        'u_s2',
+        *(f'theta{i}' for i in range(1, p + 3)),
+        'envelope',
+    )
+
+
+def truth_fields() -> tuple[str, ...]:
+    """Fields of :data:`TOPIC_TRUTH`.
+
+    Returns:
+        ``('t', 'u_applied', 'w', 'd_b', 'Delta')``.
+
+    """
+    return ('t', 'u_applied', 'w', 'd_b', 'Delta')
+
+
+def contract(n: int, p: int) -> dict[str, tuple[str, ...]]:
+    """Field lists of all Float64MultiArray servo topics.
+
+    Args:
+        n: Plant order.
+        p: Number of regressors.
+
+    Returns:
+        Mapping topic name -> field names (``/clock`` is not included, it is
+        not a Float64MultiArray).
+
+    Raises:
+        ContractError: n or p out of range.
+
+    """
+    return {
+        TOPIC_DESIRED: desired_fields(n),
+        TOPIC_STATE: state_fields(n),
+        TOPIC_COMMAND: command_fields(),
+        TOPIC_DIAGNOSTICS: diagnostics_fields(p),
+        TOPIC_TRUTH: truth_fields(),
+    }
+
+
+def join_labels(labels: Sequence[str]) -> str:
+    """Build the ``layout.dim[0].label`` string of a field list.
+
+    Args:
+        labels: Field names.
+
+    Returns:
+        Comma-separated field names.
+
+    Raises:
+        ContractError: A field name is empty, contains a comma or whitespace.
+
+    """
+    for label in labels:
+        if not isinstance(label, str) or not label or SEPARATOR in label or label != label.strip():
+            msg = f'Invalid field name {label!r}: must be a non-empty string without commas.'
+            raise ContractError(msg)
+    return SEPARATOR.join(labels)
+
+
+def parse_labels(label: str) -> tuple[str, ...]:
+    """Split a ``layout.dim[0].label`` string into field names.
+
+    Whitespace around the names is ignored, so ``'t, x1'`` is accepted.
+
+    Args:
+        label: Comma-separated field names.
+
+    Returns:
+        Field names; empty tuple for an empty label.
+
+    Raises:
+        ContractError: The label contains an empty field name.
+
+    """
+    if not label.strip():
+        return ()
+    fields = tuple(x.strip() for x in label.split(SEPARATOR))
+    if not all(fields):
+        msg = f'Empty field name in layout label {label!r}.'
+        raise ContractError(msg)
+    return fields
+
+
+def validate_layout(
+    topic: str,
+    labels: Sequence[str],
+    size: int,
+    expected: Sequence[str],
+) -> None:
+    """Check a received layout against the contract.
+
+    Args:
+        topic: Topic name, used in the error message.
+        labels: Field names parsed from ``layout.dim[0].label``.
+        size: ``layout.dim[0].size`` (or ``len(data)``).
+        expected: Field names the contract requires for this topic.
+
+    Raises:
+        ContractError: Field names or size do not match.
+
+    """
+    labels = tuple(labels)
+    expected = tuple(expected)
+    if labels != expected:
+        missing = [x for x in expected if x not in labels]
+        extra = [x for x in labels if x not in expected]
+        detail = []
+        if missing:
+            detail.append(f'missing {missing}')
+        if extra:
+            detail.append(f'unexpected {extra}')
+        if not detail:
+            detail.append('wrong order')
+        msg = (
+            f'{topic}: fields {",".join(labels)!r} do not match the contract '
+            f'{",".join(expected)!r} ({"; ".join(detail)}).'
+        )
+        raise ContractError(msg)
+    if size != len(expected):
+        msg = (
+            f'{topic}: layout size {size} does not match the {len(expected)} '
+            f'contract fields {",".join(expected)!r}.'
+        )
+        raise ContractError(msg)

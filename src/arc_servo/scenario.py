@@ -1,0 +1,356 @@
+"""Scenario files: one YAML document holds every number of an experiment.
+
+A scenario has the sections ``plant`` (structure and true parameters: what the simulated
+plant is, unknown to the controller), ``bounds`` (what the controller may know:
+Assumptions 1, 2, 4 and the split (8)), ``controller`` (gains), ``trajectory`` and ``run``.
+Every field is checked; a bad file fails with a :class:`~arc_servo.errors.ScenarioError`
+naming the field. :meth:`Scenario.to_dict` gives the complete, normalised configuration
+(defaults filled in) that is stored in every bag, and :func:`load_scenario` accepts it back.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+from .backlash import BacklashBounds, BacklashParams
+from .bounds import Interval, ParameterBounds, theta_true
+from .controller import ControllerConfig
+from .errors import ArcServoError, ScenarioError
+from .plant import PlantParams, PlantSpec
+from .robust import ROBUST_KINDS
+from .trajectory import Trajectory, make_trajectory
+
+_MISSING = object()
+SECTIONS = ('name', 'description', 'plant', 'bounds', 'controller', 'trajectory', 'run')
+
+
+def _num(sec: Mapping[str, Any], key: str, field: str, default: Any = _MISSING, *,
+         positive: bool = False, nonneg: bool = False) -> float:
+    v = sec.get(key, default)
+    name = f'{field}.{key}'
+    if v is _MISSING:
+        raise ScenarioError(name, 'required field is missing')
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ScenarioError(name, f'expected a number, got {type(v).__name__} {v!r}')
+    if not math.isfinite(v):
+        raise ScenarioError(name, f'must be finite, got {v}')
+    if positive and not v > 0:
+        raise ScenarioError(name, f'must be > 0, got {v}')
+    if nonneg and v < 0:
+        raise ScenarioError(name, f'must be >= 0, got {v}')
+    return float(v)
+
+
+def _int(sec: Mapping[str, Any], key: str, field: str, default: Any = _MISSING, *, lo: int = 0) -> int:
+    v = sec.get(key, default)
+    name = f'{field}.{key}'
+    if v is _MISSING:
+        raise ScenarioError(name, 'required field is missing')
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ScenarioError(name, f'expected an integer, got {type(v).__name__} {v!r}')
+    if v < lo:
+        raise ScenarioError(name, f'must be >= {lo}, got {v}')
+    return v
+
+
+def _nums(sec: Mapping[str, Any], key: str, field: str, length: int | None,
+          default: Any = _MISSING) -> tuple[float, ...]:
+    v = sec.get(key, default)
+    name = f'{field}.{key}'
+    if v is _MISSING:
+        raise ScenarioError(name, 'required field is missing')
+    if not isinstance(v, (list, tuple)):
+        raise ScenarioError(name, f'expected a list of numbers, got {type(v).__name__}')
+    if length is not None and len(v) != length:
+        raise ScenarioError(name, f'expected {length} values, got {len(v)}')
+    for i, x in enumerate(v):
+        _num({'v': x}, 'v', f'{name}[{i}]')
+    return tuple(float(x) for x in v)
+
+
+def _section(raw: Mapping[str, Any], key: str, allowed: set[str]) -> Mapping[str, Any]:
+    sec = raw.get(key)
+    if not isinstance(sec, Mapping):
+        raise ScenarioError(key, f'expected a mapping, got {type(sec).__name__}')
+    extra = set(sec) - allowed
+    if extra:
+        raise ScenarioError(f'{key}.{sorted(extra)[0]}', f'unknown key (allowed: {", ".join(sorted(allowed))})')
+    return sec
+
+
+def _range(lo: float, hi: float, field_lo: str, field_hi: str) -> Interval:
+    if lo > hi:
+        raise ScenarioError(field_lo, f'min {lo} exceeds max {hi} ({field_hi})')
+    return Interval(lo, hi)
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """Run length and the metrics window.
+
+    Attributes:
+        duration: Experiment length (s).
+        transient: Start of the steady-state metrics window (s).
+    """
+
+    duration: float
+    transient: float
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated experiment.
+
+    Attributes:
+        name: Short name.
+        description: Free text.
+        spec: Plant structure.
+        params: True plant parameters.
+        substeps: RK4 steps per control period.
+        bounds: Knowledge of the controller.
+        controller: Gains.
+        trajectory_cfg: Trajectory section (normalised).
+        run: Run settings.
+        raw: The normalised configuration (see :meth:`to_dict`).
+    """
+
+    name: str
+    description: str
+    spec: PlantSpec
+    params: PlantParams
+    substeps: int
+    bounds: ParameterBounds
+    controller: ControllerConfig
+    trajectory_cfg: Mapping[str, Any]
+    run: RunSettings
+    raw: Mapping[str, Any]
+
+    @property
+    def trajectory(self) -> Trajectory:
+        """The reference trajectory."""
+        return make_trajectory(self.trajectory_cfg)
+
+    @property
+    def period(self) -> float:
+        """Control period T (s)."""
+        return self.controller.period
+
+    def to_dict(self) -> dict[str, Any]:
+        """Complete configuration with defaults filled in; :func:`load_scenario` accepts it."""
+        return copy.deepcopy(dict(self.raw))
+
+    def with_overrides(self, **sections: Mapping[str, Any]) -> Scenario:
+        """Return a new validated scenario with some section keys replaced.
+
+        Args:
+            **sections: ``plant={'a': [...]}`` and the like; keys are merged into the section.
+
+        Returns:
+            The new scenario.
+        """
+        d = self.to_dict()
+        for key, upd in sections.items():
+            if isinstance(d.get(key), dict) and isinstance(upd, Mapping):
+                d[key].update(copy.deepcopy(dict(upd)))
+            else:
+                d[key] = copy.deepcopy(upd)
+        return load_scenario(d)
+
+
+def _parse(raw: Mapping[str, Any]) -> Scenario:
+    if not isinstance(raw, Mapping):
+        raise ScenarioError('', f'a scenario must be a mapping, got {type(raw).__name__}')
+    extra = set(raw) - set(SECTIONS)
+    if extra:
+        raise ScenarioError(sorted(extra)[0], f'unknown section (allowed: {", ".join(SECTIONS)})')
+    name = raw.get('name', 'unnamed')
+    if not isinstance(name, str):
+        raise ScenarioError('name', 'expected a string')
+    desc = raw.get('description', '')
+    if not isinstance(desc, str):
+        raise ScenarioError('description', 'expected a string')
+
+    pl = _section(raw, 'plant', {'order', 'regressors', 'disturbance', 'a', 'b', 'backlash', 'x0',
+                                 'w0', 'u0', 'substeps'})
+    n = _int(pl, 'order', 'plant', lo=1)
+    regs = pl.get('regressors')
+    if not isinstance(regs, list) or not all(isinstance(r, str) for r in regs):
+        raise ScenarioError('plant.regressors', 'expected a list of formula strings')
+    dist = pl.get('disturbance', '0')
+    if not isinstance(dist, (str, int, float)) or isinstance(dist, bool):
+        raise ScenarioError('plant.disturbance', 'expected a formula string')
+    spec = PlantSpec(n, tuple(regs), str(dist))
+    p = spec.p
+    a = _nums(pl, 'a', 'plant', p)
+    b = _num(pl, 'b', 'plant', positive=True)
+    bsec = _section(pl, 'backlash', {'m', 'B_r', 'B_l'}) if 'backlash' in pl else None
+    if bsec is None:
+        raise ScenarioError('plant.backlash', 'required field is missing')
+    m = _num(bsec, 'm', 'plant.backlash', positive=True)
+    B_r = _num(bsec, 'B_r', 'plant.backlash', positive=True)
+    B_l = _num(bsec, 'B_l', 'plant.backlash')
+    if B_l >= 0:
+        raise ScenarioError('plant.backlash.B_l', f'must be < 0 (Assumption 3: m B_l < 0), got {B_l}')
+    backlash = BacklashParams(m, B_r, B_l)
+    x0 = _nums(pl, 'x0', 'plant', n)
+    u0 = _num(pl, 'u0', 'plant', 0.0)
+    w0 = _num(pl, 'w0', 'plant', 0.0)
+    if not backlash.lower(u0) <= w0 <= backlash.upper(u0):
+        raise ScenarioError('plant.w0', f'w(0)={w0} must lie in [{backlash.lower(u0)}, '
+                            f'{backlash.upper(u0)}] (between the lines at u(0)={u0})')
+    substeps = _int(pl, 'substeps', 'plant', 4, lo=1)
+    params = PlantParams(a, b, backlash, x0, w0, u0)
+
+    bd = _section(raw, 'bounds', {'a_min', 'a_max', 'b_min', 'b_max', 'm_min', 'm_max', 'mBr_min',
+                                  'mBr_max', 'mBl_min', 'mBl_max', 'B0', 'delta_d', 'delta_Delta'})
+    a_min, a_max = _nums(bd, 'a_min', 'bounds', p), _nums(bd, 'a_max', 'bounds', p)
+    a_iv = tuple(_range(lo, hi, f'bounds.a_min[{i}]', f'bounds.a_max[{i}]')
+                 for i, (lo, hi) in enumerate(zip(a_min, a_max)))
+    b_min = _num(bd, 'b_min', 'bounds')
+    if b_min <= 0:
+        raise ScenarioError('bounds.b_min', f'must be > 0 (Assumption 1), got {b_min}')
+    b_iv = _range(b_min, _num(bd, 'b_max', 'bounds'), 'bounds.b_min', 'bounds.b_max')
+    vals = {k: _num(bd, k, 'bounds') for k in ('m_min', 'm_max', 'mBr_min', 'mBr_max', 'mBl_min', 'mBl_max')}
+    if vals['m_min'] <= 0:
+        raise ScenarioError('bounds.m_min', f'must be > 0 (Assumption 4), got {vals["m_min"]}')
+    if vals['mBr_min'] <= 0:
+        raise ScenarioError('bounds.mBr_min', f'must be > 0 (Assumption 4), got {vals["mBr_min"]}')
+    if vals['mBl_max'] >= 0:
+        raise ScenarioError('bounds.mBl_max', f'must be < 0 (Assumption 4), got {vals["mBl_max"]}')
+    for q in ('m', 'mBr', 'mBl'):
+        _range(vals[f'{q}_min'], vals[f'{q}_max'], f'bounds.{q}_min', f'bounds.{q}_max')
+    bb = BacklashBounds(**vals)
+    B0 = _num(bd, 'B0', 'bounds', nonneg=True)
+    bounds = ParameterBounds(a_iv, b_iv, bb, B0, _num(bd, 'delta_d', 'bounds', nonneg=True),
+                             _num(bd, 'delta_Delta', 'bounds', nonneg=True))
+    # The truth must satisfy what the controller is told (Assumptions 1 and 4).
+    for i, (ai, iv) in enumerate(zip(a, a_iv)):
+        if ai not in iv:
+            raise ScenarioError(f'plant.a[{i}]', f'true value {ai} outside bounds [{iv.lo}, {iv.hi}]')
+    if b not in b_iv:
+        raise ScenarioError('plant.b', f'true value {b} outside bounds [{b_iv.lo}, {b_iv.hi}]')
+    if not bb.contains(backlash):
+        raise ScenarioError('plant.backlash', f'm={m}, mB_r={m * B_r:.6g}, mB_l={m * B_l:.6g} '
+                            'violate the bounds of Assumption 4')
+
+    ct = _section(raw, 'controller', {'period', 'lambda', 'k_s1', 'epsilon', 'gamma', 'theta0',
+                                      'robust', 'loop_delay', 'gain_margin', 'max_adapt_dt'})
+    q = p + 2
+    g = ct.get('gamma', _MISSING)
+    if isinstance(g, (int, float)) and not isinstance(g, bool):
+        gamma = (_num(ct, 'gamma', 'controller', positive=True),) * q
+    else:
+        gamma = _nums(ct, 'gamma', 'controller', q)
+        for i, gi in enumerate(gamma):
+            if gi <= 0:
+                raise ScenarioError(f'controller.gamma[{i}]', f'must be > 0, got {gi}')
+    th = ct.get('theta0', _MISSING)
+    if isinstance(th, Mapping):
+        extra = set(th) - {'m_hat', 'b_hat', 'a_hat', 'd_c_hat'}
+        if extra:
+            raise ScenarioError(f'controller.theta0.{sorted(extra)[0]}', 'unknown key')
+        a_hat = _nums(th, 'a_hat', 'controller.theta0', p)
+        theta0 = theta_true(a_hat, _num(th, 'b_hat', 'controller.theta0', positive=True),
+                            _num(th, 'm_hat', 'controller.theta0', positive=True),
+                            _num(th, 'd_c_hat', 'controller.theta0', 0.0))
+    else:
+        theta0 = _nums(ct, 'theta0', 'controller', q)
+    for i, (t0, iv) in enumerate(zip(theta0, bounds.theta_bounds())):
+        if t0 not in iv:
+            raise ScenarioError(f'controller.theta0[{i}]', f'{t0:.6g} outside Omega [{iv.lo:.6g}, {iv.hi:.6g}]')
+    robust = ct.get('robust', 'sampled')
+    if robust not in ROBUST_KINDS:
+        raise ScenarioError('controller.robust', f'must be one of {ROBUST_KINDS}, got {robust!r}')
+    margin = _num(ct, 'gain_margin', 'controller', 0.5, positive=True)
+    if margin > 1:
+        raise ScenarioError('controller.gain_margin', f'must be in (0, 1], got {margin}')
+    try:
+        cfg = ControllerConfig(
+            period=_num(ct, 'period', 'controller', positive=True),
+            lam=_num(ct, 'lambda', 'controller', positive=True),
+            k_s1=_num(ct, 'k_s1', 'controller', positive=True),
+            epsilon=_num(ct, 'epsilon', 'controller', positive=True),
+            gamma=gamma, theta0=theta0, robust=robust,
+            loop_delay=_int(ct, 'loop_delay', 'controller', 1),
+            gain_margin=margin,
+            max_adapt_dt=_num(ct, 'max_adapt_dt', 'controller', 0.005, positive=True))
+    except ArcServoError as exc:
+        if isinstance(exc, ScenarioError):
+            raise
+        raise ScenarioError('controller', str(exc)) from None
+    if robust == 'sampled':
+        from .robust import delay_gain_limit
+        k_cap = margin * delay_gain_limit(cfg.loop_delay) / (cfg.period * bounds.mb.hi)
+        if k_cap <= cfg.k_s1:
+            raise ScenarioError('controller.k_s1', f'{cfg.k_s1} exceeds the sampled-loop gain cap {k_cap:.4g}')
+
+    tr = raw.get('trajectory')
+    if not isinstance(tr, Mapping):
+        raise ScenarioError('trajectory', 'expected a mapping')
+    make_trajectory(tr)
+    rn = _section(raw, 'run', {'duration', 'transient'}) if 'run' in raw else {}
+    run = RunSettings(_num(rn, 'duration', 'run', 20.0, positive=True),
+                      _num(rn, 'transient', 'run', 2.0, nonneg=True))
+
+    norm = {
+        'name': name, 'description': desc,
+        'plant': {'order': n, 'regressors': list(spec.regressors), 'disturbance': spec.disturbance,
+                  'a': list(a), 'b': b, 'backlash': {'m': m, 'B_r': B_r, 'B_l': B_l},
+                  'x0': list(x0), 'w0': w0, 'u0': u0, 'substeps': substeps},
+        'bounds': {'a_min': list(a_min), 'a_max': list(a_max), 'b_min': b_iv.lo, 'b_max': b_iv.hi,
+                   **vals, 'B0': B0, 'delta_d': bounds.delta_d, 'delta_Delta': bounds.delta_Delta},
+        'controller': {'period': cfg.period, 'lambda': cfg.lam, 'k_s1': cfg.k_s1,
+                       'epsilon': cfg.epsilon, 'gamma': list(gamma), 'theta0': list(theta0),
+                       'robust': robust, 'loop_delay': cfg.loop_delay, 'gain_margin': margin,
+                       'max_adapt_dt': cfg.max_adapt_dt},
+        'trajectory': copy.deepcopy(dict(tr)),
+        'run': {'duration': run.duration, 'transient': run.transient},
+    }
+    return Scenario(name, desc, spec, params, substeps, bounds, cfg, norm['trajectory'], run, norm)
+
+
+def builtin_scenarios() -> list[str]:
+    """Names of the scenarios shipped with the library."""
+    files = resources.files('arc_servo') / 'scenarios'
+    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith('.yaml'))
+
+
+def load_scenario(source: str | Path | Mapping[str, Any]) -> Scenario:
+    """Load and validate a scenario.
+
+    Args:
+        source: A built-in name (``'paper'``), a path to a YAML file, or a mapping.
+
+    Returns:
+        The validated scenario.
+
+    Raises:
+        ScenarioError: Unknown name, unreadable file, or any invalid field.
+    """
+    if isinstance(source, Mapping):
+        return _parse(source)
+    text: str
+    path = Path(source)
+    if path.suffix in ('.yaml', '.yml') or path.exists():
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ScenarioError('', f'cannot read scenario file {path}: {exc.strerror}') from None
+    else:
+        res = resources.files('arc_servo') / 'scenarios' / f'{source}.yaml'
+        if not res.is_file():
+            raise ScenarioError('', f'unknown scenario {str(source)!r}; built-in: '
+                                f'{", ".join(builtin_scenarios())}, or give a path to a .yaml file')
+        text = res.read_text()
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ScenarioError('', f'invalid YAML in {source}: {exc}') from None
+    return _parse(raw)

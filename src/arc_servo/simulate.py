@@ -1,0 +1,228 @@
+"""Offline closed-loop simulation, for one plant or a batch of plants.
+
+The loop is the one the node graph runs, sample by sample: at t_k = kT the controller
+reads the state x(t_k) and the reference at t_k, computes u_k; the plant passes u_k
+through the backlash and integrates over [t_k, t_{k+1}] with w held. A lockstep run of the
+node graph follows the same order and therefore matches this simulator exactly.
+
+:func:`simulate` runs one plant on Python floats; :func:`simulate_batch` runs N plants at
+once on NumPy arrays. Both call :func:`run_loop`, so the control law, the backlash and the
+integrator are the same code in either path.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from .bounds import midpoint_d_c
+from .controller import ARCController
+from .ops import ARRAY, SCALAR, Ops
+from .plant import Plant
+from .scenario import Scenario
+
+
+@dataclass
+class SimResult:
+    """Sampled signals of a closed-loop run, one row per control period.
+
+    Attributes:
+        scenario: The scenario that was run.
+        t: Sample times (K,).
+        x: State at t (K, n) — or (K, n, N) for a batch.
+        xd: Reference and derivatives at t (K, n + 1).
+        u: Command (K,) [(K, N)].
+        s, u_a, u_s1, u_s2, envelope, eps_eff: Controller diagnostics.
+        theta: Estimates used for u (K, p + 2) [(K, p + 2, N)].
+        w, d_b, Delta: Plant truth: backlash output, model error, disturbance.
+        in_gap: Whether w was inside the gap over the period.
+        wall_time: Seconds the loop took.
+    """
+
+    scenario: Scenario
+    t: np.ndarray
+    x: np.ndarray
+    xd: np.ndarray
+    u: np.ndarray
+    s: np.ndarray
+    u_a: np.ndarray
+    u_s1: np.ndarray
+    u_s2: np.ndarray
+    theta: np.ndarray
+    envelope: np.ndarray
+    eps_eff: np.ndarray
+    w: np.ndarray
+    d_b: np.ndarray
+    Delta: np.ndarray
+    in_gap: np.ndarray
+    wall_time: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def error(self) -> np.ndarray:
+        """Tracking error y − y_d."""
+        return self.x[:, 0] - self.xd[:, 0]
+
+
+def run_loop(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]], steps: int,
+             period: float, ops: Ops, shape: tuple[int, ...]) -> dict[str, np.ndarray]:
+    """Run ``steps`` control periods of the closed loop and record every signal.
+
+    Args:
+        ctrl: Controller (its back-end must be ``ops``).
+        plant: Plant (same back-end).
+        ref: Reference as a function of t, returning n + 1 values.
+        steps: Number of samples.
+        period: Control period T.
+        ops: Back-end.
+        shape: ``()`` for one plant, ``(N,)`` for a batch.
+
+    Returns:
+        Arrays of the recorded signals (see :class:`SimResult`).
+    """
+    n, q = ctrl.n, len(ctrl.theta)
+    rec = {k: np.empty((steps, *shape)) for k in
+           ('u', 's', 'u_a', 'u_s1', 'u_s2', 'envelope', 'eps_eff', 'w', 'd_b', 'Delta')}
+    rec['x'] = np.empty((steps, n, *shape))
+    rec['theta'] = np.empty((steps, q, *shape))
+    rec['in_gap'] = np.empty((steps, *shape), dtype=bool)
+    rec['xd'] = np.empty((steps, n + 1))
+    rec['t'] = np.arange(steps) * period
+    step, apply, advance = ctrl.step, plant.apply, plant.advance
+    r_u, r_s, r_ua, r_us1, r_us2 = rec['u'], rec['s'], rec['u_a'], rec['u_s1'], rec['u_s2']
+    r_env, r_eps, r_w, r_db, r_D = rec['envelope'], rec['eps_eff'], rec['w'], rec['d_b'], rec['Delta']
+    r_x, r_th, r_gap, r_xd = rec['x'], rec['theta'], rec['in_gap'], rec['xd']
+    for k in range(steps):
+        t = k * period
+        x = plant.x
+        xd = ref(t)
+        out = step(t, x, xd)
+        apply(out.u)
+        r_x[k] = x
+        r_xd[k] = xd
+        r_u[k] = out.u
+        r_s[k] = out.s
+        r_ua[k] = out.u_a
+        r_us1[k] = out.u_s1
+        r_us2[k] = out.u_s2
+        r_th[k] = out.theta
+        r_env[k] = out.envelope
+        r_eps[k] = out.eps_eff
+        r_w[k] = plant.w
+        r_db[k] = plant.d_b
+        r_D[k] = plant.disturbance()
+        r_gap[k] = plant.in_gap()
+        advance(period)
+    return rec
+
+
+def _reference(scenario: Scenario) -> Callable[[float], tuple[float, ...]]:
+    traj, n = scenario.trajectory, scenario.spec.order
+    return lambda t: traj.derivatives(t, n)
+
+
+def simulate(scenario: Scenario, duration: float | None = None) -> SimResult:
+    """Run one plant in closed loop at the controller's sampling period.
+
+    Args:
+        scenario: The experiment.
+        duration: Seconds to simulate (default: the scenario's ``run.duration``).
+
+    Returns:
+        The recorded run.
+    """
+    T = scenario.period
+    dur = scenario.run.duration if duration is None else duration
+    steps = int(round(dur / T))
+    ctrl = ARCController(scenario.spec, scenario.bounds, scenario.controller, SCALAR)
+    plant = Plant.from_params(scenario.spec, scenario.params, period=T, substeps=scenario.substeps)
+    t0 = time.perf_counter()
+    rec = run_loop(ctrl, plant, _reference(scenario), steps, T, SCALAR, ())
+    wall = time.perf_counter() - t0
+    res = SimResult(scenario, wall_time=wall, **rec)
+    res.extra['adapt_dt_clamped'] = ctrl.adapt_dt_clamped
+    p = scenario.params
+    res.extra['theta_true'] = (1 / (p.backlash.m * p.b), *(a / (p.backlash.m * p.b) for a in p.a),
+                               midpoint_d_c(p.b, p.backlash.m, p.backlash.B_r, p.backlash.B_l)
+                               / (p.backlash.m * p.b))
+    return res
+
+
+@dataclass(frozen=True)
+class BatchParams:
+    """True parameters of N plants, one array entry each.
+
+    Attributes:
+        a: (p, N) array of a_i.
+        b: (N,) array.
+        m: (N,) backlash slopes.
+        B_r: (N,) right crossings.
+        B_l: (N,) left crossings.
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    m: np.ndarray
+    B_r: np.ndarray
+    B_l: np.ndarray
+
+    @property
+    def size(self) -> int:
+        """N."""
+        return int(self.b.shape[0])
+
+
+def draw_parameters(scenario: Scenario, count: int, rng: np.random.Generator) -> BatchParams:
+    """Draw plants uniformly from the boxes of Assumptions 1 and 4.
+
+    m, mB_r and mB_l are drawn in their own boxes (Assumption 4 bounds products), then
+    B_r = mB_r/m and B_l = mB_l/m.
+
+    Args:
+        scenario: Supplies the bounds.
+        count: N.
+        rng: Random generator (the caller owns the seed).
+
+    Returns:
+        The drawn parameters.
+    """
+    bd = scenario.bounds
+    bb = bd.backlash
+    a = np.stack([rng.uniform(iv.lo, iv.hi, count) for iv in bd.a]) if bd.a else np.empty((0, count))
+    b = rng.uniform(bd.b.lo, bd.b.hi, count)
+    m = rng.uniform(bb.m_min, bb.m_max, count)
+    mbr = rng.uniform(bb.mBr_min, bb.mBr_max, count)
+    mbl = rng.uniform(bb.mBl_min, bb.mBl_max, count)
+    return BatchParams(a, b, m, mbr / m, mbl / m)
+
+
+def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | None = None) -> SimResult:
+    """Run N plants with the scenario's controller, initial state and reference.
+
+    Args:
+        scenario: Controller, structure, reference and initial conditions.
+        params: True parameters of the N plants.
+        duration: Seconds (default: the scenario's).
+
+    Returns:
+        Signals with a trailing plant axis of length N.
+    """
+    T = scenario.period
+    N = params.size
+    dur = scenario.run.duration if duration is None else duration
+    steps = int(round(dur / T))
+    p0 = scenario.params
+    ones = np.ones(N)
+    theta0 = tuple(th * ones for th in scenario.controller.theta0)
+    ctrl = ARCController(scenario.spec, scenario.bounds, scenario.controller, ARRAY)
+    ctrl.reset(theta0)
+    plant = Plant(scenario.spec.compile(ARRAY), tuple(params.a), params.b, params.m, params.B_r,
+                  params.B_l, tuple(v * ones for v in p0.x0), p0.w0 * ones, p0.u0 * ones,
+                  T / scenario.substeps)
+    t0 = time.perf_counter()
+    rec = run_loop(ctrl, plant, _reference(scenario), steps, T, ARRAY, (N,))
+    wall = time.perf_counter() - t0
+    return SimResult(scenario, wall_time=wall, **rec)
