@@ -22,9 +22,9 @@ import yaml
 from .backlash import BacklashBounds, BacklashParams
 from .bounds import Interval, ParameterBounds, theta_true
 from .controller import ControllerConfig
-from .errors import ArcServoError, ScenarioError
+from .errors import ScenarioError
 from .plant import PlantParams, PlantSpec
-from .robust import ROBUST_KINDS
+from .robust import ROBUST_KINDS, delay_gain_limit
 from .trajectory import Trajectory, make_trajectory
 
 _MISSING = object()
@@ -71,17 +71,21 @@ def _nums(sec: Mapping[str, Any], key: str, field: str, length: int | None,
     if length is not None and len(v) != length:
         raise ScenarioError(name, f'expected {length} values, got {len(v)}')
     for i, x in enumerate(v):
-        _num({'v': x}, 'v', f'{name}[{i}]')
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise ScenarioError(f'{name}[{i}]', f'expected a number, got {type(x).__name__} {x!r}')
+        if not math.isfinite(x):
+            raise ScenarioError(f'{name}[{i}]', f'must be finite, got {x}')
     return tuple(float(x) for x in v)
 
 
-def _section(raw: Mapping[str, Any], key: str, allowed: set[str]) -> Mapping[str, Any]:
+def _section(raw: Mapping[str, Any], key: str, allowed: set[str], prefix: str = '') -> Mapping[str, Any]:
+    name = f'{prefix}.{key}' if prefix else key
     sec = raw.get(key)
     if not isinstance(sec, Mapping):
-        raise ScenarioError(key, f'expected a mapping, got {type(sec).__name__}')
+        raise ScenarioError(name, f'expected a mapping, got {type(sec).__name__}')
     extra = set(sec) - allowed
     if extra:
-        raise ScenarioError(f'{key}.{sorted(extra)[0]}', f'unknown key (allowed: {", ".join(sorted(allowed))})')
+        raise ScenarioError(f'{name}.{sorted(extra)[0]}', f'unknown key (allowed: {", ".join(sorted(allowed))})')
     return sec
 
 
@@ -164,35 +168,55 @@ class Scenario:
         return load_scenario(d)
 
 
-def _parse(raw: Mapping[str, Any]) -> Scenario:
-    if not isinstance(raw, Mapping):
-        raise ScenarioError('', f'a scenario must be a mapping, got {type(raw).__name__}')
-    extra = set(raw) - set(SECTIONS)
-    if extra:
-        raise ScenarioError(sorted(extra)[0], f'unknown section (allowed: {", ".join(SECTIONS)})')
-    name = raw.get('name', 'unnamed')
-    if not isinstance(name, str):
-        raise ScenarioError('name', 'expected a string')
-    desc = raw.get('description', '')
-    if not isinstance(desc, str):
-        raise ScenarioError('description', 'expected a string')
+PLANT_KEYS = {'order', 'regressors', 'disturbance', 'a', 'b', 'backlash', 'x0', 'w0', 'u0', 'substeps'}
+BOUNDS_KEYS = {'a_min', 'a_max', 'b_min', 'b_max', 'm_min', 'm_max', 'mBr_min', 'mBr_max', 'mBl_min',
+               'mBl_max', 'B0', 'delta_d', 'delta_Delta'}
+CONTROLLER_KEYS = {'period', 'lambda', 'k_s1', 'epsilon', 'gamma', 'theta0', 'robust', 'loop_delay',
+                   'gain_margin', 'max_adapt_dt'}
 
-    pl = _section(raw, 'plant', {'order', 'regressors', 'disturbance', 'a', 'b', 'backlash', 'x0',
-                                 'w0', 'u0', 'substeps'})
+
+def parse_plant_spec(pl: Mapping[str, Any], *, with_disturbance: bool = True) -> PlantSpec:
+    """Parse the structure of the plant (order, regressors and, for the truth, Δ).
+
+    Args:
+        pl: The ``plant`` section.
+        with_disturbance: Read ``disturbance`` (the controller does not know Δ).
+
+    Returns:
+        The plant structure.
+
+    Raises:
+        ScenarioError: A missing or bad field.
+    """
     n = _int(pl, 'order', 'plant', lo=1)
     regs = pl.get('regressors')
-    if not isinstance(regs, list) or not all(isinstance(r, str) for r in regs):
+    if not isinstance(regs, (list, tuple)) or not all(isinstance(r, str) for r in regs):
         raise ScenarioError('plant.regressors', 'expected a list of formula strings')
-    dist = pl.get('disturbance', '0')
+    dist = pl.get('disturbance', '0') if with_disturbance else '0'
     if not isinstance(dist, (str, int, float)) or isinstance(dist, bool):
         raise ScenarioError('plant.disturbance', 'expected a formula string')
-    spec = PlantSpec(n, tuple(regs), str(dist))
-    p = spec.p
+    return PlantSpec(n, tuple(regs), str(dist))
+
+
+def parse_plant_truth(pl: Mapping[str, Any], spec: PlantSpec) -> tuple[PlantParams, int]:
+    """Parse the true plant parameters and initial conditions.
+
+    Args:
+        pl: The ``plant`` section.
+        spec: Its structure (from :func:`parse_plant_spec`).
+
+    Returns:
+        The parameters and the RK4 substeps per period.
+
+    Raises:
+        ScenarioError: A missing or bad field.
+    """
+    n, p = spec.order, spec.p
     a = _nums(pl, 'a', 'plant', p)
     b = _num(pl, 'b', 'plant', positive=True)
-    bsec = _section(pl, 'backlash', {'m', 'B_r', 'B_l'}) if 'backlash' in pl else None
-    if bsec is None:
-        raise ScenarioError('plant.backlash', 'required field is missing')
+    if not isinstance(pl.get('backlash'), Mapping):
+        raise ScenarioError('plant.backlash', 'required mapping with m, B_r, B_l')
+    bsec = _section(pl, 'backlash', {'m', 'B_r', 'B_l'}, 'plant')
     m = _num(bsec, 'm', 'plant.backlash', positive=True)
     B_r = _num(bsec, 'B_r', 'plant.backlash', positive=True)
     B_l = _num(bsec, 'B_l', 'plant.backlash')
@@ -206,10 +230,22 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
         raise ScenarioError('plant.w0', f'w(0)={w0} must lie in [{backlash.lower(u0)}, '
                             f'{backlash.upper(u0)}] (between the lines at u(0)={u0})')
     substeps = _int(pl, 'substeps', 'plant', 4, lo=1)
-    params = PlantParams(a, b, backlash, x0, w0, u0)
+    return PlantParams(a, b, backlash, x0, w0, u0), substeps
 
-    bd = _section(raw, 'bounds', {'a_min', 'a_max', 'b_min', 'b_max', 'm_min', 'm_max', 'mBr_min',
-                                  'mBr_max', 'mBl_min', 'mBl_max', 'B0', 'delta_d', 'delta_Delta'})
+
+def parse_bounds(bd: Mapping[str, Any], p: int) -> ParameterBounds:
+    """Parse the ``bounds`` section (Assumptions 1, 2, 4 and (8)).
+
+    Args:
+        bd: The section.
+        p: Number of regressors.
+
+    Returns:
+        The bounds.
+
+    Raises:
+        ScenarioError: A missing or bad field, min > max, a sign condition violated.
+    """
     a_min, a_max = _nums(bd, 'a_min', 'bounds', p), _nums(bd, 'a_max', 'bounds', p)
     a_iv = tuple(_range(lo, hi, f'bounds.a_min[{i}]', f'bounds.a_max[{i}]')
                  for i, (lo, hi) in enumerate(zip(a_min, a_max)))
@@ -226,23 +262,25 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
         raise ScenarioError('bounds.mBl_max', f'must be < 0 (Assumption 4), got {vals["mBl_max"]}')
     for q in ('m', 'mBr', 'mBl'):
         _range(vals[f'{q}_min'], vals[f'{q}_max'], f'bounds.{q}_min', f'bounds.{q}_max')
-    bb = BacklashBounds(**vals)
-    B0 = _num(bd, 'B0', 'bounds', nonneg=True)
-    bounds = ParameterBounds(a_iv, b_iv, bb, B0, _num(bd, 'delta_d', 'bounds', nonneg=True),
-                             _num(bd, 'delta_Delta', 'bounds', nonneg=True))
-    # The truth must satisfy what the controller is told (Assumptions 1 and 4).
-    for i, (ai, iv) in enumerate(zip(a, a_iv)):
-        if ai not in iv:
-            raise ScenarioError(f'plant.a[{i}]', f'true value {ai} outside bounds [{iv.lo}, {iv.hi}]')
-    if b not in b_iv:
-        raise ScenarioError('plant.b', f'true value {b} outside bounds [{b_iv.lo}, {b_iv.hi}]')
-    if not bb.contains(backlash):
-        raise ScenarioError('plant.backlash', f'm={m}, mB_r={m * B_r:.6g}, mB_l={m * B_l:.6g} '
-                            'violate the bounds of Assumption 4')
+    return ParameterBounds(a_iv, b_iv, BacklashBounds(**vals), _num(bd, 'B0', 'bounds', nonneg=True),
+                           _num(bd, 'delta_d', 'bounds', nonneg=True),
+                           _num(bd, 'delta_Delta', 'bounds', nonneg=True))
 
-    ct = _section(raw, 'controller', {'period', 'lambda', 'k_s1', 'epsilon', 'gamma', 'theta0',
-                                      'robust', 'loop_delay', 'gain_margin', 'max_adapt_dt'})
-    q = p + 2
+
+def parse_controller(ct: Mapping[str, Any], bounds: ParameterBounds) -> ControllerConfig:
+    """Parse the ``controller`` section and check it against Ω.
+
+    Args:
+        ct: The section.
+        bounds: Parsed bounds (they fix Ω and the gain cap).
+
+    Returns:
+        The controller configuration.
+
+    Raises:
+        ScenarioError: A missing or bad field, ϑ̂(0) outside Ω, k_s1 above the gain cap.
+    """
+    q = bounds.p + 2
     g = ct.get('gamma', _MISSING)
     if isinstance(g, (int, float)) and not isinstance(g, bool):
         gamma = (_num(ct, 'gamma', 'controller', positive=True),) * q
@@ -256,7 +294,7 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
         extra = set(th) - {'m_hat', 'b_hat', 'a_hat', 'd_c_hat'}
         if extra:
             raise ScenarioError(f'controller.theta0.{sorted(extra)[0]}', 'unknown key')
-        a_hat = _nums(th, 'a_hat', 'controller.theta0', p)
+        a_hat = _nums(th, 'a_hat', 'controller.theta0', bounds.p)
         theta0 = theta_true(a_hat, _num(th, 'b_hat', 'controller.theta0', positive=True),
                             _num(th, 'm_hat', 'controller.theta0', positive=True),
                             _num(th, 'd_c_hat', 'controller.theta0', 0.0))
@@ -271,26 +309,57 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
     margin = _num(ct, 'gain_margin', 'controller', 0.5, positive=True)
     if margin > 1:
         raise ScenarioError('controller.gain_margin', f'must be in (0, 1], got {margin}')
-    try:
-        cfg = ControllerConfig(
-            period=_num(ct, 'period', 'controller', positive=True),
-            lam=_num(ct, 'lambda', 'controller', positive=True),
-            k_s1=_num(ct, 'k_s1', 'controller', positive=True),
-            epsilon=_num(ct, 'epsilon', 'controller', positive=True),
-            gamma=gamma, theta0=theta0, robust=robust,
-            loop_delay=_int(ct, 'loop_delay', 'controller', 1),
-            gain_margin=margin,
-            max_adapt_dt=_num(ct, 'max_adapt_dt', 'controller', 0.005, positive=True))
-    except ArcServoError as exc:
-        if isinstance(exc, ScenarioError):
-            raise
-        raise ScenarioError('controller', str(exc)) from None
+    cfg = ControllerConfig(
+        period=_num(ct, 'period', 'controller', positive=True),
+        lam=_num(ct, 'lambda', 'controller', positive=True),
+        k_s1=_num(ct, 'k_s1', 'controller', positive=True),
+        epsilon=_num(ct, 'epsilon', 'controller', positive=True),
+        gamma=gamma, theta0=theta0, robust=robust,
+        loop_delay=_int(ct, 'loop_delay', 'controller', 1),
+        gain_margin=margin,
+        max_adapt_dt=_num(ct, 'max_adapt_dt', 'controller', 0.005, positive=True))
     if robust == 'sampled':
-        from .robust import delay_gain_limit
         k_cap = margin * delay_gain_limit(cfg.loop_delay) / (cfg.period * bounds.mb.hi)
         if k_cap <= cfg.k_s1:
             raise ScenarioError('controller.k_s1', f'{cfg.k_s1} exceeds the sampled-loop gain cap {k_cap:.4g}')
+    return cfg
 
+
+def controller_dict(cfg: ControllerConfig) -> dict[str, Any]:
+    """Normalised ``controller`` section of a configuration."""
+    return {'period': cfg.period, 'lambda': cfg.lam, 'k_s1': cfg.k_s1, 'epsilon': cfg.epsilon,
+            'gamma': list(cfg.gamma), 'theta0': list(cfg.theta0), 'robust': cfg.robust,
+            'loop_delay': cfg.loop_delay, 'gain_margin': cfg.gain_margin,
+            'max_adapt_dt': cfg.max_adapt_dt}
+
+
+def _parse(raw: Mapping[str, Any]) -> Scenario:
+    if not isinstance(raw, Mapping):
+        raise ScenarioError('', f'a scenario must be a mapping, got {type(raw).__name__}')
+    extra = set(raw) - set(SECTIONS)
+    if extra:
+        raise ScenarioError(sorted(extra)[0], f'unknown section (allowed: {", ".join(SECTIONS)})')
+    name = raw.get('name', 'unnamed')
+    if not isinstance(name, str):
+        raise ScenarioError('name', 'expected a string')
+    desc = raw.get('description', '')
+    if not isinstance(desc, str):
+        raise ScenarioError('description', 'expected a string')
+    pl = _section(raw, 'plant', PLANT_KEYS)
+    spec = parse_plant_spec(pl)
+    params, substeps = parse_plant_truth(pl, spec)
+    bounds = parse_bounds(_section(raw, 'bounds', BOUNDS_KEYS), spec.p)
+    # The truth must satisfy what the controller is told (Assumptions 1 and 4).
+    for i, (ai, iv) in enumerate(zip(params.a, bounds.a)):
+        if ai not in iv:
+            raise ScenarioError(f'plant.a[{i}]', f'true value {ai} outside bounds [{iv.lo}, {iv.hi}]')
+    if params.b not in bounds.b:
+        raise ScenarioError('plant.b', f'true value {params.b} outside bounds [{bounds.b.lo}, {bounds.b.hi}]')
+    bl = params.backlash
+    if not bounds.backlash.contains(bl):
+        raise ScenarioError('plant.backlash', f'm={bl.m}, mB_r={bl.m * bl.B_r:.6g}, '
+                            f'mB_l={bl.m * bl.B_l:.6g} violate the bounds of Assumption 4')
+    cfg = parse_controller(_section(raw, 'controller', CONTROLLER_KEYS), bounds)
     tr = raw.get('trajectory')
     if not isinstance(tr, Mapping):
         raise ScenarioError('trajectory', 'expected a mapping')
@@ -298,18 +367,19 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
     rn = _section(raw, 'run', {'duration', 'transient'}) if 'run' in raw else {}
     run = RunSettings(_num(rn, 'duration', 'run', 20.0, positive=True),
                       _num(rn, 'transient', 'run', 2.0, nonneg=True))
-
+    bb = bounds.backlash
     norm = {
         'name': name, 'description': desc,
-        'plant': {'order': n, 'regressors': list(spec.regressors), 'disturbance': spec.disturbance,
-                  'a': list(a), 'b': b, 'backlash': {'m': m, 'B_r': B_r, 'B_l': B_l},
-                  'x0': list(x0), 'w0': w0, 'u0': u0, 'substeps': substeps},
-        'bounds': {'a_min': list(a_min), 'a_max': list(a_max), 'b_min': b_iv.lo, 'b_max': b_iv.hi,
-                   **vals, 'B0': B0, 'delta_d': bounds.delta_d, 'delta_Delta': bounds.delta_Delta},
-        'controller': {'period': cfg.period, 'lambda': cfg.lam, 'k_s1': cfg.k_s1,
-                       'epsilon': cfg.epsilon, 'gamma': list(gamma), 'theta0': list(theta0),
-                       'robust': robust, 'loop_delay': cfg.loop_delay, 'gain_margin': margin,
-                       'max_adapt_dt': cfg.max_adapt_dt},
+        'plant': {'order': spec.order, 'regressors': list(spec.regressors),
+                  'disturbance': spec.disturbance, 'a': list(params.a), 'b': params.b,
+                  'backlash': {'m': bl.m, 'B_r': bl.B_r, 'B_l': bl.B_l},
+                  'x0': list(params.x0), 'w0': params.w0, 'u0': params.u0, 'substeps': substeps},
+        'bounds': {'a_min': [iv.lo for iv in bounds.a], 'a_max': [iv.hi for iv in bounds.a],
+                   'b_min': bounds.b.lo, 'b_max': bounds.b.hi, 'm_min': bb.m_min, 'm_max': bb.m_max,
+                   'mBr_min': bb.mBr_min, 'mBr_max': bb.mBr_max, 'mBl_min': bb.mBl_min,
+                   'mBl_max': bb.mBl_max, 'B0': bounds.B0, 'delta_d': bounds.delta_d,
+                   'delta_Delta': bounds.delta_Delta},
+        'controller': controller_dict(cfg),
         'trajectory': copy.deepcopy(dict(tr)),
         'run': {'duration': run.duration, 'transient': run.transient},
     }

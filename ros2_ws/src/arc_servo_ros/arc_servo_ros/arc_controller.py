@@ -1,9 +1,194 @@
-"""arc_controller node (placeholder; implemented later)."""
+"""arc_controller: the ARC law (13)–(18) of the arc_servo library behind the servo topics.
+
+The node knows only what Assumption 5 allows: the state, the reference, the plant
+structure (order, Y_i) and the parameter bounds; never /servo/plant/truth. It does not
+know whether the plant is plant_sim, a hardware driver or a bag player.
+
+Trigger: by default the law runs on each state's arrival (``trigger: state``), so the
+command leaves within the computation time instead of waiting up to a period for a
+free-running timer; ``trigger: timer`` runs it on a timer for comparison.
+
+Reference: /servo/desired samples are buffered by their own time stamps and the sample at
+the state's t is used (linear interpolation between the two neighbours when t falls
+between grid points). If the newest sample is older than t, it is extrapolated with its
+derivatives and counted as ``desired_late``.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_left
+from collections import deque
+from typing import Any, Sequence
+
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+
+from arc_servo.contract import (TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_STATE,
+                                command_fields, desired_fields, diagnostics_fields, state_fields)
+from arc_servo.controller import ARCController
+from arc_servo.errors import ScenarioError
+from arc_servo.scenario import parse_bounds, parse_controller, parse_plant_spec
+
+from .common import (QOS_CONTROL, QOS_REFERENCE, Param, StartGate, Validator, declare, multiarray, nest, run_node)
+from .params import common_params, scenario_error, section_params
 
 
-def main(args=None):
-    raise SystemExit("not implemented yet")
+class ReferenceBuffer:
+    """Recent reference samples, looked up by time.
+
+    Args:
+        n: Plant order (each sample holds y_d … y_d⁽ⁿ⁾).
+        size: Samples kept.
+    """
+
+    def __init__(self, n: int, size: int = 512) -> None:
+        self.n = n
+        self.t: deque[float] = deque(maxlen=size)
+        self.v: deque[Sequence[float]] = deque(maxlen=size)
+
+    def add(self, t: float, values: Sequence[float]) -> None:
+        """Append a sample (times increase)."""
+        self.t.append(t)
+        self.v.append(tuple(values))
+
+    def newest(self) -> float:
+        """Time of the newest sample (−inf if empty)."""
+        return self.t[-1] if self.t else -math.inf
+
+    def at(self, t: float, tol: float) -> tuple[tuple[float, ...] | None, bool]:
+        """Reference at t.
+
+        Args:
+            t: Time wanted.
+            tol: Two times closer than this are the same sample.
+
+        Returns:
+            (values, extrapolated); values is None when the buffer is empty.
+        """
+        if not self.t:
+            return None, False
+        ts = self.t
+        if t > ts[-1] + tol:
+            # Taylor extrapolation from the newest sample, highest derivative held.
+            v, h = self.v[-1], t - ts[-1]
+            out = []
+            for i in range(self.n + 1):
+                acc, fact = 0.0, 1.0
+                for k in range(self.n + 1 - i):
+                    if k:
+                        fact *= k
+                    acc += v[i + k] * h ** k / fact
+                out.append(acc)
+            return tuple(out), True
+        i = bisect_left(ts, t - tol)
+        if i >= len(ts):
+            i = len(ts) - 1
+        if abs(ts[i] - t) <= tol or i == 0:
+            return tuple(self.v[i]), False
+        t0, t1 = ts[i - 1], ts[i]
+        a = (t - t0) / (t1 - t0)
+        v0, v1 = self.v[i - 1], self.v[i]
+        return tuple(x0 + a * (x1 - x0) for x0, x1 in zip(v0, v1)), False
 
 
-if __name__ == "__main__":
-    main()
+class ArcControllerNode(Node):
+    """ARC controller node (see the module docstring).
+
+    Args:
+        **kwargs: Passed to rclpy's Node.
+
+    Raises:
+        ParameterError: An invalid parameter (the message names it).
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__('arc_controller', **kwargs)
+        values = declare(self, common_params() + [
+            Param('trigger', 'state', 'state: compute on each state arrival; timer: on a timer',
+                  choices=('state', 'timer')),
+        ] + section_params('plant', only=('order', 'regressors')) + section_params('bounds')
+            + section_params('controller'))
+        self.mode = values['mode']
+        self.trigger = values['trigger']
+        try:
+            spec = parse_plant_spec(nest(values, 'plant'), with_disturbance=False)
+            bounds = parse_bounds(nest(values, 'bounds'), spec.p)
+            cfg = parse_controller(nest(values, 'controller'), bounds)
+        except ScenarioError as exc:
+            raise scenario_error(exc) from None
+        self.ctrl = ARCController(spec, bounds, cfg)
+        self.n, self.p = spec.order, spec.p
+        self.tol = 1e-6 * cfg.period
+        self.refs = ReferenceBuffer(self.n)
+        self.pending_state: deque[tuple[float, ...]] = deque(maxlen=64)
+        self.latest_state: tuple[float, ...] | None = None
+        self.desired_late = 0
+        self.computed = 0
+        self.v_state = Validator(self, TOPIC_STATE, state_fields(self.n))
+        self.v_desired = Validator(self, TOPIC_DESIRED, desired_fields(self.n))
+        self.cmd_msg = multiarray(command_fields())
+        self.diag_msg = multiarray(diagnostics_fields(self.p))
+        self.pub_cmd = self.create_publisher(Float64MultiArray, TOPIC_COMMAND, QOS_CONTROL)
+        self.pub_diag = self.create_publisher(Float64MultiArray, TOPIC_DIAGNOSTICS, QOS_CONTROL)
+        self.create_subscription(Float64MultiArray, TOPIC_STATE, self.on_state, QOS_CONTROL)
+        self.create_subscription(Float64MultiArray, TOPIC_DESIRED, self.on_desired, QOS_REFERENCE)
+        self.gate = StartGate(self, self.on_start, values['start_immediately'])
+
+    def on_start(self) -> None:
+        """Timer trigger: start the timer at the control period."""
+        if self.trigger == 'timer':
+            self.create_timer(self.ctrl.config.period, self.on_timer)
+
+    def on_desired(self, msg: Float64MultiArray) -> None:
+        """Buffer a reference sample; in lockstep it may release a waiting state."""
+        data = self.v_desired(msg)
+        if data is None:
+            return
+        self.refs.add(data[0], data[1:])
+        while self.pending_state and self.refs.newest() >= self.pending_state[0][0] - self.tol:
+            self.compute(self.pending_state.popleft())
+
+    def on_state(self, msg: Float64MultiArray) -> None:
+        """A state sample: compute now (trigger 'state') or keep it for the timer."""
+        data = self.v_state(msg)
+        if data is None:
+            return
+        state = tuple(data)
+        if self.trigger == 'timer':
+            self.latest_state = state
+        elif self.mode == 'lockstep' and self.refs.newest() < state[0] - self.tol:
+            self.pending_state.append(state)     # its reference is on the way
+        else:
+            self.compute(state)
+
+    def on_timer(self) -> None:
+        """Timer trigger: use the newest state, once."""
+        if self.latest_state is not None:
+            state, self.latest_state = self.latest_state, None
+            self.compute(state)
+
+    def compute(self, state: tuple[float, ...]) -> None:
+        """Run the ARC law for one state sample and publish command and diagnostics."""
+        t_s = state[0]
+        xd, extrapolated = self.refs.at(t_s, self.tol)
+        if xd is None:
+            return                                # no reference yet
+        if extrapolated:
+            self.desired_late += 1
+        out = self.ctrl.step(t_s, state[1:], xd)
+        t_cmd = t_s if self.mode == 'lockstep' else self.gate.now()
+        self.cmd_msg.data = [t_cmd, out.u, t_s]
+        self.pub_cmd.publish(self.cmd_msg)
+        self.diag_msg.data = [t_s, out.s, out.u_a, out.u_s1, out.u_s2, *out.theta, out.envelope]
+        self.pub_diag.publish(self.diag_msg)
+        self.computed += 1
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script ``arc_controller``."""
+    return run_node(ArcControllerNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

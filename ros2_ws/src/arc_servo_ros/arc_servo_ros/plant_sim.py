@@ -1,9 +1,178 @@
-"""plant_sim node (placeholder; implemented later)."""
+"""plant_sim: the simulated plant, backlash (2) plus dynamics (1), behind the servo topics.
+
+Realtime mode: a wall-clock timer at 1/period. At each tick the plant integrates over
+the *real* elapsed time with the held w (a stalled process does not stop the physics),
+then latches the newest valid command (a drive that updates its output once per cycle:
+the command computed from state k acts from tick k+1, one period of loop delay), and
+publishes /servo/state, /servo/plant/truth and /servo/plant/timing.
+
+Lockstep mode: simulated time. Step k publishes /clock and /servo/state at t = kT, waits
+for the command computed from that state, applies it at t_k (no loop delay), integrates
+T and moves on: deterministic, and sample for sample the offline simulator.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64, Float64MultiArray, Int64
+
+from arc_servo.contract import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_STATE, TOPIC_TRUTH, command_fields,
+                                state_fields, truth_fields)
+from arc_servo.errors import ScenarioError
+from arc_servo.plant import Plant
+from arc_servo.scenario import PLANT_KEYS, parse_plant_spec, parse_plant_truth
+
+from .common import (PLANT_TIMING_FIELDS, QOS_CONTROL, QOS_LATCHED, TOPIC_DONE, TOPIC_PLANT_TIMING,
+                     TOPIC_PROGRESS,
+                     StartGate, Validator, declare, multiarray, nest, run_node)
+from .params import common_params, scenario_error, section_params
 
 
-def main(args=None):
-    raise SystemExit("not implemented yet")
+class PlantSim(Node):
+    """Simulated plant node (see the module docstring).
+
+    Args:
+        **kwargs: Passed to rclpy's Node (``parameter_overrides`` etc.).
+
+    Raises:
+        ParameterError: An invalid parameter (the message names it).
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__('plant_sim', **kwargs)
+        values = declare(self, common_params() + section_params('plant'))
+        self.mode = values['mode']
+        self.period = values['period']
+        self.duration = values['duration']
+        pl = nest(values, 'plant')
+        try:
+            spec = parse_plant_spec({k: v for k, v in pl.items() if k in PLANT_KEYS})
+            params, substeps = parse_plant_truth(pl, spec)
+        except ScenarioError as exc:
+            raise scenario_error(exc) from None
+        self.plant = Plant.from_params(spec, params, period=self.period, substeps=substeps)
+        self.n = spec.order
+        self.steps = int(round(self.duration / self.period))
+        self.k = 0
+        self.finished_run = False
+        self.u_latched = params.u0
+        self.pending: tuple[float, float, float] | None = None   # (u, t_state, t_arrival)
+        self.applied_t_state = math.nan
+        self.applied_latency = math.nan
+        self.last_state_t = math.nan
+        self.late_total = 0
+        self.cmd_valid = Validator(self, TOPIC_COMMAND, command_fields())
+        self.state_msg = multiarray(state_fields(self.n))
+        self.truth_msg = multiarray(truth_fields())
+        self.timing_msg = multiarray(PLANT_TIMING_FIELDS)
+        self.pub_state = self.create_publisher(Float64MultiArray, TOPIC_STATE, QOS_CONTROL)
+        self.pub_truth = self.create_publisher(Float64MultiArray, TOPIC_TRUTH, QOS_CONTROL)
+        self.pub_timing = self.create_publisher(Float64MultiArray, TOPIC_PLANT_TIMING, QOS_CONTROL)
+        self.pub_done = self.create_publisher(Int64, TOPIC_DONE, QOS_LATCHED)
+        self.pub_progress = self.create_publisher(Float64, TOPIC_PROGRESS, QOS_CONTROL)
+        self.pub_clock = (self.create_publisher(Clock, TOPIC_CLOCK, QOS_CONTROL)
+                          if self.mode == 'lockstep' else None)
+        self.create_subscription(Float64MultiArray, TOPIC_COMMAND, self.on_command, QOS_CONTROL)
+        self.timer = None
+        self.gate = StartGate(self, self.on_start, values['start_immediately'])
+
+    # -- common -----------------------------------------------------------------
+    def on_start(self) -> None:
+        """t = 0: publish the first state (lockstep) or start the wall-clock timer."""
+        self.get_logger().info(f'start: mode={self.mode}, {self.steps} steps of {self.period} s')
+        if self.mode == 'lockstep':
+            self.publish_state(0.0)
+        else:
+            self.timer = self.create_timer(self.period, self.on_tick)
+
+    def publish_state(self, t: float) -> None:
+        """Publish x(t) (and /clock in lockstep)."""
+        if self.pub_clock is not None:
+            ns = int(round(t * 1e9))
+            clock = Clock()
+            clock.clock.sec, clock.clock.nanosec = divmod(ns, 1_000_000_000)
+            self.pub_clock.publish(clock)
+        self.state_msg.data = [t, *self.plant.x]
+        self.pub_state.publish(self.state_msg)
+        self.last_state_t = t
+        if self.k % 100 == 0:
+            self.pub_progress.publish(Float64(data=t))
+
+    def publish_truth(self, t: float) -> None:
+        """Publish what acts on the plant from t: u applied, w, d_b, Δ (simulation truth)."""
+        pl = self.plant
+        self.truth_msg.data = [t, pl.u, pl.w, pl.d_b, pl.disturbance()]
+        self.pub_truth.publish(self.truth_msg)
+
+    def finish(self) -> None:
+        """Stop stepping and announce the end of the run."""
+        self.finished_run = True
+        if self.timer is not None:
+            self.timer.cancel()
+        self.pub_done.publish(Int64(data=self.k))
+        self.get_logger().info(f'done after {self.k} steps; {self.cmd_valid.invalid} invalid commands, '
+                               f'{self.late_total} late')
+
+    def on_command(self, msg: Float64MultiArray) -> None:
+        """Validate a command; lockstep applies it, realtime keeps it for the next tick."""
+        data = self.cmd_valid(msg)
+        if data is None or self.finished_run or not self.gate.started:
+            return
+        _, u, t_state = data
+        if self.mode == 'lockstep':
+            t_k = self.k * self.period
+            if abs(t_state - t_k) > 1e-7 * self.period:
+                return                      # not for the current step
+            self.plant.apply(u)
+            self.publish_truth(t_k)
+            self.plant.advance(self.period)
+            self.k += 1
+            if self.k >= self.steps:
+                self.finish()
+            else:
+                self.publish_state(self.k * self.period)
+        else:
+            self.pending = (u, t_state, self.gate.now())
+
+    # -- realtime ---------------------------------------------------------------
+    def on_tick(self) -> None:
+        """One drive cycle: integrate the real elapsed time, latch the command, publish."""
+        t = self.gate.now()
+        if t < 0.0:
+            return
+        if t >= self.duration - 0.5 * self.period:
+            self.finish()
+            return
+        pl = self.plant
+        dt = t - pl.t
+        if dt > 0:
+            pl.advance(dt)             # with w held since the last tick
+        on_time = fresh = 0.0
+        if self.pending is not None:
+            fresh = 1.0
+            u, t_state, t_arr = self.pending
+            self.pending = None
+            on_time = 1.0 if t_state == self.last_state_t else 0.0
+            pl.apply(u)
+            self.applied_t_state, self.applied_latency = t_state, t_arr - t_state
+        if self.k > 0 and not on_time:
+            self.late_total += 1
+        self.publish_truth(t)
+        self.publish_state(t)
+        self.timing_msg.data = [t, dt, on_time, fresh, self.applied_latency, t - self.applied_t_state,
+                                float(self.late_total), float(self.cmd_valid.invalid)]
+        self.pub_timing.publish(self.timing_msg)
+        self.k += 1
 
 
-if __name__ == "__main__":
-    main()
+def main(args: list[str] | None = None) -> int:
+    """Console script ``plant_sim``."""
+    return run_node(PlantSim, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

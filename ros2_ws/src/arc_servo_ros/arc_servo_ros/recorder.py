@@ -1,9 +1,107 @@
-"""recorder node (placeholder; implemented later)."""
+"""recorder: writes every /servo topic (and /clock) to a rosbag2 bag with MCAP storage.
+
+Messages are subscribed in raw form and the bytes rclpy received are stored unchanged
+(no deserialisation, no re-serialisation), stamped with the receive time. The run's
+configuration goes into the bag's custom_data. The bag is flushed every
+``flush_period`` seconds, which bounds what a SIGKILL of this process can lose; on SIGINT
+the node drains what is still queued before it closes the bag.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64MultiArray
+
+from arc_servo.bag import CONFIG_KEY, SOURCE_KEY, BagWriter
+from arc_servo.contract import (CLOCK_MSGTYPE, MSGTYPE, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED,
+                                TOPIC_DIAGNOSTICS, TOPIC_STATE, TOPIC_TRUTH)
+
+from .common import QOS_RECORD, TOPIC_PLANT_TIMING, Param, ParameterError, declare, run_node, wall_ns
+
+DEFAULT_TOPICS = [TOPIC_DESIRED, TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS, TOPIC_TRUTH,
+                  TOPIC_PLANT_TIMING, TOPIC_CLOCK]
 
 
-def main(args=None):
-    raise SystemExit("not implemented yet")
+class Recorder(Node):
+    """Bag recorder node (see the module docstring).
+
+    Args:
+        **kwargs: Passed to rclpy's Node.
+
+    Raises:
+        ParameterError: No bag path, an existing bag, or bad configuration JSON.
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__('recorder', **kwargs)
+        values = declare(self, [
+            Param('bag', '', 'bag folder to create (must not exist)'),
+            Param('topics', DEFAULT_TOPICS, 'topics to record'),
+            Param('config_json', '{}', 'run configuration (JSON) stored in custom_data'),
+            Param('source', 'node_graph', 'what produced the bag, stored in custom_data'),
+            Param('flush_period', 0.25, 'seconds between flushes: the most a SIGKILL can lose', 0.01, 60.0),
+        ])
+        if not values['bag']:
+            raise ParameterError("parameter 'bag': a bag folder is required")
+        try:
+            json.loads(values['config_json'])
+        except ValueError as exc:
+            raise ParameterError(f"parameter 'config_json': invalid JSON ({exc})") from None
+        try:
+            self.writer = BagWriter(values['bag'], {}, custom_data={
+                CONFIG_KEY: values['config_json'], SOURCE_KEY: values['source']})
+            for topic in values['topics']:
+                self.writer.add_topic(topic, CLOCK_MSGTYPE if topic == TOPIC_CLOCK else MSGTYPE)
+            self.writer.open()
+        except Exception as exc:
+            raise ParameterError(f"parameter 'bag': {exc}") from None
+        self.counts = {t: 0 for t in values['topics']}
+        self.last_rx = time.monotonic()
+        self.closed = False
+        for topic in values['topics']:
+            cls = Clock if topic == TOPIC_CLOCK else Float64MultiArray
+            self.create_subscription(cls, topic, self._writer_for(topic), QOS_RECORD, raw=True)
+        self.create_timer(values['flush_period'], self._flush)
+        self.get_logger().info(f'recording {len(self.counts)} topics to {values["bag"]}')
+
+    def _writer_for(self, topic: str) -> Any:
+        write = self.writer.write_raw
+        counts = self.counts
+
+        def on_msg(raw: bytes) -> None:
+            write(topic, wall_ns(self), raw)
+            counts[topic] += 1
+            self.last_rx = time.monotonic()
+        return on_msg
+
+    def _flush(self) -> None:
+        # A plain method: the executor inspects a timer callback's signature.
+        self.writer.flush()
+
+    def drain(self, executor: Any, idle: float = 0.3, limit: float = 5.0) -> None:
+        """Keep receiving until nothing arrived for ``idle`` seconds (at most ``limit``)."""
+        start = time.monotonic()
+        while time.monotonic() - self.last_rx < idle and time.monotonic() - start < limit:
+            executor.spin_once(timeout_sec=0.02)
+
+    def close(self) -> None:
+        """Close the bag (writes the MCAP summary and metadata.yaml)."""
+        if not self.closed:
+            self.closed = True
+            self.writer.close()
+            total = sum(self.counts.values())
+            self.get_logger().info(f'bag closed: {total} messages ({self.counts})')
 
 
-if __name__ == "__main__":
-    main()
+def main(args: list[str] | None = None) -> int:
+    """Console script ``recorder``."""
+    return run_node(Recorder, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

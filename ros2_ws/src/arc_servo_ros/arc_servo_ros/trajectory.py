@@ -1,9 +1,118 @@
-"""trajectory node (placeholder; implemented later)."""
+"""trajectory: publishes the reference y_d and its derivatives on /servo/desired.
+
+Samples lie on the grid t_j = j·period. The node publishes each sample ``preview``
+seconds ahead of its time, so the controller always holds the sample (or the two around
+it) that belongs to a state's time stamp instead of the one that arrived last; a
+reference one period stale would cost |ẏ_d|·T ≈ 4e-3 of tracking error here. In realtime
+mode a wall-clock timer paces it; in lockstep mode the plant's progress messages (every
+100 steps) do, with at least 0.25 s of preview, which keeps the trajectory off the
+plant→controller→plant critical path of a lockstep step.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rclpy.node import Node
+from std_msgs.msg import Float64, Float64MultiArray
+
+from arc_servo.contract import TOPIC_DESIRED, desired_fields
+from arc_servo.errors import ScenarioError
+from arc_servo.trajectory import TRAJECTORY_TYPES, make_trajectory
+
+from .common import QOS_CONTROL, QOS_REFERENCE, TOPIC_PROGRESS, Param, StartGate, declare, multiarray, run_node
+from .params import common_params, scenario_error
+
+_KEYS = {'sines': ('amplitudes', 'frequencies', 'phases', 'offset'), 'constant': ('value',),
+         'smooth_square': ('low', 'high', 'period', 'ramp')}
 
 
-def main(args=None):
-    raise SystemExit("not implemented yet")
+def trajectory_params() -> list[Param]:
+    """Declarations of the trajectory's own parameters (paper's sum of sines by default)."""
+    return [
+        Param('order', 2, 'plant order n: derivatives published up to y_d^(n)', 1, 10),
+        Param('preview', 0.005, 'how far ahead of time samples are published (s)', 0.0, 1.0),
+        Param('trajectory.type', 'sines', 'sines | constant | smooth_square', choices=TRAJECTORY_TYPES),
+        Param('trajectory.amplitudes', [0.5, 0.5, 0.5, 0.5], 'sines: amplitudes'),
+        Param('trajectory.frequencies', [1.0, 1.6, 2.7, 3.5], 'sines: frequencies (rad/s)'),
+        Param('trajectory.phases', [0.0, 0.0, 0.0, 0.0], 'sines: phases (rad)'),
+        Param('trajectory.offset', 0.0, 'sines: offset'),
+        Param('trajectory.value', 0.0, 'constant: set-point'),
+        Param('trajectory.low', -0.5, 'smooth_square: lower level'),
+        Param('trajectory.high', 0.5, 'smooth_square: upper level'),
+        Param('trajectory.period', 4.0, 'smooth_square: period (s)', 1e-3, 1e6),
+        Param('trajectory.ramp', 0.5, 'smooth_square: transition time (s)', 1e-4, 1e6),
+    ]
 
 
-if __name__ == "__main__":
-    main()
+class TrajectoryNode(Node):
+    """Reference generator node (see the module docstring).
+
+    Args:
+        **kwargs: Passed to rclpy's Node.
+
+    Raises:
+        ParameterError: An invalid parameter (the message names it).
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__('trajectory', **kwargs)
+        values = declare(self, common_params() + trajectory_params())
+        self.mode = values['mode']
+        self.period = values['period']
+        self.duration = values['duration']
+        self.preview = values['preview']
+        self.n = values['order']
+        kind = values['trajectory.type']
+        cfg = {'type': kind, **{k: values[f'trajectory.{k}'] for k in _KEYS[kind]}}
+        try:
+            self.traj = make_trajectory(cfg)
+        except ScenarioError as exc:
+            raise scenario_error(exc) from None
+        self.msg = multiarray(desired_fields(self.n))
+        self.pub = self.create_publisher(Float64MultiArray, TOPIC_DESIRED, QOS_REFERENCE)
+        self.j = 0                  # next grid sample to publish
+        self.last = int(round(self.duration / self.period))
+        if self.mode == 'lockstep':
+            # Paced by the plant's progress (every 100 steps), not by each /clock tick:
+            # a lockstep step then costs one message less on a saturated 2-core machine.
+            self.lockstep_preview = max(self.preview, 0.25)
+            self.create_subscription(Float64, TOPIC_PROGRESS, self.on_progress, QOS_CONTROL)
+        self.gate = StartGate(self, self.on_start, values['start_immediately'])
+
+    def publish(self, j: int) -> None:
+        """Publish grid sample j."""
+        t = j * self.period
+        self.msg.data = [t, *self.traj.derivatives(t, self.n)]
+        self.pub.publish(self.msg)
+
+    def on_start(self) -> None:
+        """Realtime: start the timer (and publish the preview window at once)."""
+        if self.mode == 'realtime':
+            self.create_timer(self.period, self.on_tick)
+            self.on_tick()
+        else:
+            self.publish_until(int(round(self.lockstep_preview / self.period)))
+
+    def on_tick(self) -> None:
+        """Publish every sample due within the preview horizon."""
+        self.publish_until(int((self.gate.now() + self.preview) / self.period + 1e-9))
+
+    def on_progress(self, msg: Float64) -> None:
+        """Lockstep: keep the reference ``lockstep_preview`` ahead of the plant's simulated time."""
+        self.publish_until(int(round((msg.data + self.lockstep_preview) / self.period)))
+
+    def publish_until(self, j_max: int) -> None:
+        """Publish the samples not yet sent, up to grid index ``j_max``."""
+        while self.j <= min(j_max, self.last):
+            self.publish(self.j)
+            self.j += 1
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script ``trajectory``."""
+    return run_node(TrajectoryNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,329 @@
+"""Shared plumbing of the arc_servo nodes: parameters, messages, validation, spinning.
+
+Nothing here does control math; the nodes call the ``arc_servo`` library for that.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+from array import array
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Sequence
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64MultiArray, Int64, MultiArrayDimension
+
+from arc_servo.contract import SEPARATOR
+
+TOPIC_START = '/servo/start'
+TOPIC_DONE = '/servo/done'
+TOPIC_PLANT_TIMING = '/servo/plant/timing'
+TOPIC_PROGRESS = '/servo/plant/progress'
+PLANT_TIMING_FIELDS = ('t', 'dt', 'on_time', 'fresh', 'latency', 'cmd_age', 'late_total', 'invalid_total')
+
+# Control topics: reliable, shallow (a stale sample is useless to a servo loop).
+QOS_CONTROL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST)
+# The reference is published ahead of time (preview): the queue must hold the whole window.
+QOS_REFERENCE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                           history=HistoryPolicy.KEEP_LAST)
+# Recorder side: deep enough to ride out a VM stall of ~1 s at 1 kHz without loss.
+QOS_RECORD = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE,
+                        history=HistoryPolicy.KEEP_LAST)
+# Start/done signals are latched so a late joiner still sees them.
+QOS_LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+MODES = ('realtime', 'lockstep')
+
+
+class ParameterError(Exception):
+    """A node parameter is invalid; the message names it."""
+
+
+@dataclass(frozen=True)
+class Param:
+    """Declaration of one ROS parameter.
+
+    Attributes:
+        name: Parameter name (dots allowed: ``controller.k_s1``).
+        default: Default value; its Python type fixes the ROS type.
+        description: Shown by ``ros2 param describe``.
+        lo: Lower limit (numbers only).
+        hi: Upper limit (numbers only).
+        choices: Allowed strings.
+    """
+
+    name: str
+    default: Any
+    description: str
+    lo: float | None = None
+    hi: float | None = None
+    choices: tuple[str, ...] = ()
+
+    def descriptor(self) -> ParameterDescriptor:
+        """ROS descriptor with type and range."""
+        d = ParameterDescriptor(name=self.name, description=self.description)
+        v = self.default
+        if isinstance(v, bool):
+            d.type = ParameterType.PARAMETER_BOOL
+        elif isinstance(v, int):
+            d.type = ParameterType.PARAMETER_INTEGER
+            if self.lo is not None or self.hi is not None:
+                d.integer_range = [IntegerRange(from_value=int(self.lo if self.lo is not None else -2**62),
+                                                to_value=int(self.hi if self.hi is not None else 2**62), step=0)]
+        elif isinstance(v, float):
+            d.type = ParameterType.PARAMETER_DOUBLE
+            if self.lo is not None or self.hi is not None:
+                d.floating_point_range = [FloatingPointRange(
+                    from_value=float(self.lo if self.lo is not None else -1e300),
+                    to_value=float(self.hi if self.hi is not None else 1e300), step=0.0)]
+        elif isinstance(v, str):
+            d.type = ParameterType.PARAMETER_STRING
+            if self.choices:
+                d.additional_constraints = f'one of: {", ".join(self.choices)}'
+        elif isinstance(v, (list, tuple)) and v and all(isinstance(x, str) for x in v):
+            d.type = ParameterType.PARAMETER_STRING_ARRAY
+        elif isinstance(v, (list, tuple)):
+            d.type = ParameterType.PARAMETER_DOUBLE_ARRAY
+        return d
+
+
+def declare(node: Node, params: Iterable[Param]) -> dict[str, Any]:
+    """Declare parameters and return their values, checked against ranges and choices.
+
+    Args:
+        node: The node.
+        params: Declarations.
+
+    Returns:
+        name -> value (arrays as lists).
+
+    Raises:
+        ParameterError: A value outside its range, of the wrong type, or not in ``choices``.
+    """
+    out: dict[str, Any] = {}
+    for p in params:
+        default = list(p.default) if isinstance(p.default, tuple) else p.default
+        try:
+            value = node.declare_parameter(p.name, default, p.descriptor()).value
+        except Exception as exc:  # rclpy raises several exception types here
+            raise ParameterError(f'parameter {p.name!r}: {exc}') from None
+        if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
+            value = list(value)
+        if p.choices and value not in p.choices:
+            raise ParameterError(f'parameter {p.name!r}: {value!r} is not one of {p.choices}')
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ParameterError(f'parameter {p.name!r}: must be finite, got {value}')
+        out[p.name] = value
+    return out
+
+
+def nest(flat: dict[str, Any], prefix: str) -> dict[str, Any]:
+    """Turn ``{'plant.backlash.m': 1.2}`` into ``{'backlash': {'m': 1.2}}`` for one prefix."""
+    root: dict[str, Any] = {}
+    for key, value in flat.items():
+        if not key.startswith(prefix + '.'):
+            continue
+        parts = key[len(prefix) + 1:].split('.')
+        d = root
+        for part in parts[:-1]:
+            d = d.setdefault(part, {})
+        d[parts[-1]] = value
+    return root
+
+
+def flatten(d: dict[str, Any], prefix: str) -> dict[str, Any]:
+    """Inverse of :func:`nest`: nested mapping -> dotted names."""
+    out: dict[str, Any] = {}
+    for key, value in d.items():
+        name = f'{prefix}.{key}'
+        if isinstance(value, dict):
+            out.update(flatten(value, name))
+        else:
+            out[name] = value
+    return out
+
+
+def multiarray(labels: Sequence[str]) -> Float64MultiArray:
+    """A message with the contract's layout for ``labels``; callers refill ``data``."""
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=SEPARATOR.join(labels), size=len(labels),
+                                          stride=len(labels))]
+    msg.layout.data_offset = 0
+    return msg
+
+
+class Validator:
+    """Checks incoming Float64MultiArray messages against an expected layout.
+
+    An invalid message is counted and logged (throttled) and never reaches the math.
+
+    Args:
+        node: For logging.
+        topic: Topic name (in messages).
+        labels: Expected field names.
+        limit: Largest magnitude accepted for any field (absurd values are rejected).
+    """
+
+    def __init__(self, node: Node, topic: str, labels: Sequence[str], limit: float = 1e6) -> None:
+        self.node = node
+        self.topic = topic
+        self.labels = SEPARATOR.join(labels)
+        self.size = len(labels)
+        self.limit = limit
+        self.invalid = 0
+        self.last_t = -math.inf
+        self._last_log = 0.0
+
+    def __call__(self, msg: Float64MultiArray) -> Sequence[float] | None:
+        """Return the data if valid, else None (after counting and logging)."""
+        data = msg.data
+        reason = None
+        dims = msg.layout.dim
+        if len(data) != self.size:
+            reason = f'{len(data)} values, expected {self.size} ({self.labels})'
+        elif not dims or dims[0].label != self.labels:
+            reason = f'layout label {dims[0].label if dims else None!r}, expected {self.labels!r}'
+        else:
+            for v in data:
+                if not (-self.limit <= v <= self.limit):   # False for NaN too
+                    reason = f'non-finite or absurd value {v!r}'
+                    break
+            else:
+                if data[0] < self.last_t:
+                    reason = f't went backwards: {data[0]} after {self.last_t}'
+        if reason is not None:
+            self.invalid += 1
+            now = time.monotonic()
+            if now - self._last_log > 1.0:
+                self._last_log = now
+                self.node.get_logger().warning(
+                    f'dropped invalid message on {self.topic}: {reason} ({self.invalid} so far)')
+            return None
+        self.last_t = data[0]
+        return data
+
+
+def wall_ns(node: Node) -> int:
+    """Current ROS time of the node in nanoseconds (system time unless use_sim_time)."""
+    return node.get_clock().now().nanoseconds
+
+
+def make_executor() -> Any:
+    """The EventsExecutor when available (much better 1 kHz timing here), else single-threaded."""
+    try:
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    except ImportError:  # pragma: no cover - older rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        return SingleThreadedExecutor()
+
+
+def spin_until(executor: Any, stop: Callable[[], bool], timeout: float = 0.05) -> None:
+    """Spin with spin_once until ``stop()`` (EventsExecutor.spin() hangs in these wheels)."""
+    while rclpy.ok() and not stop():
+        executor.spin_once(timeout_sec=timeout)
+
+
+def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
+    """Console-script body: init, build the node, spin until SIGINT/SIGTERM, shut down cleanly.
+
+    Args:
+        factory: Builds the node (after rclpy.init).
+        args: Command-line arguments (ROS arguments included).
+
+    Returns:
+        Exit code: 0 normal, 2 invalid parameters.
+    """
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    stop = {'flag': False}
+
+    def _handler(signum: int, frame: Any) -> None:
+        stop['flag'] = True
+
+    signal.signal(signal.SIGINT, _handler)
+    signal.signal(signal.SIGTERM, _handler)
+    code = 0
+    node = None
+    try:
+        node = factory()
+        executor = make_executor()
+        executor.add_node(node)
+        spin_until(executor, lambda: stop['flag'])
+        drain = getattr(node, 'drain', None)
+        if drain is not None:
+            drain(executor)
+        executor.remove_node(node)
+    except ParameterError as exc:
+        print(f'[fatal] {exc}', flush=True)
+        code = 2
+    finally:
+        if node is not None:
+            close = getattr(node, 'close', None)
+            if close is not None:
+                close()
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
+
+
+def start_publisher(node: Node) -> Any:
+    """Publisher of the latched start signal (Int64: experiment t = 0 in ROS-time ns)."""
+    return node.create_publisher(Int64, TOPIC_START, QOS_LATCHED)
+
+
+class StartGate:
+    """Waits for the experiment's t = 0 and converts ROS time into experiment time.
+
+    Every node takes t from the same start stamp, so all share one time base (the
+    machine's system clock in realtime mode, /clock in lockstep mode).
+
+    Args:
+        node: The node.
+        on_start: Called once when the start stamp is known.
+        immediate: Start now instead of waiting for /servo/start (a node run alone).
+    """
+
+    def __init__(self, node: Node, on_start: Callable[[], None], immediate: bool = False) -> None:
+        self.node = node
+        self.t0_ns: int | None = None
+        self._on_start = on_start
+        if immediate:
+            self.t0_ns = wall_ns(node)
+            # Fire from the executor, once construction of the node has finished.
+            self._timer = node.create_timer(0.001, self._fire_once)
+        else:
+            self._sub = node.create_subscription(Int64, TOPIC_START, self._on_msg, QOS_LATCHED)
+
+    def _fire_once(self) -> None:
+        self._timer.cancel()
+        self.node.destroy_timer(self._timer)
+        self._on_start()
+
+    def _on_msg(self, msg: Int64) -> None:
+        if self.t0_ns is None:
+            self.t0_ns = int(msg.data)
+            self._on_start()
+
+    @property
+    def started(self) -> bool:
+        """Whether t = 0 is known."""
+        return self.t0_ns is not None
+
+    def now(self) -> float:
+        """Experiment time (s); negative before t = 0."""
+        return (wall_ns(self.node) - (self.t0_ns or 0)) * 1e-9
+
+
+def data_array(values: Sequence[float]) -> array:
+    """Float64 buffer for ``msg.data`` (rclpy accepts array('d') without copying per element)."""
+    return array('d', values)

@@ -1,0 +1,280 @@
+"""``arc-servo run``: start the node graph as separate processes, record, stop, analyse.
+
+There is no ``launch`` package on this platform, so the project launches itself:
+
+1. writes one ``--params-file`` for all nodes from the scenario;
+2. gives the run a fresh ROS_DOMAIN_ID and loopback-only discovery, for every process;
+3. starts plant_sim, arc_controller, trajectory and recorder, each in its own process;
+4. waits until every publisher/subscriber pair of the graph is matched, then publishes
+   the latched start stamp (t = 0 of the experiment) so that no first sample is lost;
+5. shows progress until plant_sim announces the end of the run;
+6. stops the loop nodes, then the recorder, with SIGINT, and waits for the bag to close;
+7. exits non-zero naming the node if any died; else writes metrics.json and the figures
+   into the bag folder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from arc_servo.contract import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS,
+                                TOPIC_STATE, TOPIC_TRUTH)
+from arc_servo.scenario import Scenario
+
+from .common import TOPIC_DONE, TOPIC_PLANT_TIMING, TOPIC_PROGRESS, TOPIC_START, flatten
+
+LOOP_NODES = ('plant_sim', 'arc_controller', 'trajectory')
+PLANTS = {'sim': 'arc_servo_ros.plant_sim'}
+
+
+class LaunchError(Exception):
+    """The graph could not be started or a node died; the message names the node."""
+
+
+def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source: str,
+                    extra: dict[str, Any] | None = None) -> dict[str, dict[str, Any]]:
+    """ROS parameters of each node for a scenario (the content of the params file).
+
+    Args:
+        sc: Scenario.
+        mode: ``realtime`` or ``lockstep``.
+        duration: Seconds.
+        bag: Bag folder for the recorder.
+        source: Stored in the bag's custom_data.
+        extra: Additional run information stored with the configuration.
+
+    Returns:
+        node name -> parameters.
+    """
+    d = sc.to_dict()
+    d['run']['duration'] = duration
+    common = {'mode': mode, 'period': sc.period, 'duration': duration,
+              'use_sim_time': False}
+    traj = {f'trajectory.{k}': v for k, v in d['trajectory'].items()}
+    config = {**d, 'graph': {'mode': mode, **(extra or {})}}
+    return {
+        'plant_sim': {**common, **flatten(d['plant'], 'plant')},
+        'arc_controller': {**common, 'plant.order': d['plant']['order'],
+                           'plant.regressors': d['plant']['regressors'],
+                           **flatten(d['bounds'], 'bounds'), **flatten(d['controller'], 'controller')},
+        'trajectory': {**common, 'order': d['plant']['order'], **traj},
+        'recorder': {'bag': str(bag), 'config_json': json.dumps(config, sort_keys=True),
+                     'source': source, 'use_sim_time': False},
+    }
+
+
+def write_params_file(params: dict[str, dict[str, Any]], path: Path) -> None:
+    """Write a ROS 2 params file (``node: {ros__parameters: …}``)."""
+    doc = {name: {'ros__parameters': p} for name, p in params.items()}
+    path.write_text(yaml.dump(doc, Dumper=_NoAliasDumper, sort_keys=False))
+
+
+class _NoAliasDumper(yaml.SafeDumper):
+    """rcl's params parser rejects YAML anchors/aliases, which shared lists would produce."""
+
+    def ignore_aliases(self, data: Any) -> bool:
+        return True
+
+
+def fresh_domain_id() -> int:
+    """A ROS_DOMAIN_ID for this run, different from the caller's (1–101 work with Fast DDS)."""
+    current = os.environ.get('ROS_DOMAIN_ID')
+    while True:
+        d = random.SystemRandom().randint(1, 101)
+        if str(d) != current:
+            return d
+
+
+def graph_env(domain: int) -> dict[str, str]:
+    """Environment of every process of the graph: own domain, loopback-only discovery."""
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(domain)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env.pop('ROS_LOCALHOST_ONLY', None)
+    env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+def expected_endpoints(mode: str) -> dict[str, tuple[int, int]]:
+    """topic -> (publishers, subscribers) the graph must show before t = 0."""
+    exp = {TOPIC_STATE: (1, 2), TOPIC_COMMAND: (1, 2), TOPIC_DESIRED: (1, 2),
+           TOPIC_DIAGNOSTICS: (1, 1), TOPIC_TRUTH: (1, 1), TOPIC_PLANT_TIMING: (1, 1),
+           TOPIC_START: (1, 3)}
+    if mode == 'lockstep':
+        exp[TOPIC_CLOCK] = (1, 1)
+    return exp
+
+
+@dataclass
+class Proc:
+    """A node process and its log."""
+
+    name: str
+    popen: subprocess.Popen[bytes]
+    log: Path
+
+    def tail(self, lines: int = 15) -> str:
+        """Last lines of the node's output."""
+        try:
+            return '\n'.join(self.log.read_text(errors='replace').splitlines()[-lines:])
+        except OSError:
+            return ''
+
+
+@dataclass
+class RunResult:
+    """What a launch produced."""
+
+    bag: Path
+    exit_codes: dict[str, int | None] = field(default_factory=dict)
+    wall_time: float = 0.0
+    domain: int = 0
+
+
+def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 'sim',
+           progress: bool = True, timeout: float = 30.0) -> RunResult:
+    """Run the node graph once and record it.
+
+    Args:
+        sc: Scenario.
+        mode: ``realtime`` or ``lockstep``.
+        duration: Experiment seconds.
+        bag: Bag folder to create (must not exist).
+        plant: Plant-side node (``sim``).
+        progress: Print progress to stderr.
+        timeout: Seconds allowed for discovery.
+
+    Returns:
+        Where the bag is, with exit codes.
+
+    Raises:
+        LaunchError: A node died, discovery timed out, or a node did not stop.
+    """
+    import rclpy
+    from std_msgs.msg import Float64, Int64
+
+    from .common import QOS_CONTROL, QOS_LATCHED
+
+    if plant not in PLANTS:
+        raise LaunchError(f'unknown plant {plant!r}; choose from {", ".join(PLANTS)}')
+    if bag.exists():
+        raise LaunchError(f'{bag} exists already; choose another --bag')
+    bag.parent.mkdir(parents=True, exist_ok=True)
+    domain = fresh_domain_id()
+    env = graph_env(domain)
+    os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
+    work = Path(tempfile.mkdtemp(prefix='arc_servo_run_'))
+    params_file = work / 'params.yaml'
+    write_params_file(node_parameters(sc, mode, duration, bag, 'node_graph',
+                                      {'plant': plant, 'domain_id': domain}), params_file)
+    modules = {'plant_sim': PLANTS[plant], 'arc_controller': 'arc_servo_ros.arc_controller',
+               'trajectory': 'arc_servo_ros.trajectory', 'recorder': 'arc_servo_ros.recorder'}
+    procs: dict[str, Proc] = {}
+    result = RunResult(bag, domain=domain)
+    rclpy.init(args=['--ros-args', '--disable-rosout-logs'],
+               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    node = rclpy.create_node('arc_servo_launcher')
+    t_wall = time.monotonic()
+    try:
+        for name, module in modules.items():
+            log = work / f'{name}.log'
+            fh = open(log, 'wb')
+            cmd = [sys.executable, '-m', module, '--ros-args', '--params-file', str(params_file),
+                   '-r', f'__node:={name}']
+            procs[name] = Proc(name, subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
+                                                      start_new_session=True), log)
+        start_pub = node.create_publisher(Int64, TOPIC_START, QOS_LATCHED)
+        state = {'done': False, 't': 0.0}
+        node.create_subscription(Int64, TOPIC_DONE, lambda m: state.update(done=True), QOS_LATCHED)
+        node.create_subscription(Float64, TOPIC_PROGRESS, lambda m: state.update(t=m.data), QOS_CONTROL)
+
+        def check_alive() -> None:
+            for p in procs.values():
+                rc = p.popen.poll()
+                if rc is not None:
+                    raise LaunchError(f'node {p.name} died (exit code {rc}) before the run ended:\n'
+                                      f'{p.tail()}')
+
+        # Wait for every publisher/subscriber pair (discovery here can take 2–3 s).
+        deadline = time.monotonic() + timeout
+        exp = expected_endpoints(mode)
+        while True:
+            check_alive()
+            missing = [f'{t} (pub {node.count_publishers(t)}/{np_}, sub {node.count_subscribers(t)}/{ns})'
+                       for t, (np_, ns) in exp.items()
+                       if node.count_publishers(t) < np_ or node.count_subscribers(t) < ns]
+            if not missing:
+                break
+            if time.monotonic() > deadline:
+                raise LaunchError('graph not matched after {:.0f} s: {}'.format(timeout, '; '.join(missing)))
+            rclpy.spin_once(node, timeout_sec=0.05)
+        settle = time.monotonic() + 0.5          # the peers' own matching completes too
+        while time.monotonic() < settle:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        t0 = node.get_clock().now().nanoseconds + (int(0.3e9) if mode == 'realtime' else 0)
+        start_pub.publish(Int64(data=t0))
+        _say(progress, f'[run] graph matched on ROS_DOMAIN_ID={domain}; t = 0 ({mode}, {duration:g} s)')
+        t_start = time.monotonic()
+        limit = duration + 15.0 if mode == 'realtime' else 30.0 + 50.0 * duration
+        last_print = 0.0
+        while not state['done']:
+            check_alive()
+            rclpy.spin_once(node, timeout_sec=0.05)
+            now = time.monotonic()
+            if now - t_start > limit:
+                raise LaunchError(f'run did not finish within {limit:.0f} s (plant_sim never reported done)')
+            if progress and now - last_print >= 1.0:
+                last_print = now
+                _say(progress, f'[run] t = {state["t"]:6.2f} / {duration:g} s   '
+                               f'(wall {now - t_start:5.1f} s)', end='\r')
+        _say(progress, '')
+        result.wall_time = time.monotonic() - t_start
+    finally:
+        # Loop nodes first, then the recorder, so it can drain what they sent last.
+        for name in (*LOOP_NODES, 'recorder'):
+            if name in procs:
+                result.exit_codes[name] = _stop(procs[name], 15.0 if name == 'recorder' else 5.0)
+        node.destroy_node()
+        rclpy.shutdown()
+        logs = bag / 'logs' if bag.is_dir() else None
+        if logs is not None:
+            logs.mkdir(exist_ok=True)
+            for p in procs.values():
+                if p.log.exists():
+                    (logs / p.log.name).write_bytes(p.log.read_bytes())
+    bad = {k: v for k, v in result.exit_codes.items() if v != 0}
+    if bad:
+        detail = '\n'.join(f'--- {k} (exit {v}):\n{procs[k].tail()}' for k, v in bad.items())
+        raise LaunchError(f'node(s) {", ".join(bad)} exited abnormally:\n{detail}')
+    return result
+
+
+def _stop(p: Proc, wait: float) -> int | None:
+    """SIGINT, wait, then SIGKILL; return the exit code (None if it had to be killed)."""
+    if p.popen.poll() is not None:
+        return p.popen.returncode
+    p.popen.send_signal(signal.SIGINT)
+    try:
+        return p.popen.wait(wait)
+    except subprocess.TimeoutExpired:
+        p.popen.kill()
+        p.popen.wait()
+        return None
+
+
+def _say(enabled: bool, text: str, end: str = '\n') -> None:
+    if enabled:
+        print(text, end=end, file=sys.stderr, flush=True)

@@ -1,0 +1,303 @@
+"""The ``arc-servo`` command line.
+
+Subcommands are registered in :data:`SUBCOMMANDS` (name → :class:`Subcommand`); adding one
+(``run``, ``analyze``, ``bag`` …) means writing an ``add_arguments`` and a ``run`` function
+and one entry there, nothing else. Every handler returns an exit code; a library error
+(:class:`~arc_servo.errors.ArcServoError`) is printed as one line on stderr and gives 2.
+
+Examples::
+
+    arc-servo simulate --scenario paper --out runs/paper
+    arc-servo simulate --scenario paper --duration 5 --set controller.lambda=40 --out runs/l40
+    arc-servo scenarios
+    arc-servo scenario show paper
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import yaml
+
+from .errors import ArcServoError, ScenarioError
+from .robust import ROBUST_KINDS
+
+PROG = 'arc-servo'
+BAG_DIR = 'bag'
+"""Name of the rosbag2 directory inside ``--out``."""
+METRICS_FILE = 'metrics.json'
+
+
+@dataclass(frozen=True)
+class Subcommand:
+    """A subcommand of ``arc-servo``.
+
+    Attributes:
+        help: One-line help.
+        add_arguments: Adds the options to the subcommand's parser.
+        run: Handler ``run(args) -> exit code``.
+    """
+
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+# --------------------------------------------------------------------------
+# overrides
+
+
+def parse_set(items: Sequence[str]) -> dict[str, Any]:
+    """Parse ``--set section.key[.sub]=value`` items into a nested mapping.
+
+    Values are parsed with ``yaml.safe_load`` (``40`` → int, ``[1, 2]`` → list, ``none`` → str).
+
+    Args:
+        items: The ``--set`` arguments.
+
+    Returns:
+        ``{'controller': {'lambda': 40}, …}``; a key without a dot sets a top-level entry.
+
+    Raises:
+        ScenarioError: An item without ``=`` or with an empty key, or a value that is no YAML.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition('=')
+        key = key.strip()
+        if not sep or not key or any(not p for p in key.split('.')):
+            raise ScenarioError(key, f'--set expects section.key=value, got {item!r}')
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ScenarioError(key, f'value {text!r} is no valid YAML: {exc}') from None
+        *path, last = key.split('.')
+        node = out
+        for i, part in enumerate(path):
+            nxt = node.setdefault(part, {})
+            if not isinstance(nxt, dict):
+                raise ScenarioError('.'.join(path[:i + 1]), f'--set {item!r} conflicts with an earlier --set')
+            node = nxt
+        node[last] = value
+    return out
+
+
+def _merge(base: Any, upd: Any) -> Any:
+    if isinstance(base, dict) and isinstance(upd, Mapping):
+        out = dict(base)
+        for k, v in upd.items():
+            out[k] = _merge(base.get(k), v)
+        return out
+    return upd
+
+
+def apply_overrides(scenario: Any, overrides: Mapping[str, Any]) -> Any:
+    """Apply nested overrides through :meth:`~arc_servo.scenario.Scenario.with_overrides`.
+
+    with_overrides merges one level deep; a deeper path (``plant.backlash.m``) is merged
+    into a copy of the whole section first, so the other keys of ``backlash`` survive.
+
+    Args:
+        scenario: A :class:`~arc_servo.scenario.Scenario`.
+        overrides: Output of :func:`parse_set` (possibly merged with option values).
+
+    Returns:
+        The new, validated scenario.
+
+    Raises:
+        ScenarioError: An invalid value, naming the field.
+    """
+    if not overrides:
+        return scenario
+    current = scenario.to_dict()
+    sections = {}
+    for sec, upd in overrides.items():
+        if isinstance(upd, Mapping) and isinstance(current.get(sec), dict):
+            sections[sec] = {k: _merge(current[sec].get(k), v) for k, v in upd.items()}
+        else:
+            sections[sec] = upd
+    return scenario.with_overrides(**sections)
+
+
+# --------------------------------------------------------------------------
+# simulate
+
+
+def _add_simulate(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--scenario', required=True, metavar='NAME|PATH',
+                   help='built-in scenario name (see `arc-servo scenarios`) or a YAML file')
+    p.add_argument('--duration', type=float, metavar='S',
+                   help='seconds to simulate (sets run.duration; default: the scenario\'s)')
+    p.add_argument('--out', required=True, type=Path, metavar='DIR',
+                   help=f'output directory: DIR/{BAG_DIR} (rosbag2), DIR/{METRICS_FILE}, figures')
+    p.add_argument('--robust', choices=ROBUST_KINDS,
+                   help='robust term u_s2 (sets controller.robust): sampled (default), '
+                        'remark1 (literal (18)), none')
+    p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
+                   help='override a scenario entry, e.g. controller.lambda=40 (repeatable)')
+    p.add_argument('--no-figures', action='store_true', help='do not draw the figures')
+    p.add_argument('--force', action='store_true', help=f'replace an existing DIR/{BAG_DIR}')
+
+
+def _fmt(v: Any, spec: str = '.4g') -> str:
+    return 'n/a' if v is None else format(v, spec)
+
+
+def summary_lines(m: Mapping[str, Any]) -> list[str]:
+    """Short human-readable summary of a metrics dict (:func:`arc_servo.metrics.compute_metrics`)."""
+    w = m['window']
+    lines = [f"window {w['rule']}: {m['samples_window']} of {m['samples']} samples"
+             + ('' if m['samples_window'] else ' (empty: duration <= run.transient)')]
+    lines.append(f"  max|e| {_fmt(m['e_max_abs'])}   rms e {_fmt(m['e_rms'])}   "
+                 f"max|s| {_fmt(m['s_max_abs_window'])}")
+    lines.append(f"  max|u| {_fmt(m['u_max_abs'])} (window {_fmt(m['u_max_abs_window'])})   "
+                 f"chatter rms du {_fmt(m['du_rms_window'])}")
+    lines.append(f"  |s| <= envelope: {_fmt(m['envelope_frac_inside'], '.3f')} "
+                 f"(window {_fmt(m['envelope_frac_inside_window'], '.3f')});   "
+                 f"<= (19) with eps={m['paper19_epsilon']:g}: {_fmt(m['paper19_frac_inside'], '.3f')}")
+    lines.append(f"  in backlash gap: {_fmt(m['gap_fraction'], '.3f')}   "
+                 f"wall {_fmt(m['wall_time'], '.3f')} s   real-time factor {_fmt(m['real_time_factor'], '.1f')}")
+    return lines
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    """``arc-servo simulate``: run a scenario offline, write bag, metrics and figures.
+
+    Args:
+        args: Parsed options.
+
+    Returns:
+        Exit code 0.
+
+    Raises:
+        ArcServoError: Invalid scenario or override, output bag exists, writing fails.
+    """
+    from .errors import BagError, ModelError  # noqa: PLC0415
+    from .metrics import metrics_from_result  # noqa: PLC0415
+    from .scenario import load_scenario  # noqa: PLC0415
+    from .simbag import write_result_bag  # noqa: PLC0415
+    from .simulate import simulate  # noqa: PLC0415
+
+    overrides = parse_set(args.overrides)
+    if args.robust is not None:
+        overrides = _merge(overrides, {'controller': {'robust': args.robust}})
+    if args.duration is not None:
+        # Recorded in the configuration, so the bag's custom_data describes this run.
+        overrides = _merge(overrides, {'run': {'duration': args.duration}})
+    scenario = apply_overrides(load_scenario(args.scenario), overrides)
+    out: Path = args.out
+    bag_path = out / BAG_DIR
+    if bag_path.exists():
+        if not args.force:
+            raise BagError(f'{bag_path} exists already; choose another --out or pass --force to replace it')
+    try:
+        res = simulate(scenario)
+    except (OverflowError, FloatingPointError) as exc:
+        # The float path raises instead of producing inf (e.g. the literal (18) at T = 1 ms).
+        raise ModelError(f'simulation diverged ({type(exc).__name__}: {exc}) with '
+                         f'controller.robust={scenario.controller.robust}, T={scenario.period:g} s; '
+                         'see docs/robust_term.md') from None
+    # Only now touch the output, so a failed run leaves an existing bag in place.
+    if bag_path.exists():
+        shutil.rmtree(bag_path)
+    out.mkdir(parents=True, exist_ok=True)
+    write_result_bag(res, bag_path)
+    metrics = metrics_from_result(res)
+    (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + '\n')
+    figs = []
+    if not args.no_figures:
+        from .figures import write_figures  # noqa: PLC0415
+
+        figs = write_figures(res, out)
+    print(f'{scenario.name}: {metrics["duration"]:g} s, robust={metrics["robust"]} -> {out}')
+    for line in summary_lines(metrics):
+        print(line)
+    print(f'wrote {bag_path}, {out / METRICS_FILE}' + (f', {len(figs)} figures' if figs else ''))
+    return 0
+
+
+# --------------------------------------------------------------------------
+# scenarios
+
+
+def _add_scenarios(p: argparse.ArgumentParser) -> None:
+    del p   # no options
+
+
+def run_scenarios(args: argparse.Namespace) -> int:
+    """``arc-servo scenarios``: list the built-in scenarios with their descriptions."""
+    from .scenario import builtin_scenarios, load_scenario  # noqa: PLC0415
+
+    del args
+    for name in builtin_scenarios():
+        desc = ' '.join(load_scenario(name).description.split())
+        print(f'{name}\t{desc}' if desc else name)
+    return 0
+
+
+def _add_scenario(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest='action', metavar='ACTION', required=True)
+    show = sub.add_parser('show', help='print the normalised scenario (defaults filled in) as YAML')
+    show.add_argument('name', metavar='NAME|PATH')
+
+
+def run_scenario(args: argparse.Namespace) -> int:
+    """``arc-servo scenario show NAME``: print the normalised YAML."""
+    from .scenario import load_scenario  # noqa: PLC0415
+
+    cfg = load_scenario(args.name).to_dict()
+    sys.stdout.write(yaml.safe_dump(cfg, sort_keys=False, allow_unicode=True, width=100))
+    return 0
+
+
+SUBCOMMANDS: dict[str, Subcommand] = {
+    'simulate': Subcommand('run a scenario offline; write bag, metrics.json and figures',
+                           _add_simulate, run_simulate),
+    'scenarios': Subcommand('list the built-in scenarios', _add_scenarios, run_scenarios),
+    'scenario': Subcommand('inspect a scenario (`scenario show NAME`)', _add_scenario, run_scenario),
+}
+"""Extension point: subcommand name → definition (``run``, ``analyze``, ``bag`` go here)."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every entry of :data:`SUBCOMMANDS`."""
+    parser = argparse.ArgumentParser(prog=PROG, description='Adaptive robust control of a plant '
+                                     'behind an unknown backlash: simulation and analysis.')
+    sub = parser.add_subparsers(dest='command', metavar='COMMAND', required=True)
+    for name, cmd in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=cmd.help, description=cmd.help)
+        cmd.add_arguments(p)
+        p.set_defaults(_handler=cmd.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``arc-servo``.
+
+    Args:
+        argv: Arguments without the program name (default: ``sys.argv[1:]``).
+
+    Returns:
+        Exit code: 0 success, 2 usage or library error.
+    """
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:   # argparse: --help (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else 2
+    try:
+        return int(args._handler(args))
+    except ArcServoError as exc:
+        msg = ' '.join(str(exc).split())
+        print(f'{PROG}: error: {msg}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':  # pragma: no cover
+    sys.exit(main())

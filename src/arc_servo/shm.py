@@ -1,0 +1,92 @@
+"""Fast DDS shared-memory hygiene.
+
+Fast DDS keeps its shared-memory transport in files under /dev/shm. A process killed
+with SIGKILL cannot remove its own, and they pile up. :func:`clean_shm` removes those that
+no live process still has open or mapped, so it is safe while other ROS processes run.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+_PATTERN = re.compile(r'^(fastrtps_|fastdds_|fast_datasharing|sem\.fastrtps_|sem\.fastdds_)')
+
+
+@dataclass(frozen=True)
+class ShmReport:
+    """Outcome of a clean-up.
+
+    Attributes:
+        found: Fast DDS files present before.
+        removed: Files removed (no live user).
+        in_use: Files left because a live process uses them.
+    """
+
+    found: int
+    removed: int
+    in_use: int
+
+
+def fastdds_files(root: Path = Path('/dev/shm')) -> list[Path]:
+    """Fast DDS shared-memory files under ``root``."""
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if _PATTERN.match(p.name))
+
+
+def _files_in_use() -> set[str]:
+    used: set[str] = set()
+    for pid in filter(str.isdigit, os.listdir('/proc')):
+        try:
+            for fd in os.listdir(f'/proc/{pid}/fd'):
+                try:
+                    used.add(os.readlink(f'/proc/{pid}/fd/{fd}'))
+                except OSError:
+                    pass
+            with open(f'/proc/{pid}/maps') as fh:
+                for line in fh:
+                    parts = line.split(None, 5)
+                    if len(parts) == 6:
+                        used.add(parts[5].strip().removesuffix(' (deleted)'))
+        except OSError:
+            pass
+    return used
+
+
+def clean_shm(root: Path = Path('/dev/shm')) -> ShmReport:
+    """Remove Fast DDS shared-memory files that no live process uses.
+
+    Args:
+        root: Folder to clean (``/dev/shm``).
+
+    Returns:
+        What was found and removed.
+    """
+    files = fastdds_files(root)
+    if not files:
+        return ShmReport(0, 0, 0)
+    used = _files_in_use()
+    removed = 0
+    for f in files:
+        if str(f) in used:
+            continue
+        try:
+            f.unlink()
+            removed += 1
+        except OSError:
+            pass
+    return ShmReport(len(files), removed, len(files) - removed)
+
+
+def main() -> int:
+    """``python -m arc_servo.shm``: clean and print a one-line report."""
+    r = clean_shm()
+    print(f'fast-dds shm files: found {r.found}, removed {r.removed}, remaining (in use) {r.in_use}')
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
