@@ -223,6 +223,91 @@ def run_simulate(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------
+# run (the node graph)
+
+
+def _add_run(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--mode', choices=('realtime', 'lockstep'), default='realtime',
+                   help='realtime: wall-clock 1 kHz timers; lockstep: simulated time, deterministic')
+    p.add_argument('--scenario', default='paper', metavar='NAME|PATH', help='built-in name or YAML file')
+    p.add_argument('--duration', type=float, default=None, metavar='S', help='seconds (default: the scenario)')
+    p.add_argument('--bag', type=Path, default=None, metavar='DIR',
+                   help='bag folder to create (default: bags/<scenario>_<mode>_<time>)')
+    p.add_argument('--plant', default='sim', help='plant-side node: sim (plant_sim)')
+    p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
+                   help='override a scenario field (repeatable)')
+    p.add_argument('--no-figures', action='store_true', help='skip the figures')
+    p.add_argument('--quiet', action='store_true', help='no progress output')
+
+
+def run_graph(args: argparse.Namespace) -> int:
+    """``arc-servo run``: the node graph as separate processes, recorded to an MCAP bag."""
+    import time as _time  # noqa: PLC0415
+
+    from .bag import read_bag  # noqa: PLC0415
+    from .loopstats import loop_stats  # noqa: PLC0415
+    from .metrics import metrics_from_bag  # noqa: PLC0415
+    from .scenario import load_scenario  # noqa: PLC0415
+    from .shm import clean_shm  # noqa: PLC0415
+
+    try:
+        from arc_servo_ros.launcher import LaunchError, launch  # noqa: PLC0415
+    except ImportError as exc:
+        print(f'{PROG} run: the ROS workspace is not available ({exc}); '
+              'run `source scripts/env.sh` (after scripts/setup.sh) first', file=sys.stderr)
+        return 2
+    overrides = parse_set(args.overrides)
+    if args.duration is not None:
+        overrides = _merge(overrides, {'run': {'duration': args.duration}})
+    scenario = apply_overrides(load_scenario(args.scenario), overrides)
+    duration = scenario.run.duration
+    bag = args.bag or Path('bags') / f'{scenario.name}_{args.mode}_{_time.strftime("%Y%m%d-%H%M%S")}'
+    try:
+        result = launch(scenario, mode=args.mode, duration=duration, bag=bag, plant=args.plant,
+                        progress=not args.quiet)
+    except LaunchError as exc:
+        print(f'{PROG} run: {exc}', file=sys.stderr)
+        return 1
+    finally:
+        clean_shm()
+    data = read_bag(result.bag)
+    metrics = metrics_from_bag(data)
+    metrics['wall_time'] = result.wall_time
+    metrics['realtime_factor'] = duration / result.wall_time if result.wall_time > 0 else None
+    metrics['mode'] = args.mode
+    metrics['loop'] = loop_stats(data, scenario.period)
+    (result.bag / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + '\n')
+    figs = []
+    if not args.no_figures:
+        from .figures import write_figures  # noqa: PLC0415
+
+        figs = write_figures(data, result.bag)
+    print(f'{scenario.name}: node graph, {args.mode}, {duration:g} s in {result.wall_time:.1f} s wall -> {result.bag}')
+    for line in summary_lines(metrics):
+        print(line)
+    for line in loop_lines(metrics['loop']):
+        print(line)
+    print(f'wrote {result.bag / METRICS_FILE}' + (f', {len(figs)} figures' if figs else ''))
+    return 0
+
+
+def loop_lines(loop: dict[str, Any]) -> list[str]:
+    """Human-readable lines of :func:`~arc_servo.loopstats.loop_stats`."""
+    lines = ['  rates (Hz): ' + ', '.join(f'{k.rsplit("/", 1)[-1]} {v:.1f}' for k, v in loop['rates'].items()
+                                      if v is not None)]
+    if 'on_time_fraction' in loop:
+        lat = loop['latency']
+        ms = (lambda v: f'{v * 1e3:.3f} ms' if v is not None else 'n/a')
+        lines.append(f'  on time: {loop["on_time_fraction"]:.4f} of cycles; late commands {loop["late_commands"]}, '
+                     f'missed cycles {loop["missed_cycles"]}, invalid commands {loop["invalid_commands"]}')
+        lines.append(f'  state->command latency: median {ms(lat["median"])}, p99 {ms(lat["p99"])}, '
+                     f'max {ms(lat["max"])}')
+        st = loop['stalls']
+        lines.append(f'  stalls > {st["threshold"] * 1e3:.0f} ms: {st["count"]}, longest {ms(st["longest"])}')
+    return lines
+
+
+# --------------------------------------------------------------------------
 # scenarios
 
 
@@ -259,6 +344,8 @@ def run_scenario(args: argparse.Namespace) -> int:
 SUBCOMMANDS: dict[str, Subcommand] = {
     'simulate': Subcommand('run a scenario offline; write bag, metrics.json and figures',
                            _add_simulate, run_simulate),
+    'run': Subcommand('run the ROS 2 node graph (separate processes), record an MCAP bag, '
+                      'write metrics and figures into it', _add_run, run_graph),
     'scenarios': Subcommand('list the built-in scenarios', _add_scenarios, run_scenarios),
     'scenario': Subcommand('inspect a scenario (`scenario show NAME`)', _add_scenario, run_scenario),
 }

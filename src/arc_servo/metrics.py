@@ -300,6 +300,14 @@ def _aligned(t: np.ndarray, series_t: np.ndarray, topic: str) -> np.ndarray | sl
     return idx
 
 
+def _matches(t: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """Which entries of ``t`` occur in the sorted ``other`` (to 1 ns)."""
+    if len(other) == 0:
+        return np.zeros(len(t), dtype=bool)
+    idx = np.minimum(np.searchsorted(other, t - 1e-9), len(other) - 1)
+    return np.abs(other[idx] - t) <= 1e-9
+
+
 def series_from_bag(bag: BagData) -> RunSeries:
     """Arrays of a recorded run, aligned on the ``t`` field of ``/servo/state``.
 
@@ -320,14 +328,24 @@ def series_from_bag(bag: BagData) -> RunSeries:
         st, de, co, di = (bag[x] for x in (TOPIC_STATE, TOPIC_DESIRED, TOPIC_COMMAND, TOPIC_DIAGNOSTICS))
     except KeyError as exc:
         raise BagError(f'{bag.path}: {exc.args[0]}') from None
-    t = st['t']
     q = len(cfg['controller']['theta0'])
     n = int(cfg['plant']['order'])
-    i_de = _aligned(t, de['t'], TOPIC_DESIRED)
+    # A realtime run may have state samples the controller never answered (before the
+    # first reference, or lost): keep the samples that have a command and diagnostics.
+    keep = (_matches(st['t'], co['t_state']) & _matches(st['t'], di['t']))
+    if TOPIC_TRUTH in bag.topics and len(bag.topics[TOPIC_TRUTH]):
+        keep &= _matches(st['t'], bag[TOPIC_TRUTH]['t'])
+    if not keep.any():
+        raise BagError(f'{bag.path}: no state sample has a command, diagnostics and truth sample')
+    t = st['t'][keep]
     i_co = _aligned(t, co['t_state'], TOPIC_COMMAND)   # u computed from the state at t_state
     i_di = _aligned(t, di['t'], TOPIC_DIAGNOSTICS)
+    # The reference lies on its own grid; where state times fall between grid points
+    # (realtime), interpolate as the controller does.
+    yd = de['yd'][_aligned(t, de['t'], TOPIC_DESIRED)] if _matches(t, de['t']).all() \
+        else np.interp(t, de['t'], de['yd'])
     theta = np.column_stack([di[f'theta{i}'][i_di] for i in range(1, q + 1)])
-    x = np.column_stack([st[f'x{i}'] for i in range(1, n + 1)])
+    x = np.column_stack([st[f'x{i}'][keep] for i in range(1, n + 1)])
     u_app = w = th_true = None
     if TOPIC_TRUTH in bag.topics and len(bag.topics[TOPIC_TRUTH]):
         tr = bag[TOPIC_TRUTH]
@@ -335,7 +353,7 @@ def series_from_bag(bag: BagData) -> RunSeries:
         u_app, w = tr['u_applied'][i_tr], tr['w'][i_tr]
         th_true = theta_true_from_config(cfg)
     wall = bag.custom_data.get(WALL_TIME_KEY)
-    return RunSeries(cfg, t, st['x1'], de['yd'][i_de], co['u'][i_co], di['s'][i_di],
+    return RunSeries(cfg, t, st['x1'][keep], yd, co['u'][i_co], di['s'][i_di],
                      di['envelope'][i_di], theta, x=x, u_applied=u_app, w=w, theta_true=th_true,
                      wall_time=None if wall is None else float(wall))
 

@@ -257,7 +257,8 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
         node = factory()
         executor = make_executor()
         executor.add_node(node)
-        spin_until(executor, lambda: stop['flag'])
+        spin_until(executor, lambda: stop['flag'] or getattr(node, 'exit_code', 0) != 0)
+        code = getattr(node, 'exit_code', 0)
         drain = getattr(node, 'drain', None)
         if drain is not None:
             drain(executor)

@@ -63,14 +63,14 @@ def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source:
     common = {'mode': mode, 'period': sc.period, 'duration': duration,
               'use_sim_time': False}
     traj = {f'trajectory.{k}': v for k, v in d['trajectory'].items()}
-    config = {**d, 'graph': {'mode': mode, **(extra or {})}}
     return {
         'plant_sim': {**common, **flatten(d['plant'], 'plant')},
         'arc_controller': {**common, 'plant.order': d['plant']['order'],
                            'plant.regressors': d['plant']['regressors'],
                            **flatten(d['bounds'], 'bounds'), **flatten(d['controller'], 'controller')},
         'trajectory': {**common, 'order': d['plant']['order'], **traj},
-        'recorder': {'bag': str(bag), 'config_json': json.dumps(config, sort_keys=True),
+        'recorder': {'bag': str(bag), 'config_json': json.dumps(d, sort_keys=True),
+                     'graph_json': json.dumps({'mode': mode, **(extra or {})}, sort_keys=True),
                      'source': source, 'use_sim_time': False},
     }
 

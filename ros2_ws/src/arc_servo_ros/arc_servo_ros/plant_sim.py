@@ -65,6 +65,7 @@ class PlantSim(Node):
         self.applied_latency = math.nan
         self.last_state_t = math.nan
         self.late_total = 0
+        self.exit_code = 0
         self.cmd_valid = Validator(self, TOPIC_COMMAND, command_fields())
         self.state_msg = multiarray(state_fields(self.n))
         self.truth_msg = multiarray(truth_fields())
@@ -117,6 +118,12 @@ class PlantSim(Node):
         self.get_logger().info(f'done after {self.k} steps; {self.cmd_valid.invalid} invalid commands, '
                                f'{self.late_total} late')
 
+    def diverge(self, t: float) -> None:
+        """The simulated state overflowed: stop the run and exit with code 3 (no quiet garbage)."""
+        self.get_logger().error(f'plant state diverged (overflow) at t={t:.4f} s, u={self.plant.u!r}; stopping')
+        self.exit_code = 3
+        self.finish()
+
     def on_command(self, msg: Float64MultiArray) -> None:
         """Validate a command; lockstep applies it, realtime keeps it for the next tick."""
         data = self.cmd_valid(msg)
@@ -129,7 +136,11 @@ class PlantSim(Node):
                 return                      # not for the current step
             self.plant.apply(u)
             self.publish_truth(t_k)
-            self.plant.advance(self.period)
+            try:
+                self.plant.advance(self.period)
+            except (OverflowError, FloatingPointError):
+                self.diverge(t_k)
+                return
             self.k += 1
             if self.k >= self.steps:
                 self.finish()
@@ -150,7 +161,11 @@ class PlantSim(Node):
         pl = self.plant
         dt = t - pl.t
         if dt > 0:
-            pl.advance(dt)             # with w held since the last tick
+            try:
+                pl.advance(dt)         # with w held since the last tick
+            except (OverflowError, FloatingPointError):
+                self.diverge(t)
+                return
         on_time = fresh = 0.0
         if self.pending is not None:
             fresh = 1.0

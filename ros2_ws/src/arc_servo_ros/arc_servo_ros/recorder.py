@@ -23,6 +23,7 @@ from arc_servo.contract import (CLOCK_MSGTYPE, MSGTYPE, TOPIC_CLOCK, TOPIC_COMMA
 
 from .common import QOS_RECORD, TOPIC_PLANT_TIMING, Param, ParameterError, declare, run_node, wall_ns
 
+GRAPH_KEY = 'arc_servo.graph'
 DEFAULT_TOPICS = [TOPIC_DESIRED, TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS, TOPIC_TRUTH,
                   TOPIC_PLANT_TIMING, TOPIC_CLOCK]
 
@@ -43,18 +44,21 @@ class Recorder(Node):
             Param('bag', '', 'bag folder to create (must not exist)'),
             Param('topics', DEFAULT_TOPICS, 'topics to record'),
             Param('config_json', '{}', 'run configuration (JSON) stored in custom_data'),
+            Param('graph_json', '{}', 'how the graph ran (mode, plant, domain), stored in custom_data'),
             Param('source', 'node_graph', 'what produced the bag, stored in custom_data'),
             Param('flush_period', 0.25, 'seconds between flushes: the most a SIGKILL can lose', 0.01, 60.0),
         ])
         if not values['bag']:
             raise ParameterError("parameter 'bag': a bag folder is required")
-        try:
-            json.loads(values['config_json'])
-        except ValueError as exc:
-            raise ParameterError(f"parameter 'config_json': invalid JSON ({exc})") from None
+        for key in ('config_json', 'graph_json'):
+            try:
+                json.loads(values[key])
+            except ValueError as exc:
+                raise ParameterError(f'parameter {key!r}: invalid JSON ({exc})') from None
         try:
             self.writer = BagWriter(values['bag'], {}, custom_data={
-                CONFIG_KEY: values['config_json'], SOURCE_KEY: values['source']})
+                CONFIG_KEY: values['config_json'], GRAPH_KEY: values['graph_json'],
+                SOURCE_KEY: values['source']})
             for topic in values['topics']:
                 self.writer.add_topic(topic, CLOCK_MSGTYPE if topic == TOPIC_CLOCK else MSGTYPE)
             self.writer.open()

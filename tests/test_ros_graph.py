@@ -1,0 +1,177 @@
+"""Launch-free integration tests: every node of the graph in one process, on one executor."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip('rclpy')
+
+from rclpy.parameter import Parameter  # noqa: E402
+from std_msgs.msg import Float64MultiArray, Int64, MultiArrayDimension  # noqa: E402
+
+from arc_servo.bag import read_bag, read_with_mcap  # noqa: E402
+from arc_servo.contract import TOPIC_DESIRED, TOPIC_STATE, contract  # noqa: E402
+from arc_servo.scenario import load_scenario  # noqa: E402
+from arc_servo.simulate import simulate  # noqa: E402
+
+from arc_servo_ros.arc_controller import ArcControllerNode  # noqa: E402
+from arc_servo_ros.common import ParameterError, make_executor, start_publisher, wall_ns  # noqa: E402
+from arc_servo_ros.launcher import node_parameters  # noqa: E402
+from arc_servo_ros.plant_sim import PlantSim  # noqa: E402
+from arc_servo_ros.recorder import Recorder  # noqa: E402
+from arc_servo_ros.trajectory import TrajectoryNode  # noqa: E402
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture
+def ros() -> Iterator[None]:
+    """A fresh rclpy context on a private, loopback-only domain."""
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    os.environ.setdefault('ROS_DOMAIN_ID', str(10 + os.getpid() % 90))
+    rclpy.init()
+    yield
+    rclpy.shutdown()
+
+
+def _overrides(d: dict[str, Any]) -> list[Parameter]:
+    return [Parameter(k, value=v) for k, v in d.items()]
+
+
+def _graph(mode: str, duration: float, bag: Path) -> tuple[list[Any], Any]:
+    sc = load_scenario('paper')
+    params = node_parameters(sc, mode, duration, bag, 'test')
+    nodes = [PlantSim(parameter_overrides=_overrides(params['plant_sim'])),
+             ArcControllerNode(parameter_overrides=_overrides(params['arc_controller'])),
+             TrajectoryNode(parameter_overrides=_overrides(params['trajectory'])),
+             Recorder(parameter_overrides=_overrides(params['recorder']))]
+    ex = make_executor()
+    for n in nodes:
+        ex.add_node(n)
+    return nodes, ex
+
+
+def _run(nodes: list[Any], ex: Any, duration: float, delay: float) -> float:
+    plant, recorder = nodes[0], nodes[3]
+    start = start_publisher(plant)
+    settle = time.monotonic() + 0.3
+    while time.monotonic() < settle:
+        ex.spin_once(timeout_sec=0.01)
+    start.publish(Int64(data=wall_ns(plant) + int(delay * 1e9)))
+    t0 = time.monotonic()
+    while not plant.finished_run:
+        assert time.monotonic() - t0 < 30 * duration + 10, 'graph did not finish'
+        ex.spin_once(timeout_sec=0.01)
+    wall = time.monotonic() - t0
+    recorder.drain(ex)
+    recorder.close()
+    for n in nodes:
+        n.destroy_node()
+    return wall
+
+
+def test_lockstep_equals_offline(ros: None, tmp_path: Path) -> None:
+    """Lockstep graph = offline simulator, sample by sample (state, u, ϑ̂) to 1e-9."""
+    dur = 1.5
+    nodes, ex = _graph('lockstep', dur, tmp_path / 'bag')
+    _run(nodes, ex, dur, 0.0)
+    bag = read_bag(tmp_path / 'bag')
+    ref = simulate(load_scenario('paper'), duration=dur)
+    st, cm, dg = bag['/servo/state'], bag['/servo/command'], bag['/servo/controller/diagnostics']
+    assert len(st) == len(cm) == len(dg) == len(ref.t) == 1500
+    assert np.max(np.abs(st['t'] - ref.t)) <= 1e-12
+    assert np.max(np.abs(st.data[:, 1:] - ref.x)) <= 1e-9
+    assert np.max(np.abs(cm['u'] - ref.u)) <= 1e-9
+    theta = np.column_stack([dg[f'theta{i}'] for i in range(1, 5)])
+    assert np.max(np.abs(theta - ref.theta)) <= 1e-9
+    tr = bag['/servo/plant/truth']
+    assert np.max(np.abs(tr['w'] - ref.w)) <= 1e-9
+
+
+def test_realtime_closed_loop_tracks(ros: None, tmp_path: Path) -> None:
+    """Realtime graph (wall-clock timers, one process) tracks the paper trajectory."""
+    dur = 3.0
+    nodes, ex = _graph('realtime', dur, tmp_path / 'bag')
+    _run(nodes, ex, dur, 0.2)
+    bag = read_bag(tmp_path / 'bag')
+    st, de = bag['/servo/state'], bag['/servo/desired']
+    t = st['t']
+    assert t[0] >= 0.0 and t[-1] <= dur
+    assert len(st) > 0.5 * dur / 1e-3           # one process: about 80 % of the cycles run
+    e = st['x1'] - np.interp(t, de['t'], de['yd'])
+    after = t >= 1.0
+    # Offline the error after 1 s stays below 1e-3 (4e-4 after 2 s); a realtime loop in one
+    # process with VM stalls of tens of ms must at least stay within 1e-2.
+    assert np.max(np.abs(e[after])) < 1e-2
+    assert set(contract(2, 2)) <= set(bag.topics)
+    assert read_with_mcap(tmp_path / 'bag')[TOPIC_STATE] == len(st)
+
+
+@pytest.mark.parametrize(('node', 'name', 'value', 'needle'), [
+    (PlantSim, 'plant.b', -1.0, 'plant.b'),
+    (PlantSim, 'plant.backlash.B_l', 0.3, 'plant.backlash.B_l'),
+    (PlantSim, 'plant.x0', [0.1], 'plant.x0'),
+    (PlantSim, 'plant.regressors', ['x1', '__import__("os")'], 'plant.regressors'),
+    (PlantSim, 'mode', 'fast', 'mode'),
+    (PlantSim, 'period', 0.0, 'period'),
+    (ArcControllerNode, 'controller.epsilon', 0.0, 'controller.epsilon'),
+    (ArcControllerNode, 'controller.theta0', [1.0, 1.0, -20.0, 0.0], 'controller.theta0'),
+    (ArcControllerNode, 'bounds.a_min', [2.0, -3.0], 'bounds.a_min'),
+    (ArcControllerNode, 'controller.robust', 'huge', 'controller.robust'),
+    (ArcControllerNode, 'controller.k_s1', 1e5, 'controller.k_s1'),
+    (TrajectoryNode, 'trajectory.type', 'ramp', 'trajectory.type'),
+    (TrajectoryNode, 'trajectory.amplitudes', [0.5, 0.5], 'trajectory'),
+    (Recorder, 'bag', '', 'bag'),
+])
+def test_invalid_parameter_stops_node(ros: None, node: Any, name: str, value: Any, needle: str) -> None:
+    """An invalid value stops the node at start-up with a message naming the parameter."""
+    with pytest.raises(ParameterError, match=needle.replace('.', r'\.')):
+        node(parameter_overrides=[Parameter(name, value=value)])
+
+
+def test_controller_drops_malformed_input(ros: None) -> None:
+    """Wrong length, NaN, inf, time going back: dropped and counted, never reach the law."""
+    ctrl = ArcControllerNode(parameter_overrides=_overrides({'start_immediately': True}))
+    pub_node = rclpy.create_node('fuzzer')
+    pub_s = pub_node.create_publisher(Float64MultiArray, TOPIC_STATE, 10)
+    pub_d = pub_node.create_publisher(Float64MultiArray, TOPIC_DESIRED, 10)
+    ex = make_executor()
+    ex.add_node(ctrl)
+    ex.add_node(pub_node)
+
+    def msg(label: str, data: list[float]) -> Float64MultiArray:
+        m = Float64MultiArray()
+        m.layout.dim = [MultiArrayDimension(label=label, size=len(data), stride=len(data))]
+        m.data = data
+        return m
+
+    deadline = time.monotonic() + 5
+    while min(pub_s.get_subscription_count(), pub_d.get_subscription_count()) < 1 \
+            and time.monotonic() < deadline:
+        ex.spin_once(timeout_sec=0.01)
+    pub_d.publish(msg('t,yd,yd_d1,yd_d2', [0.0, 0.0, 4.4, 0.0]))
+    pub_d.publish(msg('t,yd,yd_d1,yd_d2', [0.001, 0.0044, 4.4, 0.0]))
+    while len(ctrl.refs.t) < 2 and time.monotonic() < deadline:
+        ex.spin_once(timeout_sec=0.01)
+    bad = [msg('t,x1,x2', [0.0, 0.1]), msg('t,x1,x2', [0.0, math.nan, 1.0]),
+           msg('t,x1,x2', [0.0, math.inf, 1.0]), msg('t,x2,x1', [0.0, 0.1, 1.0]),
+           msg('t,x1,x2', [0.0, 1e300, 1.0])]
+    for m in bad:
+        pub_s.publish(m)
+    pub_s.publish(msg('t,x1,x2', [0.001, 0.1, 1.0]))
+    pub_s.publish(msg('t,x1,x2', [0.0005, 0.1, 1.0]))        # time going back
+    deadline = time.monotonic() + 5
+    while ctrl.v_state.invalid < 6 and time.monotonic() < deadline:
+        ex.spin_once(timeout_sec=0.01)
+    assert ctrl.v_state.invalid == 6
+    assert ctrl.computed == 1
+    assert all(math.isfinite(v) for v in ctrl.ctrl.theta)
+    ctrl.destroy_node()
+    pub_node.destroy_node()
