@@ -81,6 +81,11 @@ class ControlOutput:
         theta: ϑ̂ used for this u.
         envelope: Theorem-1 bound on |s| at this sample.
         eps_eff: ε with which (17) holds for this sample.
+        phi: Regressor φ of (12), p + 2 entries (the one used for u and for the next
+            adaptation step).
+
+    Vectors (``theta``, ``phi``) are tuples of floats on the SCALAR back-end and (p + 2, N)
+    arrays on ARRAY (iterating over one gives its p + 2 components either way).
     """
 
     u: Any
@@ -91,6 +96,7 @@ class ControlOutput:
     theta: tuple[Any, ...]
     envelope: Any
     eps_eff: Any
+    phi: tuple[Any, ...] = ()
 
 
 def lambda_coefficients(n: int, lam: float) -> tuple[float, ...]:
@@ -138,6 +144,9 @@ class ARCController:
                      / (config.period * bounds.mb.hi))
         self.robust = RobustTerm(config.robust, config.epsilon, self.lo, self.hi,
                                  bounds.delta_bar_max, config.k_s1, k_cap)
+        # Γ and the box as vectors of the back-end (tuples on SCALAR, (q, 1) on ARRAY)
+        self._gamma = ops.cvec(config.gamma)
+        self._lo, self._hi = ops.cvec(self.lo), ops.cvec(self.hi)
         self.reset()
 
     @property
@@ -147,7 +156,9 @@ class ARCController:
 
     def reset(self, theta: Sequence[Any] | None = None) -> None:
         """Forget the past: ϑ̂ back to ϑ̂(0) (or ``theta``), no pending adaptation."""
-        self.theta: tuple[Any, ...] = tuple(self.config.theta0 if theta is None else theta)
+        th = self.config.theta0 if theta is None else theta
+        # ARRAY: a (q, N) array (a constant ϑ̂(0) gives (q, 1) and broadcasts on the first step)
+        self.theta: Any = tuple(th) if self.ops.name == 'scalar' else self.ops.vec(th)
         self._prev: tuple[float, Any, tuple[Any, ...]] | None = None
         self._env: tuple[Any, Any] | None = None
         self._t_env = 0.0
@@ -173,8 +184,8 @@ class ARCController:
                 dt = cfg.max_adapt_dt
                 self.adapt_dt_clamped += 1
             if dt > 0:
-                rate = [g * f * s0 for g, f in zip(cfg.gamma, phi0)]
-                self.theta = projected_step(self.theta, rate, dt, self.lo, self.hi, ops)
+                rate = ops.vmul3(self._gamma, phi0, s0)          # Γ φ s, componentwise
+                self.theta = projected_step(self.theta, rate, dt, self._lo, self._hi, ops)
         Lam = self.Lam
         e = [x[i] - xd[i] for i in range(n)]
         s = Lam[n - 1] * e[n - 1]
@@ -182,16 +193,14 @@ class ARCController:
         for i in range(n - 1):
             s = s + Lam[i] * e[i]
             v = v + Lam[i] * e[i + 1]          # Λ_vᵀ X_e: Λ shifted by one derivative
-        phi = (v, *self.regressors(*x[:n]), 1.0 + 0.0 * s)
+        phi = ops.vec((v, *self.regressors(*x[:n]), 1.0 + 0.0 * s))
         theta = self.theta
-        u_a = 0.0
-        for th, f in zip(theta, phi):
-            u_a = u_a - th * f
+        u_a = ops.neg_dot(theta, phi)                        # −ϑ̂ᵀφ
         u_s1 = -cfg.k_s1 * s
         u_s2, eps_eff = self.robust(s, phi, theta, ops)
         envelope = self._envelope(t, s, eps_eff)
         self._prev = (t, s, phi)
-        return ControlOutput(u_a + u_s1 + u_s2, s, u_a, u_s1, u_s2, theta, envelope, eps_eff)
+        return ControlOutput(u_a + u_s1 + u_s2, s, u_a, u_s1, u_s2, theta, envelope, eps_eff, phi)
 
     def _envelope(self, t: float, s: Any, eps_eff: Any) -> Any:
         """Advance the Theorem-1 bound E ≥ s²: Ė = −2 mb k_s1 (E − ε_eff/k_s1), E(0) = s(0)²."""

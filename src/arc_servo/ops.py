@@ -9,7 +9,7 @@ element per plant, for the batch simulator. Nothing else differs between the two
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -41,6 +41,47 @@ class Ops:
     def where(cond: Any, a: Any, b: Any) -> Any:  # pragma: no cover - overridden
         raise NotImplementedError
 
+    # Vector helpers. A *vector* (ϑ̂, φ, Γ, the box ends) is a tuple of floats on SCALAR and
+    # a (q, N) array on ARRAY (row i = component i of every plant; constants are (q, 1)).
+    # Each helper is one formula with a float loop and a whole-array version that performs
+    # the same operations in the same order (reductions run over the rows one after the
+    # other, as the float loop does), so both back-ends round identically.
+
+    @staticmethod
+    def vec(items: Sequence[Any]) -> Any:  # pragma: no cover - overridden
+        """Pack components (floats, or (N,) arrays) into a vector."""
+        raise NotImplementedError
+
+    @staticmethod
+    def cvec(values: Sequence[float]) -> Any:  # pragma: no cover - overridden
+        """A constant vector (the same for every plant)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def vmul3(a: Any, b: Any, c: Any) -> Any:  # pragma: no cover - overridden
+        """Componentwise (a_i * b_i) * c, c one value per plant."""
+        raise NotImplementedError
+
+    @staticmethod
+    def vclip_axpy(x: Any, alpha: float, y: Any, lo: Any, hi: Any) -> Any:  # pragma: no cover
+        """Componentwise clip(x_i + alpha * y_i, lo_i, hi_i)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def neg_dot(a: Any, b: Any) -> Any:  # pragma: no cover - overridden
+        """−aᵀb, accumulated as ((0 − a_1 b_1) − a_2 b_2) − …"""
+        raise NotImplementedError
+
+    @staticmethod
+    def sum_sq(v: Any) -> Any:  # pragma: no cover - overridden
+        """Σ v_i², accumulated left to right."""
+        raise NotImplementedError
+
+    @staticmethod
+    def slack_abs_sum(h0: Any, x: Any, lo: Any, hi: Any, v: Any) -> Any:  # pragma: no cover
+        """h0 + Σ max(x_i − lo_i, hi_i − x_i)·|v_i|, accumulated left to right."""
+        raise NotImplementedError
+
 
 def _sclip(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else (hi if v > hi else v)
@@ -66,6 +107,46 @@ def _ssat(v: float) -> float:
     return -1.0 if v < -1.0 else (1.0 if v > 1.0 else v)
 
 
+def _svec(items: Sequence[Any]) -> tuple[Any, ...]:
+    return tuple(items)
+
+
+def _scvec(values: Sequence[float]) -> tuple[float, ...]:
+    return tuple(float(v) for v in values)
+
+
+def _svmul3(a: Sequence[float], b: Sequence[float], c: float) -> list[float]:
+    return [x * y * c for x, y in zip(a, b)]
+
+
+def _svclip_axpy(x: Sequence[float], alpha: float, y: Sequence[float], lo: Sequence[float],
+                 hi: Sequence[float]) -> tuple[float, ...]:
+    return tuple(_sclip(xi + alpha * yi, l, h) for xi, yi, l, h in zip(x, y, lo, hi))
+
+
+def _sneg_dot(a: Sequence[float], b: Sequence[float]) -> float:
+    acc = 0.0
+    for x, y in zip(a, b):
+        acc = acc - x * y
+    return acc
+
+
+def _ssum_sq(v: Sequence[float]) -> float:
+    acc = 0.0      # what sum() does on Python 3.11 (3.12 compensates); explicit, so stable
+    for f in v:
+        acc = acc + f * f
+    return acc
+
+
+def _sslack_abs_sum(h0: float, x: Sequence[float], lo: Sequence[float], hi: Sequence[float],
+                    v: Sequence[float]) -> float:
+    h = h0
+    for xi, l, hh, vi in zip(x, lo, hi, v):
+        a, b = xi - l, hh - xi
+        h = h + (a if a > b else b) * abs(vi)
+    return h
+
+
 class ScalarOps(Ops):
     """Python-float back-end (math module)."""
 
@@ -75,6 +156,13 @@ class ScalarOps(Ops):
     maximum = staticmethod(_smax)
     where = staticmethod(_swhere)
     sqrt = staticmethod(math.sqrt)
+    vec = staticmethod(_svec)
+    cvec = staticmethod(_scvec)
+    vmul3 = staticmethod(_svmul3)
+    vclip_axpy = staticmethod(_svclip_axpy)
+    neg_dot = staticmethod(_sneg_dot)
+    sum_sq = staticmethod(_ssum_sq)
+    slack_abs_sum = staticmethod(_sslack_abs_sum)
     functions = {
         'sin': math.sin, 'cos': math.cos, 'tan': math.tan, 'exp': math.exp, 'log': math.log,
         'sqrt': math.sqrt, 'tanh': math.tanh, 'sinh': math.sinh, 'cosh': math.cosh,
@@ -91,6 +179,68 @@ def _asat(v: Any) -> Any:
     return np.minimum(np.maximum(v, -1.0), 1.0)
 
 
+def _avec(items: Sequence[Any]) -> np.ndarray:
+    if isinstance(items, np.ndarray):
+        return items if items.ndim >= 2 else items.reshape(-1, 1)
+    shape: tuple[int, ...] = (1,)
+    for v in items:
+        sh = np.shape(v)
+        if len(sh) > 0 and sh != (1,):
+            shape = sh
+            break
+    out = np.empty((len(items), *shape))
+    for i, v in enumerate(items):
+        out[i] = v
+    return out
+
+
+def _acvec(values: Sequence[float]) -> np.ndarray:
+    return np.array(values, dtype=float).reshape(-1, 1)
+
+
+def _avmul3(a: Any, b: Any, c: Any) -> np.ndarray:
+    return np.multiply(a, b) * c
+
+
+def _col(v: Any) -> Any:
+    """Constants given as a flat sequence (one value per component) become a (q, 1) column."""
+    return v if isinstance(v, np.ndarray) and v.ndim == 2 else _acvec(v)
+
+
+def _avclip_axpy(x: Any, alpha: float, y: Any, lo: Any, hi: Any) -> np.ndarray:
+    # the float version's clip: lo if v < lo else (hi if v > hi else v) = min(max(v, lo), hi)
+    v = np.multiply(alpha, y)
+    v += x
+    np.maximum(v, _col(lo), out=v)
+    return np.minimum(v, _col(hi), out=v)
+
+
+def _aneg_dot(a: Any, b: Any) -> np.ndarray:
+    # ((0 − p_1) − p_2) − … equals −((p_1 + p_2) + …) exactly (rounding is odd-symmetric;
+    # only the sign of an all-zero result can differ); np.add.reduce over axis 0 adds the
+    # rows one after the other, like the float loop.
+    return -np.add.reduce(np.multiply(a, b), axis=0)
+
+
+def _asum_sq(v: Any) -> np.ndarray:
+    v = np.asarray(v)
+    return np.add.reduce(v * v, axis=0)
+
+
+def _aslack_abs_sum(h0: Any, x: Any, lo: Any, hi: Any, v: Any) -> np.ndarray:
+    lo, hi = _col(lo), _col(hi)
+    a = np.subtract(x, lo)
+    b = np.subtract(hi, x)
+    np.maximum(a, b, out=a)
+    a *= np.abs(v)
+    if np.ndim(h0) == 0:
+        return np.add.reduce(a, axis=0, initial=h0)
+    out = h0 + a[0]
+    for row in a[1:]:
+        out += row
+    return out
+
+
 class ArrayOps(Ops):
     """NumPy back-end: every value is an array of shape ``(N,)`` (or broadcastable)."""
 
@@ -100,6 +250,13 @@ class ArrayOps(Ops):
     maximum = staticmethod(np.maximum)
     where = staticmethod(np.where)
     sqrt = staticmethod(np.sqrt)
+    vec = staticmethod(_avec)
+    cvec = staticmethod(_acvec)
+    vmul3 = staticmethod(_avmul3)
+    vclip_axpy = staticmethod(_avclip_axpy)
+    neg_dot = staticmethod(_aneg_dot)
+    sum_sq = staticmethod(_asum_sq)
+    slack_abs_sum = staticmethod(_aslack_abs_sum)
     functions = {
         'sin': np.sin, 'cos': np.cos, 'tan': np.tan, 'exp': np.exp, 'log': np.log,
         'sqrt': np.sqrt, 'tanh': np.tanh, 'sinh': np.sinh, 'cosh': np.cosh,

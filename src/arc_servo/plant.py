@@ -13,13 +13,15 @@ function of the held u). The state is in companion form x = [x, ẋ, …, x⁽�
 
 from __future__ import annotations
 
+import ast
+import copy
 import math
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from .backlash import BacklashParams, model_error, play
 from .errors import ModelError
-from .expressions import compile_function, parse, state_names
+from .expressions import _CONSTANTS, compile_function, parse, state_names
 from .ops import SCALAR, Ops
 
 
@@ -89,45 +91,136 @@ class CompiledPlant:
         n, p = spec.order, spec.p
         xs = state_names(n)
         a_s = [f'a{i + 1}' for i in range(p)]
-        y_body = '(' + ''.join(f'({r}), ' for r in spec.regressors) + ')'
-        regressors = compile_function(xs, y_body, ops, name='regressors')
+        regressors = _compile_regressors(spec, ops)
         disturbance = compile_function(['t', *xs], f'({spec.disturbance}) + 0.0 * x1', ops,
                                        name='disturbance')
         terms = [f'{a} * ({r})' for a, r in zip(a_s, spec.regressors)]
         accel_body = ' + '.join([*terms, 'b * w', f'({spec.disturbance})'])
         accel_args = ['t', *xs, 'w', *a_s, 'b']
         accel = compile_function(accel_args, accel_body, ops, name='accel')
-        rk4 = _compile_rk4(n, p, accel, ops)
+        rk4 = _compile_rk4(spec, ops)
         return cls(spec, ops, regressors, disturbance, accel, rk4)
 
 
-def _compile_rk4(n: int, p: int, accel: Callable[..., Any], ops: Ops) -> Callable[..., tuple[Any, ...]]:
+class _Rename(ast.NodeTransformer):
+    """Replace names (x1 … xn, t) by other names."""
+
+    def __init__(self, mapping: dict[str, str]) -> None:
+        self.mapping = mapping
+
+    def visit_Name(self, node: ast.Name) -> ast.AST:
+        new = self.mapping.get(node.id)
+        return ast.Name(new, ast.Load()) if new is not None else node
+
+
+def _expr(source: str, mapping: dict[str, str] | None = None) -> ast.expr:
+    tree = ast.parse(source, mode='eval').body
+    return _Rename(mapping).visit(tree) if mapping else tree
+
+
+def _cse_function(name: str, args: Sequence[str], statements: Sequence[tuple[str, ast.expr]],
+                  result: ast.expr, ops: Ops, extra: dict[str, Any] | None = None) -> Callable[..., Any]:
+    """Compile straight-line code, computing each repeated subexpression once.
+
+    ``statements`` assign names once each (single assignment), so two syntactically equal
+    subtrees have equal values: the second one is replaced by a local holding the first.
+    Every remaining expression keeps its tree, i.e. the same floating-point operations in
+    the same order; only duplicates are dropped. (The formulas are white-listed pure
+    arithmetic and functions, see :mod:`arc_servo.expressions`.)
+    """
+    counts: dict[str, int] = {}
+
+    def count(node: ast.AST) -> None:
+        if isinstance(node, (ast.Name, ast.Constant)):
+            return
+        key = ast.dump(node)
+        counts[key] = counts.get(key, 0) + 1
+        if counts[key] == 1:          # nested parts of a repeat are computed with it, once
+            for child in ast.iter_child_nodes(node):
+                if isinstance(child, ast.expr):
+                    count(child)
+
+    for _, e in statements:
+        count(e)
+    count(result)
+    lines: list[str] = []
+    hoisted: dict[str, str] = {}
+
+    class Emit(ast.NodeTransformer):
+        def generic_visit(self, node: ast.AST) -> ast.AST:
+            if not isinstance(node, ast.expr) or isinstance(node, (ast.Name, ast.Constant)):
+                return node
+            key = ast.dump(node)
+            if key in hoisted:
+                return ast.Name(hoisted[key], ast.Load())
+            node = super().generic_visit(node)
+            if counts.get(key, 0) > 1 and not isinstance(node, ast.Tuple):
+                tmp = f'_c{len(hoisted)}'
+                lines.append(f'    {tmp} = {ast.unparse(node)}')
+                hoisted[key] = tmp
+                return ast.Name(tmp, ast.Load())
+            return node
+
+    emit = Emit()
+    for target, e in statements:
+        e = emit.visit(copy.deepcopy(e))
+        lines.append(f'    {target} = {ast.unparse(e)}')
+    res = emit.visit(copy.deepcopy(result))
+    lines.append(f'    return {ast.unparse(res)}')
+    src = f'def {name}({", ".join(args)}):\n' + '\n'.join(lines) + '\n'
+    namespace: dict[str, Any] = dict(ops.functions)
+    namespace.update(_CONSTANTS)
+    namespace.update(extra or {})
+    exec(compile(src, f'<arc_servo:{name}>', 'exec'), namespace)  # noqa: S102 - white-listed formulas
+    fn = namespace[name]
+    fn.source = src
+    return fn
+
+
+def _compile_regressors(spec: PlantSpec, ops: Ops) -> Callable[..., tuple[Any, ...]]:
+    """``Y(x1, …, xn) -> (Y_1, …, Y_p)`` with shared subexpressions computed once."""
+    body = _expr('(' + ''.join(f'({r}), ' for r in spec.regressors) + ')')
+    return _cse_function('regressors', state_names(spec.order), [], body, ops)
+
+
+def _compile_rk4(spec: PlantSpec, ops: Ops) -> Callable[..., tuple[Any, ...]]:
     """Generate an unrolled RK4 step for the companion-form system of order n.
 
-    The unrolled source avoids per-stage list building, which dominates the cost of a
-    1 kHz loop on Python floats; on arrays it is the same arithmetic.
+    The right-hand side F (the ``accel`` formula) is inlined into the four stages and
+    subexpressions shared between them (b·w, Δ at t + h/2 for stages 2 and 3, …) or inside
+    one formula are computed once (:func:`_cse_function`). Each stage evaluates exactly the
+    operations ``accel`` would, so the step is bit-identical to calling ``accel``; it saves
+    the calls and the repeats, which dominate the cost on floats (a 1 kHz loop) and the
+    number of array operations on a batch.
     """
+    n, p = spec.order, spec.p
     xs = state_names(n)
-    rest = ', '.join([f'a{i + 1}' for i in range(p)] + ['b'])
-    lines = [f'def rk4(t, h, {", ".join(xs)}, w, {rest}):', '    hh = 0.5 * h']
+    a_s = [f'a{i + 1}' for i in range(p)]
+    terms = [f'{a} * ({r})' for a, r in zip(a_s, spec.regressors)]
+    accel_src = ' + '.join([*terms, 'b * w', f'({spec.disturbance})'])
+    stmts: list[tuple[str, ast.expr]] = [('hh', _expr('0.5 * h'))]
 
     def stage(k: int, tt: str, ys: list[str]) -> None:
         # dx_i/dt = x_{i+1} (i < n), dx_n/dt = F(...)
         for i in range(n - 1):
-            lines.append(f'    k{k}_{i} = {ys[i + 1]}')
-        lines.append(f'    k{k}_{n - 1} = accel({tt}, {", ".join(ys)}, w, {rest})')
+            stmts.append((f'k{k}_{i}', _expr(ys[i + 1])))
+        mapping = {x: y for x, y in zip(xs, ys)}
+        mapping['t'] = tt
+        stmts.append((f'k{k}_{n - 1}', _expr(accel_src, mapping)))
 
     stage(1, 't', xs)
-    for k, (coef, tt) in enumerate((('hh', 't + hh'), ('hh', 't + hh'), ('h', 't + h')), start=2):
+    for k, (coef, tt) in enumerate((('hh', 't2'), ('hh', 't2'), ('h', 't4')), start=2):
+        if k == 2:
+            stmts.append(('t2', _expr('t + hh')))
+        if k == 4:
+            stmts.append(('t4', _expr('t + h')))
         ys = [f'y{k}_{i}' for i in range(n)]
         for i in range(n):
-            lines.append(f'    {ys[i]} = {xs[i]} + {coef} * k{k - 1}_{i}')
+            stmts.append((ys[i], _expr(f'{xs[i]} + {coef} * k{k - 1}_{i}')))
         stage(k, tt, ys)
     outs = [f'{xs[i]} + h / 6.0 * (k1_{i} + 2.0 * k2_{i} + 2.0 * k3_{i} + k4_{i})' for i in range(n)]
-    lines.append('    return (' + ''.join(f'{o}, ' for o in outs) + ')')
-    namespace: dict[str, Any] = {'accel': accel}
-    exec(compile('\n'.join(lines) + '\n', '<arc_servo:rk4>', 'exec'), namespace)  # noqa: S102
-    return namespace['rk4']
+    result = _expr('(' + ''.join(f'{o}, ' for o in outs) + ')')
+    return _cse_function('rk4', ['t', 'h', *xs, 'w', *a_s, 'b'], stmts, result, ops)
 
 
 @dataclass(frozen=True)
@@ -265,7 +358,12 @@ class Plant:
 
     def in_gap(self, tol: float = 1e-12) -> Any:
         """Whether w lies strictly inside the backlash band (u traversing the gap)."""
-        lo = self.m * (self.u - self.B_r)
-        hi = self.m * (self.u - self.B_l)
-        return (self.w > lo + tol) & (self.w < hi - tol)
+        return gap_mask(self.w, self.u, self.m, self.B_r, self.B_l, tol)
+
+
+def gap_mask(w: Any, u: Any, m: Any, B_r: Any, B_l: Any, tol: float = 1e-12) -> Any:
+    """Whether w lies strictly inside the band between the lines at u (floats or arrays)."""
+    lo = m * (u - B_r)
+    hi = m * (u - B_l)
+    return (w > lo + tol) & (w < hi - tol)
 

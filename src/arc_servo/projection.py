@@ -50,7 +50,7 @@ def projected_step(theta_hat: Sequence[Any], rate: Sequence[Any], dt: float,
         ops: Back-end.
 
     Returns:
-        The estimate after the step, inside the box.
+        The estimate after the step, inside the box: a tuple of floats on SCALAR, a (q, N)
+        array on ARRAY (it iterates as q rows, like a tuple of (N,) arrays).
     """
-    clip = ops.clip
-    return tuple(clip(th + dt * r, l, h) for th, r, l, h in zip(theta_hat, rate, lo, hi))
+    return ops.vclip_axpy(theta_hat, dt, rate, lo, hi)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 from .errors import ModelError
-from .ops import SCALAR, Ops
+from .ops import ARRAY, SCALAR, Ops
 
 ROBUST_KINDS = ('sampled', 'remark1', 'none')
 
@@ -66,11 +66,16 @@ class RobustTerm:
         if self.kind == 'sampled' and not self.k_cap > self.k_s1:
             raise ModelError(f'gain cap {self.k_cap:.4g} must exceed k_s1={self.k_s1}: '
                              'lower k_s1 or the period, or raise gain_margin')
+        # ϑ_min, ϑ_max as vectors of each back-end (not fields: derived, excluded from ==)
+        object.__setattr__(self, '_boxes', {o.name: (o.cvec(self.lo), o.cvec(self.hi))
+                                            for o in (SCALAR, ARRAY)})
+        object.__setattr__(self, '_width_norm',
+                           math.sqrt(sum((h - l) ** 2 for l, h in zip(self.lo, self.hi))))
 
     @property
     def width_norm(self) -> float:
         """‖ϑ̃_max‖ = ‖ϑ_max − ϑ_min‖ of Remark 1."""
-        return math.sqrt(sum((h - l) ** 2 for l, h in zip(self.lo, self.hi)))
+        return self._width_norm
 
     def __call__(self, s: Any, phi: Sequence[Any], theta_hat: Sequence[Any],
                  ops: Ops = SCALAR) -> tuple[Any, Any]:
@@ -88,13 +93,11 @@ class RobustTerm:
         if self.kind == 'none':
             return 0.0 * s, math.inf
         if self.kind == 'remark1':
-            norm_phi = ops.sqrt(sum(f * f for f in phi))
+            norm_phi = ops.sqrt(ops.sum_sq(phi))
             h = self.width_norm * norm_phi + self.delta_bar_max
             return -(h * h / (4.0 * self.epsilon)) * s, self.epsilon + 0.0 * s
-        h = self.delta_bar_max
-        mx = ops.maximum
-        for f, th, l, hi in zip(phi, theta_hat, self.lo, self.hi):
-            h = h + mx(th - l, hi - th) * abs(f)
+        lo, hi = self._boxes[ops.name]
+        h = ops.slack_abs_sum(self.delta_bar_max, theta_hat, lo, hi, phi)
         h2 = h * h
         k2_cap = self.k_cap - self.k_s1
         k2 = ops.minimum(h2 / (4.0 * self.epsilon), k2_cap)

@@ -8,6 +8,19 @@ node graph follows the same order and therefore matches this simulator exactly.
 :func:`simulate` runs one plant on Python floats; :func:`simulate_batch` runs N plants at
 once on NumPy arrays. Both call :func:`run_loop`, so the control law, the backlash and the
 integrator are the same code in either path.
+
+Divergence. A run whose loop blows up (the literal (18) at T = 1 ms, a bad gain) stops
+instead of raising: a sample counts as diverged when computing it raised
+``OverflowError``, ``FloatingPointError``, ``ZeroDivisionError`` or a math-domain
+``ValueError`` (the float path), or when its state or command is non-finite or larger
+than :data:`DIVERGENCE_LIMIT` in magnitude. ``res.extra['diverged_at']`` is the time of
+that first diverged sample (``None`` if there was none) and ``res.extra['diverged_reason']``
+says why. :func:`simulate` *truncates* the recorded arrays: they hold every sample that
+was computed, the first absurd one included when it could be computed (so the blow-up is
+visible), and ``len(res.t) < steps``. :func:`simulate_batch` cannot stop for one plant,
+so it keeps the full length and fills each diverged plant's samples after its first
+diverged sample with NaN; there ``diverged_at`` is an (N,) array, NaN for the plants that
+did not diverge.
 """
 
 from __future__ import annotations
@@ -21,8 +34,14 @@ import numpy as np
 from .bounds import midpoint_d_c
 from .controller import ARCController
 from .ops import ARRAY, SCALAR, Ops
-from .plant import Plant
+from .backlash import model_error
+from .plant import Plant, gap_mask
 from .scenario import Scenario
+
+DIVERGENCE_LIMIT = 1e12
+"""|x_i| or |u| above this (or non-finite) counts as divergence."""
+
+_DIVERGENCE_ERRORS = (OverflowError, FloatingPointError, ZeroDivisionError, ValueError)
 
 
 @dataclass
@@ -39,7 +58,10 @@ class SimResult:
         theta: Estimates used for u (K, p + 2) [(K, p + 2, N)].
         w, d_b, Delta: Plant truth: backlash output, model error, disturbance.
         in_gap: Whether w was inside the gap over the period.
+        phi: Regressor φ of (12) used for u (K, p + 2) [(K, p + 2, N)].
         wall_time: Seconds the loop took.
+        extra: ``diverged_at`` / ``diverged_reason`` (see the module docstring), and for a
+            single run ``adapt_dt_clamped`` and ``theta_true``.
     """
 
     scenario: Scenario
@@ -58,6 +80,7 @@ class SimResult:
     d_b: np.ndarray
     Delta: np.ndarray
     in_gap: np.ndarray
+    phi: np.ndarray = field(default_factory=lambda: np.empty((0, 0)))
     wall_time: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -67,8 +90,22 @@ class SimResult:
         return self.x[:, 0] - self.xd[:, 0]
 
 
+_SIGNALS = ('u', 's', 'u_a', 'u_s1', 'u_s2', 'envelope', 'eps_eff', 'w', 'd_b', 'Delta')
+
+
+def _allocate(steps: int, n: int, q: int, shape: tuple[int, ...], period: float) -> dict[str, np.ndarray]:
+    rec = {k: np.empty((steps, *shape)) for k in _SIGNALS}
+    rec['x'] = np.empty((steps, n, *shape))
+    rec['theta'] = np.empty((steps, q, *shape))
+    rec['phi'] = np.empty((steps, q, *shape))
+    rec['in_gap'] = np.empty((steps, *shape), dtype=bool)
+    rec['xd'] = np.empty((steps, n + 1))
+    rec['t'] = np.arange(steps) * period
+    return rec
+
+
 def run_loop(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]], steps: int,
-             period: float, ops: Ops, shape: tuple[int, ...]) -> dict[str, np.ndarray]:
+             period: float, ops: Ops, shape: tuple[int, ...]) -> dict[str, Any]:
     """Run ``steps`` control periods of the closed loop and record every signal.
 
     Args:
@@ -81,41 +118,151 @@ def run_loop(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[
         shape: ``()`` for one plant, ``(N,)`` for a batch.
 
     Returns:
-        Arrays of the recorded signals (see :class:`SimResult`).
+        Arrays of the recorded signals (see :class:`SimResult`), plus ``diverged_at`` and
+        ``diverged_reason`` (module docstring).
     """
+    if ops.name == 'scalar':
+        return _loop_scalar(ctrl, plant, ref, steps, period)
+    return _loop_array(ctrl, plant, ref, steps, period, shape)
+
+
+def _loop_scalar(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]],
+                 steps: int, period: float) -> dict[str, Any]:
+    """One plant on floats: record per sample, stop at the first diverged sample."""
     n, q = ctrl.n, len(ctrl.theta)
-    rec = {k: np.empty((steps, *shape)) for k in
-           ('u', 's', 'u_a', 'u_s1', 'u_s2', 'envelope', 'eps_eff', 'w', 'd_b', 'Delta')}
-    rec['x'] = np.empty((steps, n, *shape))
-    rec['theta'] = np.empty((steps, q, *shape))
-    rec['in_gap'] = np.empty((steps, *shape), dtype=bool)
-    rec['xd'] = np.empty((steps, n + 1))
-    rec['t'] = np.arange(steps) * period
+    rec = _allocate(steps, n, q, (), period)
     step, apply, advance = ctrl.step, plant.apply, plant.advance
     r_u, r_s, r_ua, r_us1, r_us2 = rec['u'], rec['s'], rec['u_a'], rec['u_s1'], rec['u_s2']
     r_env, r_eps, r_w, r_db, r_D = rec['envelope'], rec['eps_eff'], rec['w'], rec['d_b'], rec['Delta']
-    r_x, r_th, r_gap, r_xd = rec['x'], rec['theta'], rec['in_gap'], rec['xd']
+    r_x, r_th, r_phi, r_gap, r_xd = rec['x'], rec['theta'], rec['phi'], rec['in_gap'], rec['xd']
+    lim = DIVERGENCE_LIMIT
+    done, diverged_at, reason = steps, None, None
     for k in range(steps):
         t = k * period
-        x = plant.x
-        xd = ref(t)
-        out = step(t, x, xd)
-        apply(out.u)
-        r_x[k] = x
-        r_xd[k] = xd
-        r_u[k] = out.u
-        r_s[k] = out.s
-        r_ua[k] = out.u_a
-        r_us1[k] = out.u_s1
-        r_us2[k] = out.u_s2
-        r_th[k] = out.theta
-        r_env[k] = out.envelope
-        r_eps[k] = out.eps_eff
-        r_w[k] = plant.w
-        r_db[k] = plant.d_b
-        r_D[k] = plant.disturbance()
-        r_gap[k] = plant.in_gap()
-        advance(period)
+        try:
+            x = plant.x
+            xd = ref(t)
+            out = step(t, x, xd)
+            u = out.u
+            apply(u)
+            r_x[k] = x
+            r_xd[k] = xd
+            r_u[k] = u
+            r_s[k] = out.s
+            r_ua[k] = out.u_a
+            r_us1[k] = out.u_s1
+            r_us2[k] = out.u_s2
+            r_th[k] = out.theta
+            r_phi[k] = out.phi
+            r_env[k] = out.envelope
+            r_eps[k] = out.eps_eff
+            r_w[k] = plant.w
+            r_db[k] = plant.d_b
+            r_D[k] = plant.disturbance()
+            r_gap[k] = plant.in_gap()
+        except _DIVERGENCE_ERRORS as exc:       # sample k could not be computed
+            _reraise_if_not_math(exc)
+            done, diverged_at, reason = k, t, f'{type(exc).__name__}: {exc}'
+            break
+        if not abs(u) <= lim:
+            done, diverged_at, reason = k + 1, t, f'|u| = {abs(u):.3g} > {lim:g}'
+            break
+        for v in x:
+            if not abs(v) <= lim:
+                done, diverged_at, reason = k + 1, t, f'|x| = {abs(v):.3g} > {lim:g}'
+                break
+        if diverged_at is not None:
+            break
+        try:
+            advance(period)
+        except _DIVERGENCE_ERRORS as exc:       # the state of sample k + 1 could not be computed
+            _reraise_if_not_math(exc)
+            done, diverged_at, reason = k + 1, (k + 1) * period, f'{type(exc).__name__}: {exc}'
+            break
+    if done < steps:
+        rec = {key: (v[:done] if isinstance(v, np.ndarray) else v) for key, v in rec.items()}
+    rec['diverged_at'] = diverged_at
+    rec['diverged_reason'] = reason
+    return rec
+
+
+def _reraise_if_not_math(exc: Exception) -> None:
+    """A ValueError counts as divergence only when it is a math-domain error (sqrt(-1), sin(inf))."""
+    if isinstance(exc, ValueError) and 'math domain' not in str(exc):
+        raise exc
+
+
+def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]],
+                steps: int, period: float, shape: tuple[int, ...]) -> dict[str, Any]:
+    """N plants on arrays: same calls per sample; the truth signals are evaluated after the loop.
+
+    d_b, Δ and in_gap are elementwise functions of recorded signals (w, u, x, t), so they
+    are computed once on the whole (K, N) arrays with the same functions the plant uses
+    per sample (the values are the same, the per-sample array calls are saved).
+    """
+    n, q = ctrl.n, len(ctrl.theta)
+    rec = _allocate(steps, n, q, shape, period)
+    step, apply, advance = ctrl.step, plant.apply, plant.advance
+    r_u, r_s, r_ua, r_us1, r_us2 = rec['u'], rec['s'], rec['u_a'], rec['u_s1'], rec['u_s2']
+    r_env, r_eps, r_w = rec['envelope'], rec['eps_eff'], rec['w']
+    r_x, r_th, r_phi, r_xd = rec['x'], rec['theta'], rec['phi'], rec['xd']
+    done = steps
+    with np.errstate(all='ignore'):       # diverging plants become inf/NaN; found below
+        for k in range(steps):
+            t = k * period
+            x = plant.x
+            xd = ref(t)
+            out = step(t, x, xd)
+            apply(out.u)
+            rk = r_x[k]
+            for i in range(n):
+                rk[i] = x[i]
+            r_xd[k] = xd
+            r_u[k] = out.u
+            r_s[k] = out.s
+            r_ua[k] = out.u_a
+            r_us1[k] = out.u_s1
+            r_us2[k] = out.u_s2
+            r_th[k] = out.theta
+            r_phi[k] = out.phi
+            r_env[k] = out.envelope
+            r_eps[k] = out.eps_eff
+            r_w[k] = plant.w
+            if k % 1024 == 1023 and not np.any(np.abs(out.u) <= DIVERGENCE_LIMIT):
+                done = k + 1                # every plant has diverged: nothing left to run
+                break
+            advance(period)
+        if done < steps:
+            for key, v in rec.items():
+                if key not in ('t', 'xd', 'in_gap') and v.dtype.kind == 'f':
+                    v[done:] = np.nan
+            rec['xd'][done:] = [ref(k * period) for k in range(done, steps)]
+        # plant truth, from the recorded signals (same functions as Plant.d_b, .disturbance, .in_gap)
+        u, w, X = rec['u'], rec['w'], rec['x']
+        rec['d_b'][...] = model_error(w, u, plant.m)
+        tcol = rec['t'].reshape(-1, *([1] * len(shape)))
+        rec['Delta'][...] = plant.compiled.disturbance(tcol, *(X[:, i] for i in range(n)))
+        rec['in_gap'][...] = gap_mask(w, u, plant.m, plant.B_r, plant.B_l)
+        # divergence, per plant: first sample with a non-finite or absurd state or command
+        bad = ~(np.abs(u) <= DIVERGENCE_LIMIT)
+        for i in range(n):
+            bad |= ~(np.abs(X[:, i]) <= DIVERGENCE_LIMIT)
+        any_bad = bad.any(axis=0)
+        first = np.argmax(bad, axis=0)
+        diverged_at = np.where(any_bad, rec['t'][first], np.nan)
+        if any_bad.any():
+            after = np.arange(steps)[:, None] > np.where(any_bad, first, steps)[None, :]
+            for key, v in rec.items():
+                if key in ('t', 'xd') or v.dtype.kind != 'f':
+                    continue
+                if v.ndim == 2:
+                    v[after] = np.nan
+                else:
+                    for i in range(v.shape[1]):
+                        v[:, i][after] = np.nan
+    rec['diverged_at'] = diverged_at
+    rec['diverged_reason'] = None if not any_bad.any() else (
+        f'{int(any_bad.sum())} of {any_bad.size} plants: non-finite or |x|, |u| > {DIVERGENCE_LIMIT:g}')
     return rec
 
 
@@ -132,7 +279,8 @@ def simulate(scenario: Scenario, duration: float | None = None) -> SimResult:
         duration: Seconds to simulate (default: the scenario's ``run.duration``).
 
     Returns:
-        The recorded run.
+        The recorded run; truncated at a divergence, see ``extra['diverged_at']`` (module
+        docstring).
     """
     T = scenario.period
     dur = scenario.run.duration if duration is None else duration
@@ -142,7 +290,10 @@ def simulate(scenario: Scenario, duration: float | None = None) -> SimResult:
     t0 = time.perf_counter()
     rec = run_loop(ctrl, plant, _reference(scenario), steps, T, SCALAR, ())
     wall = time.perf_counter() - t0
+    diverged_at, reason = rec.pop('diverged_at'), rec.pop('diverged_reason')
     res = SimResult(scenario, wall_time=wall, **rec)
+    res.extra['diverged_at'] = diverged_at
+    res.extra['diverged_reason'] = reason
     res.extra['adapt_dt_clamped'] = ctrl.adapt_dt_clamped
     p = scenario.params
     res.extra['theta_true'] = (1 / (p.backlash.m * p.b), *(a / (p.backlash.m * p.b) for a in p.a),
@@ -208,7 +359,8 @@ def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | No
         duration: Seconds (default: the scenario's).
 
     Returns:
-        Signals with a trailing plant axis of length N.
+        Signals with a trailing plant axis of length N; ``extra['diverged_at']`` is (N,),
+        NaN for the plants that did not diverge (module docstring).
     """
     T = scenario.period
     N = params.size
@@ -225,4 +377,8 @@ def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | No
     t0 = time.perf_counter()
     rec = run_loop(ctrl, plant, _reference(scenario), steps, T, ARRAY, (N,))
     wall = time.perf_counter() - t0
-    return SimResult(scenario, wall_time=wall, **rec)
+    diverged_at, reason = rec.pop('diverged_at'), rec.pop('diverged_reason')
+    res = SimResult(scenario, wall_time=wall, **rec)
+    res.extra['diverged_at'] = diverged_at
+    res.extra['diverged_reason'] = reason
+    return res

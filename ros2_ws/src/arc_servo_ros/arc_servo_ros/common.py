@@ -232,12 +232,13 @@ def spin_until(executor: Any, stop: Callable[[], bool], timeout: float = 0.05) -
         executor.spin_once(timeout_sec=timeout)
 
 
-def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
+def run_node(factory: Callable[[], Node], args: list[str] | None = None, *, polling: bool = False) -> int:
     """Console-script body: init, build the node, spin until SIGINT/SIGTERM, shut down cleanly.
 
     Args:
         factory: Builds the node (after rclpy.init).
         args: Command-line arguments (ROS arguments included).
+        polling: The node runs its own loop (``spin_polling(stop)``) instead of an executor.
 
     Returns:
         Exit code: 0 normal, 2 invalid parameters.
@@ -255,6 +256,9 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
     node = None
     try:
         node = factory()
+        if polling:
+            node.spin_polling(lambda: stop['flag'])
+            return code
         executor = make_executor()
         executor.add_node(node)
         spin_until(executor, lambda: stop['flag'] or getattr(node, 'exit_code', 0) != 0)

@@ -1,10 +1,17 @@
 """recorder: writes every /servo topic (and /clock) to a rosbag2 bag with MCAP storage.
 
 Messages are subscribed in raw form and the bytes rclpy received are stored unchanged
-(no deserialisation, no re-serialisation), stamped with the receive time. The run's
-configuration goes into the bag's custom_data. The bag is flushed every
+(no deserialisation, no re-serialisation), stamped with the middleware's receive time.
+The run's configuration goes into the bag's custom_data. The bag is flushed every
 ``flush_period`` seconds, which bounds what a SIGKILL of this process can lose; on SIGINT
 the node drains what is still queued before it closes the bag.
+
+As a process of its own (``main``), the recorder does not wake up for every message: it
+takes whatever is queued every ``poll_period`` (the subscriptions' queues hold 2000
+samples per topic). On this machine each wake-up of an rclpy process costs 0.1–0.3 ms of
+CPU, and six topics at 1 kHz would otherwise keep a whole core busy beside the loop.
+Gaps in the publishers' sequence numbers are counted as lost messages. Inside a shared
+executor (tests), the subscriptions' callbacks write the messages instead.
 """
 
 from __future__ import annotations
@@ -47,6 +54,7 @@ class Recorder(Node):
             Param('graph_json', '{}', 'how the graph ran (mode, plant, domain), stored in custom_data'),
             Param('source', 'node_graph', 'what produced the bag, stored in custom_data'),
             Param('flush_period', 0.25, 'seconds between flushes: the most a SIGKILL can lose', 0.01, 60.0),
+            Param('poll_period', 0.005, 'seconds between takes of the queued messages (process mode)', 1e-4, 1.0),
         ])
         if not values['bag']:
             raise ParameterError("parameter 'bag': a bag folder is required")
@@ -65,12 +73,18 @@ class Recorder(Node):
         except Exception as exc:
             raise ParameterError(f"parameter 'bag': {exc}") from None
         self.counts = {t: 0 for t in values['topics']}
+        self.lost = {t: 0 for t in values['topics']}
+        self._seq: dict[tuple[str, bytes], int] = {}
         self.last_rx = time.monotonic()
         self.closed = False
+        self.flush_period = values['flush_period']
+        self.poll_period = values['poll_period']
+        self.subs = []
         for topic in values['topics']:
             cls = Clock if topic == TOPIC_CLOCK else Float64MultiArray
-            self.create_subscription(cls, topic, self._writer_for(topic), QOS_RECORD, raw=True)
-        self.create_timer(values['flush_period'], self._flush)
+            self.subs.append((topic, self.create_subscription(cls, topic, self._writer_for(topic),
+                                                              QOS_RECORD, raw=True)))
+        self.create_timer(self.flush_period, self._flush)
         self.get_logger().info(f'recording {len(self.counts)} topics to {values["bag"]}')
 
     def _writer_for(self, topic: str) -> Any:
@@ -82,6 +96,52 @@ class Recorder(Node):
             counts[topic] += 1
             self.last_rx = time.monotonic()
         return on_msg
+
+    def poll(self) -> int:
+        """Take and write every queued message; returns how many."""
+        n = 0
+        write = self.writer.write_raw
+        for topic, sub in self.subs:
+            with sub.handle:
+                while True:
+                    got = sub.handle.take_message(sub.msg_type, True)
+                    if got is None:
+                        break
+                    raw, info = got
+                    write(topic, info['received_timestamp'], raw)
+                    self.counts[topic] += 1
+                    self._check_seq(topic, info)
+                    n += 1
+        if n:
+            self.last_rx = time.monotonic()
+        return n
+
+    def _check_seq(self, topic: str, info: dict[str, Any]) -> None:
+        """Count gaps in a publisher's sequence numbers as lost messages."""
+        seq = info.get('publication_sequence_number')
+        if seq is None:
+            return
+        key = (topic, bytes(info['publisher_gid']['data']))
+        prev = self._seq.get(key)
+        if prev is not None and seq > prev + 1:
+            self.lost[topic] += seq - prev - 1
+        self._seq[key] = seq
+
+    def spin_polling(self, stop: Any) -> None:
+        """Process mode: take queued messages every ``poll_period`` until ``stop()``, then drain."""
+        next_flush = time.monotonic() + self.flush_period
+        while not stop():
+            self.poll()
+            now = time.monotonic()
+            if now >= next_flush:
+                self.writer.flush()
+                next_flush = now + self.flush_period
+            time.sleep(self.poll_period)
+        idle_since = time.monotonic()
+        while time.monotonic() - idle_since < 0.3:
+            if self.poll():
+                idle_since = time.monotonic()
+            time.sleep(0.01)
 
     def _flush(self) -> None:
         # A plain method: the executor inspects a timer callback's signature.
@@ -99,12 +159,13 @@ class Recorder(Node):
             self.closed = True
             self.writer.close()
             total = sum(self.counts.values())
-            self.get_logger().info(f'bag closed: {total} messages ({self.counts})')
+            self.get_logger().info(f'bag closed: {total} messages ({self.counts}); '
+                                   f'lost (sequence gaps): {sum(self.lost.values())} {self.lost}')
 
 
 def main(args: list[str] | None = None) -> int:
     """Console script ``recorder``."""
-    return run_node(Recorder, args)
+    return run_node(Recorder, args, polling=True)
 
 
 if __name__ == '__main__':

@@ -4,7 +4,7 @@ Samples lie on the grid t_j = j·period. The node publishes each sample ``previe
 seconds ahead of its time, so the controller always holds the sample (or the two around
 it) that belongs to a state's time stamp instead of the one that arrived last; a
 reference one period stale would cost |ẏ_d|·T ≈ 4e-3 of tracking error here. In realtime
-mode a wall-clock timer paces it; in lockstep mode the plant's progress messages (every
+mode a wall-clock timer paces it, in bursts every ``publish_period``; in lockstep mode the plant's progress messages (every
 100 steps) do, with at least 0.25 s of preview, which keeps the trajectory off the
 plant→controller→plant critical path of a lockstep step.
 """
@@ -20,7 +20,8 @@ from arc_servo.contract import TOPIC_DESIRED, desired_fields
 from arc_servo.errors import ScenarioError
 from arc_servo.trajectory import TRAJECTORY_TYPES, make_trajectory
 
-from .common import QOS_CONTROL, QOS_REFERENCE, TOPIC_PROGRESS, Param, StartGate, declare, multiarray, run_node
+from .common import (QOS_CONTROL, QOS_REFERENCE, TOPIC_PROGRESS, Param, ParameterError, StartGate, declare,
+                     multiarray, run_node)
 from .params import common_params, scenario_error
 
 _KEYS = {'sines': ('amplitudes', 'frequencies', 'phases', 'offset'), 'constant': ('value',),
@@ -31,7 +32,8 @@ def trajectory_params() -> list[Param]:
     """Declarations of the trajectory's own parameters (paper's sum of sines by default)."""
     return [
         Param('order', 2, 'plant order n: derivatives published up to y_d^(n)', 1, 10),
-        Param('preview', 0.005, 'how far ahead of time samples are published (s)', 0.0, 1.0),
+        Param('preview', 0.02, 'how far ahead of time samples are published (s)', 0.0, 1.0),
+        Param('publish_period', 0.01, 'realtime: seconds between bursts of samples (<= preview/2)', 1e-4, 1.0),
         Param('trajectory.type', 'sines', 'sines | constant | smooth_square', choices=TRAJECTORY_TYPES),
         Param('trajectory.amplitudes', [0.5, 0.5, 0.5, 0.5], 'sines: amplitudes'),
         Param('trajectory.frequencies', [1.0, 1.6, 2.7, 3.5], 'sines: frequencies (rad/s)'),
@@ -62,6 +64,10 @@ class TrajectoryNode(Node):
         self.period = values['period']
         self.duration = values['duration']
         self.preview = values['preview']
+        if values['publish_period'] > self.preview / 2 and self.mode == 'realtime':
+            raise ParameterError(f"parameter 'publish_period': {values['publish_period']} exceeds "
+                                 f'preview/2 = {self.preview / 2}; samples would arrive late')
+        self.publish_period = values['publish_period']
         self.n = values['order']
         kind = values['trajectory.type']
         cfg = {'type': kind, **{k: values[f'trajectory.{k}'] for k in _KEYS[kind]}}
@@ -89,7 +95,9 @@ class TrajectoryNode(Node):
     def on_start(self) -> None:
         """Realtime: start the timer (and publish the preview window at once)."""
         if self.mode == 'realtime':
-            self.create_timer(self.period, self.on_tick)
+            # Bursts every publish_period instead of a 1 kHz timer: each wake-up of a
+            # process costs ~0.1–0.3 ms of CPU here, and the preview covers the gap.
+            self.create_timer(self.publish_period, self.on_tick)
             self.on_tick()
         else:
             self.publish_until(int(round(self.lockstep_preview / self.period)))
