@@ -147,6 +147,7 @@ class ARCController:
         # Γ and the box as vectors of the back-end (tuples on SCALAR, (q, 1) on ARRAY)
         self._gamma = ops.cvec(config.gamma)
         self._lo, self._hi = ops.cvec(self.lo), ops.cvec(self.hi)
+        self._packed = ops.name != 'scalar'
         self.reset()
 
     @property
@@ -193,7 +194,9 @@ class ARCController:
         for i in range(n - 1):
             s = s + Lam[i] * e[i]
             v = v + Lam[i] * e[i + 1]          # Λ_vᵀ X_e: Λ shifted by one derivative
-        phi = ops.vec((v, *self.regressors(*x[:n]), 1.0 + 0.0 * s))
+        phi = (v, *self.regressors(*x[:n]), 1.0 + 0.0 * s)
+        if self._packed:
+            phi = ops.vec(phi)                               # ARRAY: one (q, N) array
         theta = self.theta
         u_a = ops.neg_dot(theta, phi)                        # −ϑ̂ᵀφ
         u_s1 = -cfg.k_s1 * s

@@ -1,0 +1,146 @@
+"""End-to-end: ``arc-servo run`` starts the graph as processes, records, stops, analyses."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from arc_servo.bag import CONFIG_KEY, read_bag, read_with_mcap  # noqa: E402
+from arc_servo.contract import contract  # noqa: E402
+from arc_servo.figures import FIGURE_NAMES  # noqa: E402
+from arc_servo.scenario import load_scenario  # noqa: E402
+from arc_servo.shm import clean_shm  # noqa: E402
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+NODE_MODULES = ('arc_servo_ros.plant_sim', 'arc_servo_ros.arc_controller', 'arc_servo_ros.trajectory',
+                'arc_servo_ros.recorder')
+
+
+def _graph_processes() -> list[str]:
+    out = []
+    for pid in filter(str.isdigit, os.listdir('/proc')):
+        try:
+            cmd = Path(f'/proc/{pid}/cmdline').read_bytes().replace(b'\0', b' ').decode()
+        except OSError:
+            continue
+        if any(m in cmd for m in NODE_MODULES):
+            out.append(cmd)
+    return out
+
+
+def _run(tmp_path: Path, mode: str, duration: float) -> tuple[subprocess.CompletedProcess[str], Path]:
+    bag = tmp_path / f'bag_{mode}'
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', mode, '--duration',
+                           str(duration), '--bag', str(bag), '--quiet'],
+                          capture_output=True, text=True, env=env, timeout=300)
+    return proc, bag
+
+
+@pytest.mark.parametrize(('mode', 'duration'), [('lockstep', 3.0), ('realtime', 3.0)])
+def test_run_records_bag(tmp_path: Path, mode: str, duration: float) -> None:
+    """Every topic present with its samples, config in the metadata, readable by rosbags and mcap."""
+    before = set(_graph_processes())
+    proc, bag = _run(tmp_path, mode, duration)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    data = read_bag(bag)
+    for topic, fields in contract(2, 2).items():
+        assert topic in data.topics, topic
+        assert data.topics[topic].fields == fields
+    n_state = len(data['/servo/state'])
+    if mode == 'lockstep':
+        for topic in contract(2, 2):
+            # the reference grid runs to t = duration inclusive: one sample more
+            expected = 3001 if topic == '/servo/desired' else 3000
+            assert len(data[topic]) == expected, topic
+        assert data.message_counts['/clock'] == 3000
+    else:
+        # The plant ticks on a wall-clock timer: on this VM some cycles are missed, and the
+        # run reports them; but at least half must run and every one must be answered.
+        assert n_state > 0.5 * duration / 1e-3
+        assert abs(len(data['/servo/command']) - n_state) <= 0.02 * n_state
+        st = data['/servo/state']['t']
+        assert st[0] < 0.01 and st[-1] > duration - 0.05
+    counts = read_with_mcap(bag)
+    for topic in contract(2, 2):
+        assert counts[topic] == len(data[topic])
+    cfg = json.loads(data.custom_data[CONFIG_KEY])
+    expected_cfg = load_scenario('paper').to_dict()
+    expected_cfg['run']['duration'] = duration
+    assert cfg == expected_cfg
+    metrics = json.loads((bag / 'metrics.json').read_text())
+    assert metrics['mode'] == mode and metrics['samples'] > 0
+    assert metrics['e_max_abs'] is not None and np.isfinite(metrics['e_max_abs'])
+    if mode == 'lockstep':
+        assert metrics['e_max_abs'] < 1e-3     # lockstep = offline: 3.7e-4 after 2 s
+    if mode == 'realtime':
+        loop = metrics['loop']
+        assert 0.0 <= loop['on_time_fraction'] <= 1.0
+        assert loop['latency']['median'] is not None and loop['latency']['median'] > 0
+    for name in FIGURE_NAMES:
+        assert (bag / name).is_file(), name
+    # No process and no shared-memory segment outlives the run.
+    assert set(_graph_processes()) <= before
+    assert clean_shm().removed == 0
+
+
+def test_run_rejects_invalid_scenario(tmp_path: Path) -> None:
+    """An invalid field stops the run before any node starts, naming the field."""
+    bag = tmp_path / 'bag'
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'lockstep', '--duration',
+                           '1', '--bag', str(bag), '--quiet', '--set', 'plant.substeps=0'],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode != 0
+    assert 'plant.substeps' in proc.stderr
+
+
+def test_run_refuses_existing_bag(tmp_path: Path) -> None:
+    """An existing bag folder is never overwritten."""
+    bag = tmp_path / 'bag'
+    bag.mkdir()
+    proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--bag', str(bag), '--quiet'],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    assert 'exists' in proc.stderr
+
+
+def test_run_reports_killed_node(tmp_path: Path) -> None:
+    """A node that dies mid-run makes ``arc-servo run`` exit non-zero, naming the node."""
+    import signal
+    import time
+
+    bag = tmp_path / 'bag'
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    before = set(_graph_processes())
+    proc = subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration',
+                             '20', '--bag', str(bag), '--quiet', '--no-figures'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    victim = None
+    deadline = time.monotonic() + 60
+    while victim is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+        for pid in filter(str.isdigit, os.listdir('/proc')):
+            try:
+                cmd = Path(f'/proc/{pid}/cmdline').read_bytes().replace(b'\0', b' ').decode()
+            except OSError:
+                continue
+            if 'arc_servo_ros.arc_controller' in cmd and cmd not in before:
+                victim = int(pid)
+    assert victim is not None, 'controller process never appeared'
+    time.sleep(3.0)                          # mid-run
+    os.kill(victim, signal.SIGKILL)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1, err
+    assert 'arc_controller' in err and 'died' in err
+    assert set(_graph_processes()) <= before
+    assert clean_shm().removed == 0          # the launcher already removed the dead node's segments
