@@ -55,9 +55,11 @@ def bench_single(repeats: int, duration: float) -> None:
     print(f'  real-time factor {rtf:.1f}x   ratio to the {RTF_TARGET:g}x target: {rtf / RTF_TARGET:.2f}')
 
 
-def bench_batch(repeats: int, plants: int, duration: float, full: float) -> None:
-    """Time a batch of plants drawn from the paper's boxes."""
+def bench_batch(repeats: int, plants: int, duration: float, full: float, substeps: int | None = None) -> None:
+    """Time a batch of plants drawn from the paper's boxes (``substeps`` overrides the scenario's)."""
     sc = load_scenario('paper')
+    if substeps is not None:
+        sc = sc.with_overrides(plant={'substeps': substeps})
     params = draw_parameters(sc, plants, np.random.default_rng(SEED))
     simulate_batch(sc, params, duration=0.01)   # warm-up
     steps = int(round(duration / sc.period))
@@ -66,6 +68,7 @@ def bench_batch(repeats: int, plants: int, duration: float, full: float) -> None
         res = simulate_batch(sc, params, duration=duration)
         walls.append(res.wall_time)
         finite = np.isfinite(res.x[-1]).all(axis=0).mean()
+        diverged = np.isfinite(res.extra['diverged_at']).mean()
     wall = statistics.median(walls)
     rate = plants * steps / wall
     print(f'batch: {plants} plants x {duration:g} s ({steps} steps, seed {SEED}), {repeats} repeats, '
@@ -73,7 +76,7 @@ def bench_batch(repeats: int, plants: int, duration: float, full: float) -> None
     print(f'  wall time        median {wall:.2f} s  (all: {", ".join(f"{w:.2f}" for w in walls)})')
     print(f'  plant-steps/s    {rate:.3g}   ratio to the {PLANT_STEPS_TARGET:.0e} target: '
           f'{rate / PLANT_STEPS_TARGET:.3f}')
-    print(f'  plants with a finite final state: {finite:.3f}')
+    print(f'  plants with a finite final state: {finite:.3f}; diverged: {diverged:.3f}')
     if duration != full:
         print(f'  NOTE: measured over {duration:g} s; {plants} x {full:g} s extrapolated linearly: '
               f'{wall * full / duration:.1f} s')
@@ -87,6 +90,9 @@ def main() -> int:
     ap.add_argument('--plants', type=int, default=1000)
     ap.add_argument('--batch-duration', type=float, default=20.0)
     ap.add_argument('--batch-repeats', type=int, default=None, help='default: --repeats')
+    ap.add_argument('--also-substeps', type=int, nargs='*', default=[1],
+                    help='also time the batch with these RK4 substep counts (scenario default '
+                         'unchanged; docs/integration.md: 1 substep is within 4.5e-12 of 256)')
     args = ap.parse_args()
     print(f'python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}, '
           f'affinity {len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else "?"} cpus, '
@@ -94,6 +100,8 @@ def main() -> int:
     t0 = time.perf_counter()
     bench_single(args.repeats, args.duration)
     bench_batch(args.batch_repeats or args.repeats, args.plants, args.batch_duration, 20.0)
+    for n_sub in args.also_substeps:
+        bench_batch(args.batch_repeats or args.repeats, args.plants, args.batch_duration, 20.0, n_sub)
     print(f'total benchmark time {time.perf_counter() - t0:.0f} s')
     return 0
 

@@ -2,7 +2,9 @@
 
 ``ping``: a 1 kHz wall-clock timer publishes (t_send) on /bench/ping and counts whether the
 echo of the previous ping came back before this tick; ``pong`` echoes every message.
-Both use the same executor as the arc_servo nodes (EventsExecutor with spin_once).
+Both use the same executor and QoS as the arc_servo nodes (EventsExecutor with spin_once).
+The round trip ping → pong → ping is what plant_sim measures as state → command latency
+(state out, command back), so the two are compared directly.
 """
 
 from __future__ import annotations
@@ -14,10 +16,7 @@ import time
 import rclpy
 from std_msgs.msg import Float64MultiArray
 
-import os
-from rclpy.qos import QoSProfile, ReliabilityPolicy
-from arc_servo_ros.common import make_executor
-QOS_CONTROL = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT if os.environ.get("ECHO_BE") else ReliabilityPolicy.RELIABLE)
+from arc_servo_ros.common import QOS_CONTROL, make_executor
 
 
 def main() -> int:

@@ -273,7 +273,7 @@ def run_graph(args: argparse.Namespace) -> int:
     data = read_bag(result.bag)
     metrics = metrics_from_bag(data)
     metrics['wall_time'] = result.wall_time
-    metrics['realtime_factor'] = duration / result.wall_time if result.wall_time > 0 else None
+    metrics['real_time_factor'] = duration / result.wall_time if result.wall_time > 0 else None
     metrics['mode'] = args.mode
     metrics['loop'] = loop_stats(data, scenario.period)
     (result.bag / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + '\n')
@@ -305,6 +305,51 @@ def loop_lines(loop: dict[str, Any]) -> list[str]:
         st = loop['stalls']
         lines.append(f'  stalls > {st["threshold"] * 1e3:.0f} ms: {st["count"]}, longest {ms(st["longest"])}')
     return lines
+
+
+def _add_params(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--scenario', default='paper', metavar='NAME|PATH', help='built-in name or YAML file')
+    p.add_argument('--mode', choices=('realtime', 'lockstep'), default='realtime')
+    p.add_argument('--duration', type=float, default=None, metavar='S')
+    p.add_argument('--bag', type=Path, default=Path('bags/manual'), metavar='DIR', help='bag folder for the recorder')
+    p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE')
+    p.add_argument('--out', type=Path, required=True, metavar='FILE', help='params file to write')
+
+
+def run_params(args: argparse.Namespace) -> int:
+    """``arc-servo params``: write the ``--params-file`` of every node for a scenario."""
+    from .scenario import load_scenario  # noqa: PLC0415
+
+    try:
+        from arc_servo_ros.launcher import node_parameters, write_params_file  # noqa: PLC0415
+    except ImportError as exc:
+        print(f'{PROG} params: the ROS workspace is not available ({exc}); source scripts/env.sh', file=sys.stderr)
+        return 2
+    overrides = parse_set(args.overrides)
+    if args.duration is not None:
+        overrides = _merge(overrides, {'run': {'duration': args.duration}})
+    sc = apply_overrides(load_scenario(args.scenario), overrides)
+    write_params_file(node_parameters(sc, args.mode, sc.run.duration, args.bag, 'manual'), args.out)
+    print(f'wrote {args.out} (nodes: plant_sim, arc_controller, trajectory, recorder)')
+    return 0
+
+
+def _add_start(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--delay', type=float, default=0.5, metavar='S', help='t = 0 this many seconds from now')
+    p.add_argument('--wait', type=float, default=2.0, metavar='S',
+                   help='seconds to keep the latched stamp available to late joiners')
+
+
+def run_start(args: argparse.Namespace) -> int:
+    """``arc-servo start``: publish the latched start stamp (t = 0) for nodes started by hand."""
+    try:
+        from arc_servo_ros.launcher import publish_start  # noqa: PLC0415
+    except ImportError as exc:
+        print(f'{PROG} start: the ROS workspace is not available ({exc}); source scripts/env.sh', file=sys.stderr)
+        return 2
+    n = publish_start(args.delay, args.wait)
+    print(f'start stamp published; {n} node(s) subscribed to /servo/start')
+    return 0
 
 
 # --------------------------------------------------------------------------
@@ -346,6 +391,9 @@ SUBCOMMANDS: dict[str, Subcommand] = {
                            _add_simulate, run_simulate),
     'run': Subcommand('run the ROS 2 node graph (separate processes), record an MCAP bag, '
                       'write metrics and figures into it', _add_run, run_graph),
+    'params': Subcommand('write the nodes\' --params-file for a scenario (to start nodes by hand)',
+                         _add_params, run_params),
+    'start': Subcommand('publish the start stamp t = 0 for nodes started by hand', _add_start, run_start),
     'scenarios': Subcommand('list the built-in scenarios', _add_scenarios, run_scenarios),
     'scenario': Subcommand('inspect a scenario (`scenario show NAME`)', _add_scenario, run_scenario),
 }

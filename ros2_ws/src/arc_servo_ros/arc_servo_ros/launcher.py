@@ -262,6 +262,40 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     return result
 
 
+def publish_start(delay: float, linger: float) -> int:
+    """Publish the latched start stamp from a short-lived node (``arc-servo start``).
+
+    Args:
+        delay: t = 0 lies this many seconds after now.
+        linger: Seconds to keep the node alive so late joiners get the latched stamp.
+
+    Returns:
+        How many subscribers /servo/start had.
+    """
+    import rclpy
+    from std_msgs.msg import Int64
+
+    from .common import QOS_LATCHED
+
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    rclpy.init(args=['--ros-args', '--disable-rosout-logs'])
+    try:
+        node = rclpy.create_node('arc_servo_start')
+        pub = node.create_publisher(Int64, TOPIC_START, QOS_LATCHED)
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:      # let discovery find the nodes first
+            rclpy.spin_once(node, timeout_sec=0.05)
+        pub.publish(Int64(data=node.get_clock().now().nanoseconds + int(delay * 1e9)))
+        end = time.monotonic() + linger
+        while time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        count = pub.get_subscription_count()
+        node.destroy_node()
+    finally:
+        rclpy.shutdown()
+    return count
+
+
 def _stop(p: Proc, wait: float) -> int | None:
     """SIGINT, wait, then SIGKILL; return the exit code (None if it had to be killed)."""
     if p.popen.poll() is not None:
