@@ -65,11 +65,13 @@ def test_run_records_bag(tmp_path: Path, mode: str, duration: float) -> None:
         assert data.message_counts['/clock'] == 3000
     else:
         # The plant ticks on a wall-clock timer: on this VM some cycles are missed, and the
-        # run reports them; but at least half must run and every one must be answered.
+        # run reports them; but at least half must run, and nearly every state must be
+        # answered (the controller keeps the 10 newest states: a longer stall of the
+        # controller drops older ones, which are useless by then).
         assert n_state > 0.5 * duration / 1e-3
-        assert abs(len(data['/servo/command']) - n_state) <= 0.02 * n_state
+        assert len(data['/servo/command']) >= 0.9 * n_state
         st = data['/servo/state']['t']
-        assert st[0] < 0.01 and st[-1] > duration - 0.05
+        assert 0.0 <= st[0] < 0.1 and st[-1] > duration - 0.1
     counts = read_with_mcap(bag)
     for topic in contract(2, 2):
         assert counts[topic] == len(data[topic])

@@ -105,11 +105,14 @@ def test_realtime_closed_loop_tracks(ros: None, tmp_path: Path) -> None:
     t = st['t']
     assert t[0] >= 0.0 and t[-1] <= dur
     assert len(st) > 0.5 * dur / 1e-3           # one process: about 80 % of the cycles run
-    e = st['x1'] - np.interp(t, de['t'], de['yd'])
-    after = t >= 1.0
-    # Offline the error after 1 s stays below 1e-3 (4e-4 after 2 s); a realtime loop in one
-    # process with VM stalls of tens of ms must at least stay within 1e-2.
-    assert np.max(np.abs(e[after])) < 1e-2
+    e = np.abs(st['x1'] - np.interp(t, de['t'], de['yd']))[t >= 1.0]
+    # Offline the error after 1 s stays below 1e-3 (4e-4 after 2 s). Here the whole graph
+    # shares one process, and the VM stalls it for up to ~85 ms, during which the plant
+    # runs on with the held command: single samples reach ~1e-2. Typical tracking must
+    # still be at the offline level, and nothing may run away.
+    assert np.median(e) < 1e-3
+    assert np.sqrt(np.mean(e ** 2)) < 3e-3
+    assert np.max(e) < 5e-2
     assert set(contract(2, 2)) <= set(bag.topics)
     assert read_with_mcap(tmp_path / 'bag')[TOPIC_STATE] == len(st)
 
