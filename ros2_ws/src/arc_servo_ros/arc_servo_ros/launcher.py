@@ -7,7 +7,8 @@ There is no ``launch`` package on this platform, so the project launches itself:
 3. starts plant_sim, arc_controller, trajectory and recorder, each in its own process;
 4. waits until every publisher/subscriber pair of the graph is matched, then publishes
    the latched start stamp (t = 0 of the experiment) so that no first sample is lost;
-5. shows progress until plant_sim announces the end of the run;
+5. shows progress until plant_sim announces the end of the run (4 and 5 run in a
+   short-lived monitor process, so the launcher itself maps no DDS shared memory);
 6. stops the loop nodes, then the recorder, with SIGINT, and waits for the bag to close;
 7. exits non-zero naming the node if any died; else writes metrics.json and the figures
    into the bag folder.
@@ -148,6 +149,11 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
            progress: bool = True, timeout: float = 30.0) -> RunResult:
     """Run the node graph once and record it.
 
+    The ROS side of the launcher (waiting for the graph, the start stamp, progress, the end
+    of the run) runs in a short-lived monitor process (:func:`monitor`): this process is no
+    DDS participant, maps no shared-memory segment, and can therefore remove those a
+    killed node leaves behind.
+
     Args:
         sc: Scenario.
         mode: ``realtime`` or ``lockstep``.
@@ -163,11 +169,6 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     Raises:
         LaunchError: A node died, discovery timed out, or a node did not stop.
     """
-    import rclpy
-    from std_msgs.msg import Float64, Int64
-
-    from .common import QOS_CONTROL, QOS_LATCHED
-
     if plant not in PLANTS:
         raise LaunchError(f'unknown plant {plant!r}; choose from {", ".join(PLANTS)}')
     if bag.exists():
@@ -175,7 +176,6 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     bag.parent.mkdir(parents=True, exist_ok=True)
     domain = fresh_domain_id()
     env = graph_env(domain)
-    os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
     work = Path(tempfile.mkdtemp(prefix='arc_servo_run_'))
     params_file = work / 'params.yaml'
     write_params_file(node_parameters(sc, mode, duration, bag, 'node_graph',
@@ -184,73 +184,39 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
                'trajectory': 'arc_servo_ros.trajectory', 'recorder': 'arc_servo_ros.recorder'}
     procs: dict[str, Proc] = {}
     result = RunResult(bag, domain=domain)
-    rclpy.init(args=['--ros-args', '--disable-rosout-logs'],
-               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-    node = rclpy.create_node('arc_servo_launcher')
-    t_wall = time.monotonic()
+    mon = None
     try:
         for name, module in modules.items():
             log = work / f'{name}.log'
-            fh = open(log, 'wb')
-            cmd = [sys.executable, '-m', module, '--ros-args', '--params-file', str(params_file),
-                   '-r', f'__node:={name}']
-            procs[name] = Proc(name, subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
-                                                      start_new_session=True), log)
-        start_pub = node.create_publisher(Int64, TOPIC_START, QOS_LATCHED)
-        state = {'done': False, 't': 0.0}
-        node.create_subscription(Int64, TOPIC_DONE, lambda m: state.update(done=True), QOS_LATCHED)
-        node.create_subscription(Float64, TOPIC_PROGRESS, lambda m: state.update(t=m.data), QOS_CONTROL)
-
-        def check_alive() -> None:
+            with open(log, 'wb') as fh:
+                cmd = [sys.executable, '-m', module, '--ros-args', '--params-file', str(params_file),
+                       '-r', f'__node:={name}']
+                procs[name] = Proc(name, subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
+                                                          start_new_session=True), log)
+        mon = subprocess.Popen([sys.executable, '-m', 'arc_servo_ros.launcher', 'monitor', mode, str(duration),
+                                str(timeout), '1' if progress else '0'], env=env, stdout=subprocess.PIPE,
+                               start_new_session=True)
+        while mon.poll() is None:
             for p in procs.values():
                 rc = p.popen.poll()
                 if rc is not None:
                     raise LaunchError(f'node {p.name} died (exit code {rc}) before the run ended:\n'
                                       f'{p.tail()}')
-
-        # Wait for every publisher/subscriber pair (discovery here can take 2–3 s).
-        deadline = time.monotonic() + timeout
-        exp = expected_endpoints(mode)
-        while True:
-            check_alive()
-            missing = [f'{t} (pub {node.count_publishers(t)}/{np_}, sub {node.count_subscribers(t)}/{ns})'
-                       for t, (np_, ns) in exp.items()
-                       if node.count_publishers(t) < np_ or node.count_subscribers(t) < ns]
-            if not missing:
-                break
-            if time.monotonic() > deadline:
-                raise LaunchError('graph not matched after {:.0f} s: {}'.format(timeout, '; '.join(missing)))
-            rclpy.spin_once(node, timeout_sec=0.05)
-        settle = time.monotonic() + 0.5          # the peers' own matching completes too
-        while time.monotonic() < settle:
-            rclpy.spin_once(node, timeout_sec=0.05)
-        t0 = node.get_clock().now().nanoseconds + (int(0.3e9) if mode == 'realtime' else 0)
-        start_pub.publish(Int64(data=t0))
-        _say(progress, f'[run] graph matched on ROS_DOMAIN_ID={domain}; t = 0 ({mode}, {duration:g} s)')
-        t_start = time.monotonic()
-        limit = duration + 15.0 if mode == 'realtime' else 30.0 + 50.0 * duration
-        last_print = 0.0
-        while not state['done']:
-            check_alive()
-            rclpy.spin_once(node, timeout_sec=0.05)
-            now = time.monotonic()
-            if now - t_start > limit:
-                raise LaunchError(f'run did not finish within {limit:.0f} s (plant_sim never reported done)')
-            if progress and now - last_print >= 1.0:
-                last_print = now
-                _say(progress, f'[run] t = {state["t"]:6.2f} / {duration:g} s   '
-                               f'(wall {now - t_start:5.1f} s)', end='\r')
-        _say(progress, '')
-        result.wall_time = time.monotonic() - t_start
+            time.sleep(0.05)
+        out = mon.stdout.read().decode() if mon.stdout else ''
+        if mon.returncode != 0:
+            raise LaunchError(out.strip() or f'monitor exited with code {mon.returncode}')
+        result.wall_time = float(json.loads(out.strip().splitlines()[-1])['wall_time'])
     finally:
+        if mon is not None and mon.poll() is None:
+            mon.kill()
+            mon.wait()
         # Loop nodes first, then the recorder, so it can drain what they sent last.
         for name in (*LOOP_NODES, 'recorder'):
             if name in procs:
                 result.exit_codes[name] = _stop(procs[name], 15.0 if name == 'recorder' else 5.0)
-        node.destroy_node()
-        rclpy.shutdown()
-        logs = bag / 'logs' if bag.is_dir() else None
-        if logs is not None:
+        if bag.is_dir():
+            logs = bag / 'logs'
             logs.mkdir(exist_ok=True)
             for p in procs.values():
                 if p.log.exists():
@@ -260,6 +226,69 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         detail = '\n'.join(f'--- {k} (exit {v}):\n{procs[k].tail()}' for k, v in bad.items())
         raise LaunchError(f'node(s) {", ".join(bad)} exited abnormally:\n{detail}')
     return result
+
+
+def monitor(mode: str, duration: float, timeout: float, progress: bool) -> int:
+    """The launcher's ROS side, in a process of its own (``python -m arc_servo_ros.launcher monitor``).
+
+    Waits until every publisher/subscriber pair of the graph is matched, publishes the
+    latched start stamp, shows progress, and returns when plant_sim reports the end of the
+    run. Prints ``{"wall_time": …}`` on stdout, or an error message.
+
+    Returns:
+        0 on success, 4 if discovery timed out, 5 if the run did not finish in time.
+    """
+    import rclpy
+    from std_msgs.msg import Float64, Int64
+
+    from .common import QOS_CONTROL, QOS_LATCHED
+
+    rclpy.init(args=['--ros-args', '--disable-rosout-logs'])
+    node = rclpy.create_node('arc_servo_launcher')
+    try:
+        start_pub = node.create_publisher(Int64, TOPIC_START, QOS_LATCHED)
+        state = {'done': False, 't': 0.0}
+        node.create_subscription(Int64, TOPIC_DONE, lambda m: state.update(done=True), QOS_LATCHED)
+        node.create_subscription(Float64, TOPIC_PROGRESS, lambda m: state.update(t=m.data), QOS_CONTROL)
+        # Wait for every publisher/subscriber pair (discovery here can take 2–3 s).
+        deadline = time.monotonic() + timeout
+        exp = expected_endpoints(mode)
+        while True:
+            missing = [f'{t} (pub {node.count_publishers(t)}/{np_}, sub {node.count_subscribers(t)}/{ns})'
+                       for t, (np_, ns) in exp.items()
+                       if node.count_publishers(t) < np_ or node.count_subscribers(t) < ns]
+            if not missing:
+                break
+            if time.monotonic() > deadline:
+                print('graph not matched after {:.0f} s: {}'.format(timeout, '; '.join(missing)), flush=True)
+                return 4
+            rclpy.spin_once(node, timeout_sec=0.05)
+        settle = time.monotonic() + 0.5          # the peers' own matching completes too
+        while time.monotonic() < settle:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        t0 = node.get_clock().now().nanoseconds + (int(0.3e9) if mode == 'realtime' else 0)
+        start_pub.publish(Int64(data=t0))
+        domain = os.environ.get('ROS_DOMAIN_ID')
+        _say(progress, f'[run] graph matched on ROS_DOMAIN_ID={domain}; t = 0 ({mode}, {duration:g} s)')
+        t_start = time.monotonic()
+        limit = duration + 15.0 if mode == 'realtime' else 30.0 + 50.0 * duration
+        last_print = 0.0
+        while not state['done']:
+            rclpy.spin_once(node, timeout_sec=0.05)
+            now = time.monotonic()
+            if now - t_start > limit:
+                print(f'run did not finish within {limit:.0f} s (plant_sim never reported done)', flush=True)
+                return 5
+            if progress and now - last_print >= 1.0:
+                last_print = now
+                _say(progress, f'[run] t = {state["t"]:6.2f} / {duration:g} s   '
+                               f'(wall {now - t_start:5.1f} s)', end='\r')
+        _say(progress, '')
+        print(json.dumps({'wall_time': time.monotonic() - t_start}), flush=True)
+        return 0
+    finally:
+        node.destroy_node()
+        rclpy.shutdown()
 
 
 def publish_start(delay: float, linger: float) -> int:
@@ -312,3 +341,9 @@ def _stop(p: Proc, wait: float) -> int | None:
 def _say(enabled: bool, text: str, end: str = '\n') -> None:
     if enabled:
         print(text, end=end, file=sys.stderr, flush=True)
+
+
+if __name__ == '__main__':
+    if len(sys.argv) == 6 and sys.argv[1] == 'monitor':
+        raise SystemExit(monitor(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5] == '1'))
+    raise SystemExit('usage: python -m arc_servo_ros.launcher monitor MODE DURATION TIMEOUT PROGRESS(0|1)')

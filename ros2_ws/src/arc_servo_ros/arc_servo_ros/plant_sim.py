@@ -91,22 +91,26 @@ class PlantSim(Node):
             self.timer = self.create_timer(self.period, self.on_tick)
 
     def publish_state(self, t: float) -> None:
-        """Publish x(t) (and /clock in lockstep)."""
+        """Publish x(t) (and then /clock in lockstep: the state is on the critical path)."""
+        self.state_msg.data = [t, *self.plant.x]
+        self.pub_state.publish(self.state_msg)
+        self.last_state_t = t
         if self.pub_clock is not None:
             ns = int(round(t * 1e9))
             clock = Clock()
             clock.clock.sec, clock.clock.nanosec = divmod(ns, 1_000_000_000)
             self.pub_clock.publish(clock)
-        self.state_msg.data = [t, *self.plant.x]
-        self.pub_state.publish(self.state_msg)
-        self.last_state_t = t
         if self.k % 100 == 0:
             self.pub_progress.publish(Float64(data=t))
 
-    def publish_truth(self, t: float) -> None:
-        """Publish what acts on the plant from t: u applied, w, d_b, Δ (simulation truth)."""
+    def truth(self, t: float) -> list[float]:
+        """What acts on the plant from t: u applied, w, d_b, Δ (simulation truth)."""
         pl = self.plant
-        self.truth_msg.data = [t, pl.u, pl.w, pl.d_b, pl.disturbance()]
+        return [t, pl.u, pl.w, pl.d_b, pl.disturbance()]
+
+    def publish_truth(self, row: list[float]) -> None:
+        """Publish one truth row."""
+        self.truth_msg.data = row
         self.pub_truth.publish(self.truth_msg)
 
     def finish(self) -> None:
@@ -135,17 +139,18 @@ class PlantSim(Node):
             if abs(t_state - t_k) > 1e-7 * self.period:
                 return                      # not for the current step
             self.plant.apply(u)
-            self.publish_truth(t_k)
+            truth = self.truth(t_k)
             try:
                 self.plant.advance(self.period)
             except (OverflowError, FloatingPointError):
                 self.diverge(t_k)
                 return
             self.k += 1
+            if self.k < self.steps:
+                self.publish_state(self.k * self.period)   # next step first: critical path
+            self.publish_truth(truth)
             if self.k >= self.steps:
                 self.finish()
-            else:
-                self.publish_state(self.k * self.period)
         else:
             self.pending = (u, t_state, self.gate.now())
 
@@ -176,8 +181,8 @@ class PlantSim(Node):
             self.applied_t_state, self.applied_latency = t_state, t_arr - t_state
         if self.k > 0 and not on_time:
             self.late_total += 1
-        self.publish_truth(t)
         self.publish_state(t)
+        self.publish_truth(self.truth(t))
         self.timing_msg.data = [t, dt, on_time, fresh, self.applied_latency, t - self.applied_t_state,
                                 float(self.late_total), float(self.cmd_valid.invalid)]
         self.pub_timing.publish(self.timing_msg)
