@@ -54,7 +54,8 @@ def test_bag_config(run_dir: Path) -> None:
 
 def test_metrics_and_figures(run_dir: Path) -> None:
     m = json.loads((run_dir / 'metrics.json').read_text())
-    assert set(m) == set(METRIC_KEYS)
+    assert set(m) == set(METRIC_KEYS) | {'diverged_at'}   # offline runs also say whether they blew up
+    assert m['diverged_at'] is None
     assert m['samples'] == 2000
     assert set(m['window']) == {'rule', 't_start', 't_end'}
     # window t >= 2 s is empty for a 2 s run: reported, not an error
@@ -93,3 +94,15 @@ def test_scenarios_listing(capsys: pytest.CaptureFixture[str]) -> None:
     import yaml
 
     assert yaml.safe_load(capsys.readouterr().out) == load_scenario('paper').to_dict()
+
+
+def test_literal_remark1_divergence_reported(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """(18) literally at T = 1 ms: exit 3, the record up to the blow-up kept, metrics say when."""
+    out = tmp_path / 'literal'
+    assert main(['simulate', '--scenario', 'paper', '--robust', 'remark1', '--duration', '0.2',
+                 '--out', str(out), '--no-figures']) == 3
+    assert 'DIVERGED' in capsys.readouterr().err
+    metrics = json.loads((out / 'metrics.json').read_text())
+    assert metrics['diverged_at'] is not None and metrics['diverged_at'] < 0.01
+    u = read_bag(out / 'bag')[TOPIC_COMMAND]['u']
+    assert 0 < len(u) < 200 and np.max(np.abs(u)) > 1e12

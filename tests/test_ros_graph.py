@@ -22,7 +22,7 @@ from arc_servo.scenario import load_scenario  # noqa: E402
 from arc_servo.simulate import simulate  # noqa: E402
 
 from arc_servo_ros.arc_controller import ArcControllerNode  # noqa: E402
-from arc_servo_ros.common import ParameterError, make_executor, start_publisher, wall_ns  # noqa: E402
+from arc_servo_ros.common import QOS_REFERENCE, ParameterError, make_executor, start_publisher, wall_ns  # noqa: E402
 from arc_servo_ros.launcher import node_parameters  # noqa: E402
 from arc_servo_ros.plant_sim import PlantSim  # noqa: E402
 from arc_servo_ros.recorder import Recorder  # noqa: E402
@@ -144,7 +144,7 @@ def test_controller_drops_malformed_input(ros: None) -> None:
     ctrl = ArcControllerNode(parameter_overrides=_overrides({'start_immediately': True}))
     pub_node = rclpy.create_node('fuzzer')
     pub_s = pub_node.create_publisher(Float64MultiArray, TOPIC_STATE, 10)
-    pub_d = pub_node.create_publisher(Float64MultiArray, TOPIC_DESIRED, 10)
+    pub_d = pub_node.create_publisher(Float64MultiArray, TOPIC_DESIRED, QOS_REFERENCE)   # as trajectory offers it
     ex = make_executor()
     ex.add_node(ctrl)
     ex.add_node(pub_node)

@@ -178,7 +178,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     Raises:
         ArcServoError: Invalid scenario or override, output bag exists, writing fails.
     """
-    from .errors import BagError, ModelError  # noqa: PLC0415
+    from .errors import BagError  # noqa: PLC0415
     from .metrics import metrics_from_result  # noqa: PLC0415
     from .scenario import load_scenario  # noqa: PLC0415
     from .simbag import write_result_bag  # noqa: PLC0415
@@ -196,19 +196,14 @@ def run_simulate(args: argparse.Namespace) -> int:
     if bag_path.exists():
         if not args.force:
             raise BagError(f'{bag_path} exists already; choose another --out or pass --force to replace it')
-    try:
-        res = simulate(scenario)
-    except (OverflowError, FloatingPointError) as exc:
-        # The float path raises instead of producing inf (e.g. the literal (18) at T = 1 ms).
-        raise ModelError(f'simulation diverged ({type(exc).__name__}: {exc}) with '
-                         f'controller.robust={scenario.controller.robust}, T={scenario.period:g} s; '
-                         'see docs/robust_term.md') from None
+    res = simulate(scenario)
     # Only now touch the output, so a failed run leaves an existing bag in place.
     if bag_path.exists():
         shutil.rmtree(bag_path)
     out.mkdir(parents=True, exist_ok=True)
     write_result_bag(res, bag_path)
     metrics = metrics_from_result(res)
+    metrics['diverged_at'] = res.extra.get('diverged_at')
     (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + '\n')
     figs = []
     if not args.no_figures:
@@ -219,6 +214,11 @@ def run_simulate(args: argparse.Namespace) -> int:
     for line in summary_lines(metrics):
         print(line)
     print(f'wrote {bag_path}, {out / METRICS_FILE}' + (f', {len(figs)} figures' if figs else ''))
+    if res.extra.get('diverged_at') is not None:
+        # The literal (18) at T = 1 ms, for instance: the record up to the blow-up is kept.
+        print(f'{PROG} simulate: the closed loop DIVERGED at t = {res.extra["diverged_at"]:g} s '
+              f'({res.extra["diverged_reason"]}); see docs/robust_term.md', file=sys.stderr)
+        return 3
     return 0
 
 

@@ -52,6 +52,19 @@ class ReferenceBuffer:
         self.t.append(t)
         self.v.append(tuple(values))
 
+    def _taylor(self, idx: int, h: float) -> tuple[float, ...]:
+        """Extrapolate sample ``idx`` by h seconds with its derivatives (the highest held)."""
+        v = self.v[idx]
+        out = []
+        for i in range(self.n + 1):
+            acc, fact = 0.0, 1.0
+            for k in range(self.n + 1 - i):
+                if k:
+                    fact *= k
+                acc += v[i + k] * h ** k / fact
+            out.append(acc)
+        return tuple(out)
+
     def newest(self) -> float:
         """Time of the newest sample (−inf if empty)."""
         return self.t[-1] if self.t else -math.inf
@@ -70,21 +83,13 @@ class ReferenceBuffer:
             return None, False
         ts = self.t
         if t > ts[-1] + tol:
-            # Taylor extrapolation from the newest sample, highest derivative held.
-            v, h = self.v[-1], t - ts[-1]
-            out = []
-            for i in range(self.n + 1):
-                acc, fact = 0.0, 1.0
-                for k in range(self.n + 1 - i):
-                    if k:
-                        fact *= k
-                    acc += v[i + k] * h ** k / fact
-                out.append(acc)
-            return tuple(out), True
+            return self._taylor(-1, t - ts[-1]), True
+        if t < ts[0] - tol:
+            return self._taylor(0, t - ts[0]), True     # older than the buffer holds
         i = bisect_left(ts, t - tol)
         if i >= len(ts):
             i = len(ts) - 1
-        if abs(ts[i] - t) <= tol or i == 0:
+        if abs(ts[i] - t) <= tol:
             return tuple(self.v[i]), False
         t0, t1 = ts[i - 1], ts[i]
         a = (t - t0) / (t1 - t0)
@@ -176,6 +181,9 @@ class ArcControllerNode(Node):
             return                                # no reference yet
         if extrapolated:
             self.desired_late += 1
+            if self.mode == 'lockstep' and self.desired_late == 1:
+                self.get_logger().warning(f'reference for t={t_s} not received; extrapolated '
+                                          '(the run is no longer equal to the offline simulator)')
         out = self.ctrl.step(t_s, state[1:], xd)
         t_cmd = t_s if self.mode == 'lockstep' else self.gate.now()
         self.cmd_msg.data = [t_cmd, out.u, t_s]

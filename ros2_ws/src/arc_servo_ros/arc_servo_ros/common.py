@@ -30,12 +30,15 @@ PLANT_TIMING_FIELDS = ('t', 'dt', 'on_time', 'fresh', 'latency', 'cmd_age', 'lat
 # Control topics: reliable, shallow (a stale sample is useless to a servo loop).
 QOS_CONTROL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
-# The reference is published ahead of time (preview): the queue must hold the whole window.
+# The reference is published ahead of time (preview): the queue must hold the whole window,
+# and a reader that matches late (or restarts) still gets the window already sent.
 QOS_REFERENCE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                           history=HistoryPolicy.KEEP_LAST)
+                           history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Recorder side: deep enough to ride out a VM stall of ~1 s at 1 kHz without loss.
 QOS_RECORD = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE,
                         history=HistoryPolicy.KEEP_LAST)
+QOS_RECORD_LATCHED = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE,
+                                history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Start/done signals are latched so a late joiner still sees them.
 QOS_LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.TRANSIENT_LOCAL)

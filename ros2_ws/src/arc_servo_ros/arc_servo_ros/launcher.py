@@ -65,7 +65,7 @@ def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source:
               'use_sim_time': False}
     traj = {f'trajectory.{k}': v for k, v in d['trajectory'].items()}
     return {
-        'plant_sim': {**common, **flatten(d['plant'], 'plant')},
+        'plant_sim': {**common, **flatten(d['plant'], 'plant'), 'state_subscribers': 2},
         'arc_controller': {**common, 'plant.order': d['plant']['order'],
                            'plant.regressors': d['plant']['regressors'],
                            **flatten(d['bounds'], 'bounds'), **flatten(d['controller'], 'controller')},

@@ -14,6 +14,7 @@ T and moves on: deterministic, and sample for sample the offline simulator.
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 from rclpy.node import Node
@@ -27,7 +28,7 @@ from arc_servo.plant import Plant
 from arc_servo.scenario import PLANT_KEYS, parse_plant_spec, parse_plant_truth
 
 from .common import (PLANT_TIMING_FIELDS, QOS_CONTROL, QOS_LATCHED, TOPIC_DONE, TOPIC_PLANT_TIMING,
-                     TOPIC_PROGRESS,
+                     TOPIC_PROGRESS, Param,
                      StartGate, Validator, declare, multiarray, nest, run_node)
 from .params import common_params, scenario_error, section_params
 
@@ -44,7 +45,14 @@ class PlantSim(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('plant_sim', **kwargs)
-        values = declare(self, common_params() + section_params('plant'))
+        values = declare(self, common_params() + section_params('plant') + [
+            Param('state_subscribers', 1, 'lockstep: readers of /servo/state to wait for before step 0', 0, 100),
+            Param('lockstep_resend', 0.5, 'lockstep: resend the current state after this many seconds '
+                  'without its command (a message lost in the middle)', 0.01, 60.0),
+        ])
+        self.state_subscribers = values['state_subscribers']
+        self.resend_after = values['lockstep_resend']
+        self.resent = 0
         self.mode = values['mode']
         self.period = values['period']
         self.duration = values['duration']
@@ -64,6 +72,7 @@ class PlantSim(Node):
         self.applied_t_state = math.nan
         self.applied_latency = math.nan
         self.last_state_t = math.nan
+        self.sent_at = math.inf
         self.late_total = 0
         self.exit_code = 0
         self.cmd_valid = Validator(self, TOPIC_COMMAND, command_fields())
@@ -86,12 +95,28 @@ class PlantSim(Node):
         """t = 0: publish the first state (lockstep) or start the wall-clock timer."""
         self.get_logger().info(f'start: mode={self.mode}, {self.steps} steps of {self.period} s')
         if self.mode == 'lockstep':
-            self.publish_state(0.0)
+            # Step 0 only once its readers are matched (else the loop would wait forever),
+            # and the current state again if its command has not come back in time.
+            self.timer = self.create_timer(0.01, self.lockstep_watch)
         else:
             self.timer = self.create_timer(self.period, self.on_tick)
 
+    def lockstep_watch(self) -> None:
+        """Lockstep: start step 0 when matched; resend a state whose command got lost."""
+        now = time.monotonic()
+        if self.k == 0 and math.isnan(self.last_state_t):
+            if self.pub_state.get_subscription_count() >= self.state_subscribers:
+                self.publish_state(0.0)
+                self.sent_at = now
+        elif not self.finished_run and now - self.sent_at > self.resend_after:
+            self.resent += 1
+            self.get_logger().warning(f'no command for t={self.last_state_t:.3f} s after '
+                                      f'{self.resend_after} s; resending the state ({self.resent})')
+            self.publish_state(self.last_state_t)
+
     def publish_state(self, t: float) -> None:
         """Publish x(t) (and then /clock in lockstep: the state is on the critical path)."""
+        self.sent_at = time.monotonic()
         self.state_msg.data = [t, *self.plant.x]
         self.pub_state.publish(self.state_msg)
         self.last_state_t = t

@@ -28,7 +28,7 @@ from arc_servo.bag import CONFIG_KEY, SOURCE_KEY, BagWriter
 from arc_servo.contract import (CLOCK_MSGTYPE, MSGTYPE, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED,
                                 TOPIC_DIAGNOSTICS, TOPIC_STATE, TOPIC_TRUTH)
 
-from .common import QOS_RECORD, TOPIC_PLANT_TIMING, Param, ParameterError, declare, run_node, wall_ns
+from .common import QOS_RECORD, QOS_RECORD_LATCHED, TOPIC_PLANT_TIMING, Param, ParameterError, declare, run_node, wall_ns
 
 GRAPH_KEY = 'arc_servo.graph'
 DEFAULT_TOPICS = [TOPIC_DESIRED, TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS, TOPIC_TRUTH,
@@ -82,8 +82,9 @@ class Recorder(Node):
         self.subs = []
         for topic in values['topics']:
             cls = Clock if topic == TOPIC_CLOCK else Float64MultiArray
+            qos = QOS_RECORD_LATCHED if topic == TOPIC_DESIRED else QOS_RECORD   # match the writer's
             self.subs.append((topic, self.create_subscription(cls, topic, self._writer_for(topic),
-                                                              QOS_RECORD, raw=True)))
+                                                              qos, raw=True)))
         self.create_timer(self.flush_period, self._flush)
         self.get_logger().info(f'recording {len(self.counts)} topics to {values["bag"]}')
 
