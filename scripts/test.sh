@@ -15,6 +15,7 @@ INNER='
   if [ "$1" = netns ]; then ip link set lo up || exit 97; fi
   shift
   source scripts/env.sh || exit 98
+  export ARC_SERVO_REQUIRE_ROS=1
   echo "[test] ROS_DOMAIN_ID=$ROS_DOMAIN_ID ROS_AUTOMATIC_DISCOVERY_RANGE=$ROS_AUTOMATIC_DISCOVERY_RANGE RMW_IMPLEMENTATION=$RMW_IMPLEMENTATION"
   exec python -m pytest "$@"
 '

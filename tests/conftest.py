@@ -26,3 +26,18 @@ def _third_order_dict():
 @pytest.fixture
 def third_order_dict():
     return copy.deepcopy(_third_order_dict())
+
+
+def pytest_configure(config):
+    """scripts/test.sh sets ARC_SERVO_REQUIRE_ROS=1: there a missing rclpy or overlay is an error,
+    not a reason to skip the node-graph tests quietly."""
+    import os
+
+    if os.environ.get('ARC_SERVO_REQUIRE_ROS') == '1':
+        import importlib
+
+        for mod in ('rclpy', 'arc_servo_ros'):
+            try:
+                importlib.import_module(mod)
+            except ImportError as exc:
+                raise pytest.UsageError(f'ARC_SERVO_REQUIRE_ROS=1 but {mod} cannot be imported: {exc}') from None

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip('rclpy')
+pytest.importorskip('arc_servo_ros')   # the colcon overlay: source scripts/env.sh
 
 from arc_servo.bag import CONFIG_KEY, read_bag, read_with_mcap  # noqa: E402
 from arc_servo.contract import contract  # noqa: E402

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 rclpy = pytest.importorskip('rclpy')
+pytest.importorskip('arc_servo_ros')   # the colcon overlay: source scripts/env.sh
 
 from rclpy.parameter import Parameter  # noqa: E402
 from std_msgs.msg import Float64MultiArray, Int64, MultiArrayDimension  # noqa: E402

@@ -37,13 +37,16 @@ class SumOfSines:
     offset: float = 0.0
 
     def derivatives(self, t: float, order: int) -> tuple[float, ...]:
-        """k-th derivative: Σ A ωᵏ sin(ω t + φ + kπ/2)."""
-        out = []
-        for k in range(order + 1):
-            v = self.offset if k == 0 else 0.0
-            for a, w, ph in zip(self.amplitudes, self.frequencies, self.phases):
-                v += a * w ** k * math.sin(w * t + ph + k * math.pi / 2)
-            out.append(v)
+        """k-th derivative: Σ A ωᵏ sin(ω t + φ + kπ/2), i.e. A ωᵏ·(sin, cos, −sin, −cos)[k mod 4]."""
+        out = [self.offset] + [0.0] * order
+        for a, w, ph in zip(self.amplitudes, self.frequencies, self.phases):
+            x = w * t + ph
+            sc = (math.sin(x), math.cos(x))
+            g = a
+            for k in range(order + 1):
+                v = sc[k & 1]
+                out[k] += g * (v if k & 2 == 0 else -v)
+                g *= w
         return tuple(out)
 
 
