@@ -2,7 +2,7 @@
 
 Run after ``source scripts/env.sh``::
 
-    python benchmarks/bench_graph.py [--duration 10] [--repeats 3]
+    python benchmarks/bench_graph.py [--duration 10] [--repeats 3] [--rt-priority 50]
 
 Each repeat runs, one after the other (never two timing jobs at once):
 
@@ -39,25 +39,29 @@ def _env() -> dict[str, str]:
     return env
 
 
-def echo(duration: float) -> dict[str, float]:
-    """Bare echo loop: on-time fraction and round-trip latency."""
+def _chrt(prio: int) -> list[str]:
+    return ['chrt', '-f', str(prio)] if prio > 0 else []
+
+
+def echo(duration: float, prio: int) -> dict[str, float]:
+    """Bare echo loop: on-time fraction and round-trip latency (same priority as the graph)."""
     env = _env()
-    pong = subprocess.Popen([sys.executable, str(HERE / 'echo_node.py'), 'pong', str(duration)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    pong = subprocess.Popen([*_chrt(prio), sys.executable, str(HERE / 'echo_node.py'), 'pong', str(duration)],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        out = subprocess.run([sys.executable, str(HERE / 'echo_node.py'), 'ping', str(duration)], env=env,
-                             capture_output=True, text=True, timeout=duration + 60, check=True).stdout
+        out = subprocess.run([*_chrt(prio), sys.executable, str(HERE / 'echo_node.py'), 'ping', str(duration)],
+                             env=env, capture_output=True, text=True, timeout=duration + 60, check=True).stdout
     finally:
         pong.terminate()
         pong.wait(10)
     return json.loads(out.strip().splitlines()[-1])
 
 
-def graph(mode: str, duration: float, work: Path) -> dict[str, object]:
+def graph(mode: str, duration: float, work: Path, prio: int) -> dict[str, object]:
     """One ``arc-servo run``; returns its metrics.json."""
     bag = work / f'{mode}_{time.time_ns()}'
     subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', mode, '--duration', str(duration),
-                    '--bag', str(bag), '--quiet', '--no-figures'], env=_env(), check=True,
+                    '--bag', str(bag), '--quiet', '--no-figures', '--rt-priority', str(prio)], env=_env(), check=True,
                    stdout=subprocess.DEVNULL, timeout=duration * 60 + 120)
     return json.loads((bag / 'metrics.json').read_text())
 
@@ -66,13 +70,16 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--duration', type=float, default=10.0)
     ap.add_argument('--repeats', type=int, default=3)
+    ap.add_argument('--rt-priority', type=int, default=0,
+                    help='SCHED_FIFO priority for the echo processes and the loop nodes (0: normal)')
     args = ap.parse_args()
+    prio = args.rt_priority
     rows = []
     with tempfile.TemporaryDirectory(prefix='bench_graph_') as tmp:
         for r in range(args.repeats):
-            e = echo(args.duration)
-            g = graph('realtime', args.duration, Path(tmp))
-            ls = graph('lockstep', args.duration, Path(tmp))
+            e = echo(args.duration, prio)
+            g = graph('realtime', args.duration, Path(tmp), prio)
+            ls = graph('lockstep', args.duration, Path(tmp), prio)
             loop = g['loop']
             row = {
                 'echo_on_time': e['on_time_fraction'], 'echo_latency_ms': e['latency_median'] * 1e3,
@@ -86,7 +93,8 @@ def main() -> int:
             rows.append(row)
             print(f'repeat {r + 1}: ' + ', '.join(f'{k}={v:.4g}' for k, v in row.items()), flush=True)
     med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
-    print('\nmedians over', len(rows), 'repeats of', args.duration, 's:')
+    print('\nmedians over', len(rows), 'repeats of', args.duration, 's, SCHED_FIFO priority',
+          prio if prio else 'off (normal scheduling)', ':')
     print(f'  bare echo      : on time {med["echo_on_time"]:.4f}, round-trip latency median {med["echo_latency_ms"]:.3f} ms')
     print(f'  realtime graph : on time {med["graph_on_time"]:.4f}, state->command latency median '
           f'{med["graph_latency_ms"]:.3f} ms (p99 {med["graph_latency_p99_ms"]:.3f} ms), '

@@ -236,6 +236,8 @@ def _add_run(p: argparse.ArgumentParser) -> None:
     p.add_argument('--plant', default='sim', help='plant-side node: sim (plant_sim)')
     p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
                    help='override a scenario field (repeatable)')
+    p.add_argument('--rt-priority', type=int, default=0, metavar='N',
+                   help='run plant and controller under SCHED_FIFO priority N (1-99; needs root)')
     p.add_argument('--no-figures', action='store_true', help='skip the figures')
     p.add_argument('--quiet', action='store_true', help='no progress output')
 
@@ -264,7 +266,7 @@ def run_graph(args: argparse.Namespace) -> int:
     bag = args.bag or Path('bags') / f'{scenario.name}_{args.mode}_{_time.strftime("%Y%m%d-%H%M%S")}'
     try:
         result = launch(scenario, mode=args.mode, duration=duration, bag=bag, plant=args.plant,
-                        progress=not args.quiet)
+                        progress=not args.quiet, rt_priority=args.rt_priority)
     except LaunchError as exc:
         print(f'{PROG} run: {exc}', file=sys.stderr)
         return 1

@@ -30,7 +30,7 @@ from arc_servo.controller import ARCController
 from arc_servo.errors import ScenarioError
 from arc_servo.scenario import parse_bounds, parse_controller, parse_plant_spec
 
-from .common import (QOS_CONTROL, QOS_REFERENCE, Param, StartGate, Validator, declare, multiarray, nest, run_node)
+from .common import (QOS_PUBLISH, QOS_CONTROL, QOS_REFERENCE, Param, StartGate, Validator, declare, multiarray, nest, run_node)
 from .params import common_params, scenario_error, section_params
 
 
@@ -134,8 +134,8 @@ class ArcControllerNode(Node):
         self.v_desired = Validator(self, TOPIC_DESIRED, desired_fields(self.n))
         self.cmd_msg = multiarray(command_fields())
         self.diag_msg = multiarray(diagnostics_fields(self.p))
-        self.pub_cmd = self.create_publisher(Float64MultiArray, TOPIC_COMMAND, QOS_CONTROL)
-        self.pub_diag = self.create_publisher(Float64MultiArray, TOPIC_DIAGNOSTICS, QOS_CONTROL)
+        self.pub_cmd = self.create_publisher(Float64MultiArray, TOPIC_COMMAND, QOS_PUBLISH)
+        self.pub_diag = self.create_publisher(Float64MultiArray, TOPIC_DIAGNOSTICS, QOS_PUBLISH)
         self.create_subscription(Float64MultiArray, TOPIC_STATE, self.on_state, QOS_CONTROL)
         self.create_subscription(Float64MultiArray, TOPIC_DESIRED, self.on_desired, QOS_REFERENCE)
         self.gate = StartGate(self, self.on_start, values['start_immediately'])

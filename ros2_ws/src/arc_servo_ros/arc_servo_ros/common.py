@@ -25,10 +25,16 @@ TOPIC_START = '/servo/start'
 TOPIC_DONE = '/servo/done'
 TOPIC_PLANT_TIMING = '/servo/plant/timing'
 TOPIC_PROGRESS = '/servo/plant/progress'
+TOPIC_RECORDER_PROGRESS = '/servo/recorder/progress'
 PLANT_TIMING_FIELDS = ('t', 'dt', 'on_time', 'fresh', 'latency', 'cmd_age', 'late_total', 'invalid_total')
 
-# Control topics: reliable, shallow (a stale sample is useless to a servo loop).
+# Control topics, reader side: reliable, shallow (a stale sample is useless to a servo loop).
 QOS_CONTROL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST)
+# Writer side of every recorded topic: a reliable writer re-sends only what its own history
+# still holds, so it must cover a recorder that is up to ~2 s behind (the readers' depth
+# does not help if the writer has already overwritten the sample).
+QOS_PUBLISH = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
 # The reference is published ahead of time (preview): the queue must hold the whole window,
 # and a reader that matches late (or restarts) still gets the window already sent.

@@ -65,7 +65,8 @@ def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source:
               'use_sim_time': False}
     traj = {f'trajectory.{k}': v for k, v in d['trajectory'].items()}
     return {
-        'plant_sim': {**common, **flatten(d['plant'], 'plant'), 'state_subscribers': 2},
+        'plant_sim': {**common, **flatten(d['plant'], 'plant'), 'state_subscribers': 2,
+                      'recorder_lag': 0.5 if mode == 'lockstep' else 0.0},
         'arc_controller': {**common, 'plant.order': d['plant']['order'],
                            'plant.regressors': d['plant']['regressors'],
                            **flatten(d['bounds'], 'bounds'), **flatten(d['controller'], 'controller')},
@@ -146,7 +147,7 @@ class RunResult:
 
 
 def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 'sim',
-           progress: bool = True, timeout: float = 30.0) -> RunResult:
+           progress: bool = True, timeout: float = 30.0, rt_priority: int = 0) -> RunResult:
     """Run the node graph once and record it.
 
     The ROS side of the launcher (waiting for the graph, the start stamp, progress, the end
@@ -162,12 +163,15 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         plant: Plant-side node (``sim``).
         progress: Print progress to stderr.
         timeout: Seconds allowed for discovery.
+        rt_priority: If > 0, run plant and controller under SCHED_FIFO at this priority
+            (trajectory one below), as a servo loop would be; needs root or CAP_SYS_NICE.
 
     Returns:
         Where the bag is, with exit codes.
 
     Raises:
-        LaunchError: A node died, discovery timed out, or a node did not stop.
+        LaunchError: A node died, discovery timed out, a node did not stop, or the
+            realtime priority could not be set.
     """
     if plant not in PLANTS:
         raise LaunchError(f'unknown plant {plant!r}; choose from {", ".join(PLANTS)}')
@@ -193,6 +197,8 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
                        '-r', f'__node:={name}']
                 procs[name] = Proc(name, subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
                                                           start_new_session=True), log)
+        if rt_priority > 0:
+            _set_rt_priority(procs, rt_priority, mode)
         mon = subprocess.Popen([sys.executable, '-m', 'arc_servo_ros.launcher', 'monitor', mode, str(duration),
                                 str(timeout), '1' if progress else '0'], env=env, stdout=subprocess.PIPE,
                                start_new_session=True)
@@ -226,6 +232,25 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         detail = '\n'.join(f'--- {k} (exit {v}):\n{procs[k].tail()}' for k, v in bad.items())
         raise LaunchError(f'node(s) {", ".join(bad)} exited abnormally:\n{detail}')
     return result
+
+
+def _set_rt_priority(procs: dict[str, Proc], prio: int, mode: str) -> None:
+    """SCHED_FIFO for the loop nodes, set before they start threads (so all inherit it).
+
+    In realtime mode the recorder stays at normal priority: the loop comes first. In
+    lockstep mode nothing is late by definition and the recorder is the bottleneck (the
+    plant waits for it, see ``recorder_lag``), so it gets a FIFO level too.
+    """
+    levels = {'plant_sim': prio, 'arc_controller': prio, 'trajectory': max(prio - 1, 1)}
+    if mode == 'lockstep':
+        levels['recorder'] = max(prio - 2, 1)
+    for name, level in levels.items():
+        pid = procs[name].popen.pid
+        try:
+            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(level))
+        except (PermissionError, OSError) as exc:
+            raise LaunchError(f'cannot give {name} SCHED_FIFO priority {level}: {exc} '
+                              '(needs root or CAP_SYS_NICE; run without --rt-priority)') from None
 
 
 def monitor(mode: str, duration: float, timeout: float, progress: bool) -> int:

@@ -27,8 +27,8 @@ from arc_servo.errors import ScenarioError
 from arc_servo.plant import Plant
 from arc_servo.scenario import PLANT_KEYS, parse_plant_spec, parse_plant_truth
 
-from .common import (PLANT_TIMING_FIELDS, QOS_CONTROL, QOS_LATCHED, TOPIC_DONE, TOPIC_PLANT_TIMING,
-                     TOPIC_PROGRESS, Param,
+from .common import (QOS_PUBLISH, PLANT_TIMING_FIELDS, QOS_CONTROL, QOS_LATCHED, TOPIC_DONE, TOPIC_PLANT_TIMING,
+                     TOPIC_PROGRESS, TOPIC_RECORDER_PROGRESS, Param,
                      StartGate, Validator, declare, multiarray, nest, run_node)
 from .params import common_params, scenario_error, section_params
 
@@ -47,12 +47,17 @@ class PlantSim(Node):
         super().__init__('plant_sim', **kwargs)
         values = declare(self, common_params() + section_params('plant') + [
             Param('state_subscribers', 1, 'lockstep: readers of /servo/state to wait for before step 0', 0, 100),
+            Param('recorder_lag', 0.0, 'lockstep: simulated seconds the plant may run ahead of '
+                  'the recorder (0: do not wait for a recorder)', 0.0, 1e6),
             Param('lockstep_resend', 0.5, 'lockstep: resend the current state after this many seconds '
                   'without its command (a message lost in the middle)', 0.01, 60.0),
         ])
         self.state_subscribers = values['state_subscribers']
         self.resend_after = values['lockstep_resend']
         self.resent = 0
+        self.recorder_lag = values['recorder_lag']
+        self.recorder_t = -math.inf
+        self.held_state: float | None = None
         self.mode = values['mode']
         self.period = values['period']
         self.duration = values['duration']
@@ -79,14 +84,16 @@ class PlantSim(Node):
         self.state_msg = multiarray(state_fields(self.n))
         self.truth_msg = multiarray(truth_fields())
         self.timing_msg = multiarray(PLANT_TIMING_FIELDS)
-        self.pub_state = self.create_publisher(Float64MultiArray, TOPIC_STATE, QOS_CONTROL)
-        self.pub_truth = self.create_publisher(Float64MultiArray, TOPIC_TRUTH, QOS_CONTROL)
-        self.pub_timing = self.create_publisher(Float64MultiArray, TOPIC_PLANT_TIMING, QOS_CONTROL)
+        self.pub_state = self.create_publisher(Float64MultiArray, TOPIC_STATE, QOS_PUBLISH)
+        self.pub_truth = self.create_publisher(Float64MultiArray, TOPIC_TRUTH, QOS_PUBLISH)
+        self.pub_timing = self.create_publisher(Float64MultiArray, TOPIC_PLANT_TIMING, QOS_PUBLISH)
         self.pub_done = self.create_publisher(Int64, TOPIC_DONE, QOS_LATCHED)
         self.pub_progress = self.create_publisher(Float64, TOPIC_PROGRESS, QOS_CONTROL)
-        self.pub_clock = (self.create_publisher(Clock, TOPIC_CLOCK, QOS_CONTROL)
+        self.pub_clock = (self.create_publisher(Clock, TOPIC_CLOCK, QOS_PUBLISH)
                           if self.mode == 'lockstep' else None)
         self.create_subscription(Float64MultiArray, TOPIC_COMMAND, self.on_command, QOS_CONTROL)
+        if self.mode == 'lockstep' and self.recorder_lag > 0:
+            self.create_subscription(Float64, TOPIC_RECORDER_PROGRESS, self.on_recorder, QOS_CONTROL)
         self.timer = None
         self.gate = StartGate(self, self.on_start, values['start_immediately'])
 
@@ -101,6 +108,13 @@ class PlantSim(Node):
         else:
             self.timer = self.create_timer(self.period, self.on_tick)
 
+    def on_recorder(self, msg: Float64) -> None:
+        """Lockstep flow control: release a held step once the recorder is close enough."""
+        self.recorder_t = max(self.recorder_t, msg.data)
+        if self.held_state is not None and self.held_state - self.recorder_t <= self.recorder_lag:
+            t, self.held_state = self.held_state, None
+            self.publish_state(t)
+
     def lockstep_watch(self) -> None:
         """Lockstep: start step 0 when matched; resend a state whose command got lost."""
         now = time.monotonic()
@@ -108,7 +122,7 @@ class PlantSim(Node):
             if self.pub_state.get_subscription_count() >= self.state_subscribers:
                 self.publish_state(0.0)
                 self.sent_at = now
-        elif not self.finished_run and now - self.sent_at > self.resend_after:
+        elif self.held_state is None and not self.finished_run and now - self.sent_at > self.resend_after:
             self.resent += 1
             self.get_logger().warning(f'no command for t={self.last_state_t:.3f} s after '
                                       f'{self.resend_after} s; resending the state ({self.resent})')
@@ -172,7 +186,11 @@ class PlantSim(Node):
                 return
             self.k += 1
             if self.k < self.steps:
-                self.publish_state(self.k * self.period)   # next step first: critical path
+                t_next = self.k * self.period
+                if self.recorder_lag > 0 and t_next - self.recorder_t > self.recorder_lag:
+                    self.held_state = t_next          # flow control: let the recorder catch up
+                else:
+                    self.publish_state(t_next)        # next step first: critical path
             self.publish_truth(truth)
             if self.k >= self.steps:
                 self.finish()

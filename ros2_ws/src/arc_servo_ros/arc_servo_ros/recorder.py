@@ -10,8 +10,12 @@ As a process of its own (``main``), the recorder does not wake up for every mess
 takes whatever is queued every ``poll_period`` (the subscriptions' queues hold 2000
 samples per topic). On this machine each wake-up of an rclpy process costs 0.1–0.3 ms of
 CPU, and six topics at 1 kHz would otherwise keep a whole core busy beside the loop.
-Gaps in the publishers' sequence numbers are counted as lost messages. Inside a shared
-executor (tests), the subscriptions' callbacks write the messages instead.
+Gaps in the publishers' sequence numbers are counted as lost messages, and the total goes
+into custom_data (``arc_servo.recorder_lost``) when the bag closes. After each take the
+recorder publishes the t of the newest state it has written on /servo/recorder/progress:
+in lockstep mode plant_sim does not run more than ``recorder_lag`` seconds of simulated
+time ahead of it, so a loop faster than the recorder cannot overflow its queues. Inside a
+shared executor (tests), the subscriptions' callbacks write the messages instead.
 """
 
 from __future__ import annotations
@@ -22,15 +26,16 @@ from typing import Any
 
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray
 
-from arc_servo.bag import CONFIG_KEY, SOURCE_KEY, BagWriter
+from arc_servo.bag import CONFIG_KEY, SOURCE_KEY, BagWriter, decode_multiarray
 from arc_servo.contract import (CLOCK_MSGTYPE, MSGTYPE, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED,
                                 TOPIC_DIAGNOSTICS, TOPIC_STATE, TOPIC_TRUTH)
 
-from .common import QOS_RECORD, QOS_RECORD_LATCHED, TOPIC_PLANT_TIMING, Param, ParameterError, declare, run_node, wall_ns
+from .common import QOS_CONTROL, QOS_RECORD, QOS_RECORD_LATCHED, TOPIC_PLANT_TIMING, TOPIC_RECORDER_PROGRESS, Param, ParameterError, declare, run_node, wall_ns
 
 GRAPH_KEY = 'arc_servo.graph'
+LOST_KEY = 'arc_servo.recorder_lost'
 DEFAULT_TOPICS = [TOPIC_DESIRED, TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS, TOPIC_TRUTH,
                   TOPIC_PLANT_TIMING, TOPIC_CLOCK]
 
@@ -86,6 +91,8 @@ class Recorder(Node):
             self.subs.append((topic, self.create_subscription(cls, topic, self._writer_for(topic),
                                                               qos, raw=True)))
         self.create_timer(self.flush_period, self._flush)
+        self.pub_progress = self.create_publisher(Float64, TOPIC_RECORDER_PROGRESS, QOS_CONTROL)
+        self.state_t = -1.0
         self.get_logger().info(f'recording {len(self.counts)} topics to {values["bag"]}')
 
     def _writer_for(self, topic: str) -> Any:
@@ -96,11 +103,15 @@ class Recorder(Node):
             write(topic, wall_ns(self), raw)
             counts[topic] += 1
             self.last_rx = time.monotonic()
+            if topic == TOPIC_STATE:
+                self.state_t = float(decode_multiarray(raw)[1][0])
+                self.pub_progress.publish(Float64(data=self.state_t))
         return on_msg
 
     def poll(self) -> int:
         """Take and write every queued message; returns how many."""
         n = 0
+        last = None
         write = self.writer.write_raw
         for topic, sub in self.subs:
             with sub.handle:
@@ -113,6 +124,11 @@ class Recorder(Node):
                     self.counts[topic] += 1
                     self._check_seq(topic, info)
                     n += 1
+                    last = raw
+            if topic == TOPIC_STATE and n and last is not None:
+                self.state_t = float(decode_multiarray(last)[1][0])
+                self.pub_progress.publish(Float64(data=self.state_t))
+            last = None
         if n:
             self.last_rx = time.monotonic()
         return n
@@ -158,6 +174,7 @@ class Recorder(Node):
         """Close the bag (writes the MCAP summary and metadata.yaml)."""
         if not self.closed:
             self.closed = True
+            self.writer.set_custom_data(LOST_KEY, str(sum(self.lost.values())))
             self.writer.close()
             total = sum(self.counts.values())
             self.get_logger().info(f'bag closed: {total} messages ({self.counts}); '
