@@ -12,7 +12,10 @@ source scripts/env.sh
 modes=(lockstep realtime)
 if [ $# -gt 0 ] && { [ "$1" = realtime ] || [ "$1" = lockstep ]; }; then modes=("$1"); shift; fi
 stamp="$(date +%Y%m%d-%H%M%S)"
+# A servo loop runs at realtime priority where it may (root or CAP_SYS_NICE).
+prio=()
+if chrt -f 1 true 2>/dev/null; then prio=(--rt-priority 50); fi
 for mode in "${modes[@]}"; do
   echo "=== paper scenario, node graph, $mode ==="
-  arc-servo run --mode "$mode" --scenario paper --bag "bags/paper_${mode}_${stamp}" "$@"
+  arc-servo run --mode "$mode" --scenario paper --bag "bags/paper_${mode}_${stamp}" "${prio[@]}" "$@"
 done

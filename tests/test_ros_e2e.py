@@ -38,26 +38,34 @@ def _graph_processes() -> list[str]:
     return out
 
 
-def _run(tmp_path: Path, mode: str, duration: float) -> tuple[subprocess.CompletedProcess[str], Path]:
+def _run(tmp_path: Path, mode: str, duration: float, prio: int) -> tuple[subprocess.CompletedProcess[str], Path]:
     bag = tmp_path / f'bag_{mode}'
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', mode, '--duration',
-                           str(duration), '--bag', str(bag), '--quiet'],
+                           str(duration), '--bag', str(bag), '--quiet', '--rt-priority', str(prio)],
                           capture_output=True, text=True, env=env, timeout=300)
     return proc, bag
 
 
-@pytest.mark.parametrize(('mode', 'duration'), [('lockstep', 3.0), ('realtime', 3.0)])
-def test_run_records_bag(tmp_path: Path, mode: str, duration: float) -> None:
+def _can_fifo() -> bool:
+    return subprocess.run(['chrt', '-f', '1', 'true'], capture_output=True).returncode == 0
+
+
+@pytest.mark.parametrize(('mode', 'duration', 'prio'), [('lockstep', 3.0, 0), ('realtime', 3.0, 0),
+                                                        ('lockstep', 3.0, 50), ('realtime', 3.0, 50)])
+def test_run_records_bag(tmp_path: Path, mode: str, duration: float, prio: int) -> None:
     """Every topic present with its samples, config in the metadata, readable by rosbags and mcap."""
+    if prio and not _can_fifo():
+        pytest.skip('SCHED_FIFO not permitted here (needs root or CAP_SYS_NICE)')
     before = set(_graph_processes())
-    proc, bag = _run(tmp_path, mode, duration)
+    proc, bag = _run(tmp_path, mode, duration, prio)
     assert proc.returncode == 0, proc.stderr + proc.stdout
     data = read_bag(bag)
     for topic, fields in contract(2, 2).items():
         assert topic in data.topics, topic
         assert data.topics[topic].fields == fields
     n_state = len(data['/servo/state'])
+    assert np.all(np.diff(data['/servo/state'].sorted_by('t')['t']) > 0)
     if mode == 'lockstep':
         for topic in contract(2, 2):
             # the reference grid runs to t = duration inclusive: one sample more
@@ -76,6 +84,7 @@ def test_run_records_bag(tmp_path: Path, mode: str, duration: float) -> None:
     counts = read_with_mcap(bag)
     for topic in contract(2, 2):
         assert counts[topic] == len(data[topic])
+    assert data.custom_data['arc_servo.recorder_lost'] == '0'     # no sequence gap on any topic
     cfg = json.loads(data.custom_data[CONFIG_KEY])
     expected_cfg = load_scenario('paper').to_dict()
     expected_cfg['run']['duration'] = duration

@@ -748,6 +748,15 @@ class TopicSeries:
             msg = f'No field {name!r}; fields are {self.fields}.'
             raise KeyError(msg) from None
 
+    def sorted_by(self, name: str) -> TopicSeries:
+        """The same messages ordered by a field (e.g. ``t``) instead of by log time.
+
+        A reliable transport repairs a lost sample by sending it again, so it can be logged
+        after newer ones; analysis orders by the time the sample describes.
+        """
+        order = np.argsort(self[name], kind='stable')
+        return TopicSeries(self.fields, self.log_time_ns[order], self.data[order])
+
 
 @dataclass(frozen=True)
 class BagData:

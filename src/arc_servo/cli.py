@@ -278,6 +278,8 @@ def run_graph(args: argparse.Namespace) -> int:
     metrics['real_time_factor'] = duration / result.wall_time if result.wall_time > 0 else None
     metrics['mode'] = args.mode
     metrics['loop'] = loop_stats(data, scenario.period)
+    lost = data.custom_data.get('arc_servo.recorder_lost')
+    metrics['recorder_lost'] = None if lost is None else int(lost)
     (result.bag / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + '\n')
     figs = []
     if not args.no_figures:
@@ -289,6 +291,8 @@ def run_graph(args: argparse.Namespace) -> int:
         print(line)
     for line in loop_lines(metrics['loop']):
         print(line)
+    if metrics['recorder_lost']:
+        print(f'  WARNING: the recorder lost {metrics["recorder_lost"]} messages (sequence gaps)')
     print(f'wrote {result.bag / METRICS_FILE}' + (f', {len(figs)} figures' if figs else ''))
     return 0
 

@@ -325,7 +325,8 @@ def series_from_bag(bag: BagData) -> RunSeries:
         raise BagError(f'{bag.path}: no run configuration in custom_data, cannot compute metrics')
     cfg = bag.config
     try:
-        st, de, co, di = (bag[x] for x in (TOPIC_STATE, TOPIC_DESIRED, TOPIC_COMMAND, TOPIC_DIAGNOSTICS))
+        st, de, di = (bag[x].sorted_by('t') for x in (TOPIC_STATE, TOPIC_DESIRED, TOPIC_DIAGNOSTICS))
+        co = bag[TOPIC_COMMAND].sorted_by('t_state')
     except KeyError as exc:
         raise BagError(f'{bag.path}: {exc.args[0]}') from None
     q = len(cfg['controller']['theta0'])
@@ -333,8 +334,10 @@ def series_from_bag(bag: BagData) -> RunSeries:
     # A realtime run may have state samples the controller never answered (before the
     # first reference, or lost): keep the samples that have a command and diagnostics.
     keep = (_matches(st['t'], co['t_state']) & _matches(st['t'], di['t']))
-    if TOPIC_TRUTH in bag.topics and len(bag.topics[TOPIC_TRUTH]):
-        keep &= _matches(st['t'], bag[TOPIC_TRUTH]['t'])
+    has_truth = TOPIC_TRUTH in bag.topics and len(bag.topics[TOPIC_TRUTH]) > 0
+    tr = bag[TOPIC_TRUTH].sorted_by('t') if has_truth else None
+    if tr is not None:
+        keep &= _matches(st['t'], tr['t'])
     if not keep.any():
         raise BagError(f'{bag.path}: no state sample has a command, diagnostics and truth sample')
     t = st['t'][keep]
@@ -347,8 +350,7 @@ def series_from_bag(bag: BagData) -> RunSeries:
     theta = np.column_stack([di[f'theta{i}'][i_di] for i in range(1, q + 1)])
     x = np.column_stack([st[f'x{i}'][keep] for i in range(1, n + 1)])
     u_app = w = th_true = None
-    if TOPIC_TRUTH in bag.topics and len(bag.topics[TOPIC_TRUTH]):
-        tr = bag[TOPIC_TRUTH]
+    if tr is not None:
         i_tr = _aligned(t, tr['t'], TOPIC_TRUTH)
         u_app, w = tr['u_applied'][i_tr], tr['w'][i_tr]
         th_true = theta_true_from_config(cfg)

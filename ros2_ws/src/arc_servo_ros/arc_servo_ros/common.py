@@ -32,18 +32,18 @@ PLANT_TIMING_FIELDS = ('t', 'dt', 'on_time', 'fresh', 'latency', 'cmd_age', 'lat
 QOS_CONTROL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
 # Writer side of every recorded topic: a reliable writer re-sends only what its own history
-# still holds, so it must cover a recorder that is up to ~2 s behind (the readers' depth
+# still holds, so it must cover a recorder that is up to ~5 s behind (the readers' depth
 # does not help if the writer has already overwritten the sample).
-QOS_PUBLISH = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE,
+QOS_PUBLISH = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
 # The reference is published ahead of time (preview): the queue must hold the whole window,
 # and a reader that matches late (or restarts) still gets the window already sent.
 QOS_REFERENCE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                            history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Recorder side: deep enough to ride out a VM stall of ~1 s at 1 kHz without loss.
-QOS_RECORD = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE,
+QOS_RECORD = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,
                         history=HistoryPolicy.KEEP_LAST)
-QOS_RECORD_LATCHED = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE,
+QOS_RECORD_LATCHED = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,
                                 history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Start/done signals are latched so a late joiner still sees them.
 QOS_LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,

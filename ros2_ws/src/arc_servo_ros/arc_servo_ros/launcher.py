@@ -198,7 +198,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
                 procs[name] = Proc(name, subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
                                                           start_new_session=True), log)
         if rt_priority > 0:
-            _set_rt_priority(procs, rt_priority, mode)
+            _set_rt_priority(procs, rt_priority)
         mon = subprocess.Popen([sys.executable, '-m', 'arc_servo_ros.launcher', 'monitor', mode, str(duration),
                                 str(timeout), '1' if progress else '0'], env=env, stdout=subprocess.PIPE,
                                start_new_session=True)
@@ -234,16 +234,16 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     return result
 
 
-def _set_rt_priority(procs: dict[str, Proc], prio: int, mode: str) -> None:
-    """SCHED_FIFO for the loop nodes, set before they start threads (so all inherit it).
+def _set_rt_priority(procs: dict[str, Proc], prio: int) -> None:
+    """SCHED_FIFO for the graph's nodes, set before they start threads (so all inherit it).
 
-    In realtime mode the recorder stays at normal priority: the loop comes first. In
-    lockstep mode nothing is late by definition and the recorder is the bottleneck (the
-    plant waits for it, see ``recorder_lag``), so it gets a FIFO level too.
+    The recorder gets a FIFO level too, below the loop's: at normal priority the FIFO
+    loop starves it for seconds on two cores, and its queues then overflow (seen: the
+    first 2 s of a realtime run missing). In lockstep mode it is the bottleneck anyway
+    (the plant waits for it, see ``recorder_lag``).
     """
-    levels = {'plant_sim': prio, 'arc_controller': prio, 'trajectory': max(prio - 1, 1)}
-    if mode == 'lockstep':
-        levels['recorder'] = max(prio - 2, 1)
+    levels = {'plant_sim': prio, 'arc_controller': prio, 'trajectory': max(prio - 1, 1),
+              'recorder': max(prio - 2, 1)}
     for name, level in levels.items():
         pid = procs[name].popen.pid
         try:

@@ -79,7 +79,7 @@ class Recorder(Node):
             raise ParameterError(f"parameter 'bag': {exc}") from None
         self.counts = {t: 0 for t in values['topics']}
         self.lost = {t: 0 for t in values['topics']}
-        self._seq: dict[tuple[str, bytes], int] = {}
+        self._seq: dict[tuple[str, bytes], tuple[int, int]] = {}   # (highest seq, received)
         self.last_rx = time.monotonic()
         self.closed = False
         self.flush_period = values['flush_period']
@@ -103,7 +103,7 @@ class Recorder(Node):
             write(topic, wall_ns(self), raw)
             counts[topic] += 1
             self.last_rx = time.monotonic()
-            if topic == TOPIC_STATE:
+            if topic == TOPIC_STATE:   # (no message info here: loss is counted in poll() only)
                 self.state_t = float(decode_multiarray(raw)[1][0])
                 self.pub_progress.publish(Float64(data=self.state_t))
         return on_msg
@@ -134,15 +134,19 @@ class Recorder(Node):
         return n
 
     def _check_seq(self, topic: str, info: dict[str, Any]) -> None:
-        """Count gaps in a publisher's sequence numbers as lost messages."""
+        """Track each publisher's sequence numbers: lost = highest seen − received.
+
+        A writer numbers its samples 1, 2, …; samples repaired late by the reliable
+        protocol arrive out of order but are not lost, while samples the writer's history
+        no longer held (or sent before this reader matched) never arrive at all.
+        """
         seq = info.get('publication_sequence_number')
         if seq is None:
             return
         key = (topic, bytes(info['publisher_gid']['data']))
-        prev = self._seq.get(key)
-        if prev is not None and seq > prev + 1:
-            self.lost[topic] += seq - prev - 1
-        self._seq[key] = seq
+        top, got = self._seq.get(key, (0, 0))
+        self._seq[key] = (max(top, seq), got + 1)
+        self.lost[topic] = sum(max(t - g, 0) for (tp, _), (t, g) in self._seq.items() if tp == topic)
 
     def spin_polling(self, stop: Any) -> None:
         """Process mode: take queued messages every ``poll_period`` until ``stop()``, then drain."""
