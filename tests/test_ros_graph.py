@@ -86,14 +86,21 @@ def test_lockstep_equals_offline(ros: None, tmp_path: Path) -> None:
     bag = read_bag(tmp_path / 'bag')
     ref = simulate(load_scenario('paper'), duration=dur)
     st, cm, dg = bag['/servo/state'], bag['/servo/command'], bag['/servo/controller/diagnostics']
-    assert len(st) == len(cm) == len(dg) == len(ref.t) == 1500
-    assert np.max(np.abs(st['t'] - ref.t)) <= 1e-12
-    assert np.max(np.abs(st.data[:, 1:] - ref.x)) <= 1e-9
-    assert np.max(np.abs(cm['u'] - ref.u)) <= 1e-9
+    tr, de = bag['/servo/plant/truth'], bag['/servo/desired']
+    assert len(st) == len(cm) == len(dg) == len(tr) == len(ref.t) == 1500
+    assert len(de) == 1501                       # the reference grid includes t = duration
+    # The same library calls in the same order: equal to the last bit, not just to 1e-9.
+    assert np.array_equal(st['t'], ref.t)
+    assert np.array_equal(st.data[:, 1:], ref.x)
+    assert np.array_equal(cm['u'], ref.u) and np.array_equal(cm['t_state'], ref.t)
+    for name in ('s', 'u_a', 'u_s1', 'u_s2', 'envelope'):
+        assert np.array_equal(dg[name], getattr(ref, name)), name
     theta = np.column_stack([dg[f'theta{i}'] for i in range(1, 5)])
-    assert np.max(np.abs(theta - ref.theta)) <= 1e-9
-    tr = bag['/servo/plant/truth']
-    assert np.max(np.abs(tr['w'] - ref.w)) <= 1e-9
+    assert np.array_equal(theta, ref.theta)
+    for name in ('w', 'd_b', 'Delta'):
+        assert np.array_equal(tr[name], getattr(ref, name)), name
+    assert np.array_equal(tr['u_applied'], ref.u)
+    assert np.array_equal(de.data[:-1, 1:], ref.xd)
 
 
 def test_realtime_closed_loop_tracks(ros: None, tmp_path: Path) -> None:
@@ -179,3 +186,14 @@ def test_controller_drops_malformed_input(ros: None) -> None:
     assert all(math.isfinite(v) for v in ctrl.ctrl.theta)
     ctrl.destroy_node()
     pub_node.destroy_node()
+
+
+def test_controller_survives_extreme_state(ros: None) -> None:
+    """A finite state that overflows a regressor (exp(-x1), x1 = -800) costs one command, not the node."""
+    ctrl = ArcControllerNode(parameter_overrides=_overrides({'start_immediately': True}))
+    ctrl.refs.add(0.0, (0.0, 4.4, 0.0))
+    ctrl.compute((0.0, -800.0, 0.0))
+    assert ctrl.failed == 1 and ctrl.computed == 0
+    ctrl.compute((0.001, 0.1, 1.0))
+    assert ctrl.computed == 1
+    ctrl.destroy_node()

@@ -22,13 +22,14 @@ def test_simulate_remark1_stops_at_divergence_and_truncates():
         r = simulate(sc, 0.2)
     t_div = r.extra['diverged_at']
     assert t_div is not None and 0.0 < t_div < 0.2
-    assert 'u' in r.extra['diverged_reason'] or 'Error' in r.extra['diverged_reason']
+    # at T = 1 ms the second command is already |u| ~ 3e20: caught on u, before the plant
+    assert r.extra['diverged_reason'].startswith('|u|')
     K = len(r.t)
     assert K < int(round(0.2 / sc.period))
     # truncated consistently; the first diverged sample is kept (it shows the blow-up)
     for name in ('x', 'u', 's', 'theta', 'phi', 'w', 'd_b', 'Delta', 'in_gap', 'xd', 'envelope'):
         assert len(getattr(r, name)) == K, name
-    assert r.t[-1] == pytest.approx(t_div) or r.t[-1] + sc.period == pytest.approx(t_div)
+    assert r.t[-1] == pytest.approx(t_div)
     assert np.all(np.isfinite(r.u[:-1])) and np.all(np.abs(r.u[:-1]) <= DIVERGENCE_LIMIT)
     assert (not np.isfinite(r.u[-1])) or abs(r.u[-1]) > DIVERGENCE_LIMIT or np.abs(r.x[-1]).max() > 1e3
 

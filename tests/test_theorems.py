@@ -217,17 +217,10 @@ def test_paper_estimates_stay_in_omega(paper):
 def test_paper_literal_remark1_diverges_at_1ms():
     """(18) with the paper's bounds gives k2 ~ 1e6 >> 2/(T (mb)_max): the sampled loop blows up."""
     sc = load_scenario('paper').with_overrides(controller={'robust': 'remark1'})
-    diverged = False
-    with warnings.catch_warnings(), np.errstate(all='ignore'):
-        warnings.simplefilter('ignore')
-        try:
-            r = simulate(sc, 0.1)
-        except (OverflowError, FloatingPointError, ValueError, ZeroDivisionError):
-            diverged = True
-        else:
-            s = r.s
-            diverged = (not np.all(np.isfinite(s))) or np.abs(s).max() > 1e3
-    assert diverged
+    r = simulate(sc, 0.1)
+    # simulate stops at the first diverged sample and says when: within two samples here
+    assert r.extra['diverged_at'] is not None and r.extra['diverged_at'] <= 2 * sc.period
+    assert np.abs(r.u).max() > 1e12 and np.abs(r.s).max() > 1e3
 
 
 # ------------------------------------------------------------------ the law (10)-(14) itself

@@ -72,6 +72,14 @@ def play(w_prev: Any, u: Any, m: Any, B_r: Any, B_l: Any, ops: Ops = SCALAR) -> 
     return ops.clip(w_prev, m * (u - B_r), m * (u - B_l))
 
 
+def gap_mask(w: Any, u: Any, m: Any, B_r: Any, B_l: Any, tol: float = 1e-12) -> Any:
+    """Whether w lies strictly inside the band between the lines at u (u traversing the gap).
+
+    Works on floats and arrays alike.
+    """
+    return (w > m * (u - B_r) + tol) & (w < m * (u - B_l) - tol)
+
+
 def model_error(w: Any, u: Any, m: Any) -> Any:
     """Return d_b = w − m u, the model error of the linear description (3)–(4)."""
     return w - m * u
@@ -156,4 +164,4 @@ class Backlash:
     def in_gap(self, tol: float = 1e-12) -> bool:
         """Return whether w is strictly between the lines (the input is inside the gap)."""
         p = self.params
-        return p.lower(self.u) + tol < self.w < p.upper(self.u) - tol
+        return bool(gap_mask(self.w, self.u, p.m, p.B_r, p.B_l, tol))

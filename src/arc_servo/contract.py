@@ -71,6 +71,14 @@ TOPIC_CLOCK = '/clock'
 SEPARATOR = ','
 """Separator of the field names in ``layout.dim[0].label``."""
 
+ABSURD = 1e12
+"""Largest magnitude a field may have: a subscriber drops a message with a larger (or
+non-finite) value, and the simulator calls a run diverged past it."""
+
+TOPIC_PLANT_TIMING = '/servo/plant/timing'
+PLANT_TIMING_FIELDS = ('t', 'dt', 'on_time', 'fresh', 'latency', 'cmd_age', 'late_total', 'invalid_total')
+"""Cycle timing of a realtime plant_sim (see :mod:`arc_servo.loopstats`); not required of a driver."""
+
 
 def _check_order(name: str, value: int, minimum: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:

@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 
 from .bag import BagData
-from .contract import TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_STATE, TOPIC_TRUTH
+from .contract import (TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_PLANT_TIMING, TOPIC_STATE,
+                       TOPIC_TRUTH)
 
-TOPIC_PLANT_TIMING = '/servo/plant/timing'
 STALL_THRESHOLD = 0.002     # s: a cycle this late counts as a stall of the process
 
 

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
+from .backlash import gap_mask
 from .bounds import midpoint_d_c, theta_true
 from .contract import TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_STATE, TOPIC_TRUTH
 from .errors import BagError
@@ -149,8 +150,7 @@ def in_gap(u: np.ndarray, w: np.ndarray, backlash: Mapping[str, float], tol: flo
     Returns:
         Boolean array.
     """
-    m, B_r, B_l = backlash['m'], backlash['B_r'], backlash['B_l']
-    return (w > m * (u - B_r) + tol) & (w < m * (u - B_l) - tol)
+    return gap_mask(w, u, backlash['m'], backlash['B_r'], backlash['B_l'], tol)
 
 
 def _num(v: Any) -> float | None:

@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
-from .backlash import BacklashParams, model_error, play
+from .backlash import BacklashParams, gap_mask, model_error, play
 from .errors import ModelError
 from .expressions import _CONSTANTS, compile_function, parse, state_names
 from .ops import SCALAR, Ops
@@ -360,10 +360,4 @@ class Plant:
         """Whether w lies strictly inside the backlash band (u traversing the gap)."""
         return gap_mask(self.w, self.u, self.m, self.B_r, self.B_l, tol)
 
-
-def gap_mask(w: Any, u: Any, m: Any, B_r: Any, B_l: Any, tol: float = 1e-12) -> Any:
-    """Whether w lies strictly inside the band between the lines at u (floats or arrays)."""
-    lo = m * (u - B_r)
-    hi = m * (u - B_l)
-    return (w > lo + tol) & (w < hi - tol)
 

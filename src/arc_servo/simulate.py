@@ -31,14 +31,17 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .bounds import midpoint_d_c
+from .bounds import midpoint_d_c, theta_true
+from .contract import ABSURD
+from .errors import ModelError
 from .controller import ARCController
 from .ops import ARRAY, SCALAR, Ops
 from .backlash import model_error
-from .plant import Plant, gap_mask
+from .backlash import gap_mask
+from .plant import Plant
 from .scenario import Scenario
 
-DIVERGENCE_LIMIT = 1e12
+DIVERGENCE_LIMIT = ABSURD
 """|x_i| or |u| above this (or non-finite) counts as divergence."""
 
 _DIVERGENCE_ERRORS = (OverflowError, FloatingPointError, ZeroDivisionError, ValueError)
@@ -295,10 +298,8 @@ def simulate(scenario: Scenario, duration: float | None = None) -> SimResult:
     res.extra['diverged_at'] = diverged_at
     res.extra['diverged_reason'] = reason
     res.extra['adapt_dt_clamped'] = ctrl.adapt_dt_clamped
-    p = scenario.params
-    res.extra['theta_true'] = (1 / (p.backlash.m * p.b), *(a / (p.backlash.m * p.b) for a in p.a),
-                               midpoint_d_c(p.b, p.backlash.m, p.backlash.B_r, p.backlash.B_l)
-                               / (p.backlash.m * p.b))
+    p, bl = scenario.params, scenario.params.backlash
+    res.extra['theta_true'] = theta_true(p.a, p.b, bl.m, midpoint_d_c(p.b, bl.m, bl.B_r, bl.B_l))
     return res
 
 
@@ -367,6 +368,11 @@ def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | No
     dur = scenario.run.duration if duration is None else duration
     steps = int(round(dur / T))
     p0 = scenario.params
+    lo, hi = params.m * (p0.u0 - params.B_r), params.m * (p0.u0 - params.B_l)
+    if not np.all((lo <= p0.w0) & (p0.w0 <= hi)):
+        bad = int(np.argmax(~((lo <= p0.w0) & (p0.w0 <= hi))))
+        raise ModelError(f'w(0)={p0.w0} lies outside the backlash band [{lo[bad]:.4g}, {hi[bad]:.4g}] '
+                         f'of plant {bad} at u(0)={p0.u0}')
     ones = np.ones(N)
     theta0 = tuple(th * ones for th in scenario.controller.theta0)
     ctrl = ARCController(scenario.spec, scenario.bounds, scenario.controller, ARRAY)

@@ -17,6 +17,7 @@ derivatives and counted as ``desired_late``.
 from __future__ import annotations
 
 import math
+import time
 from bisect import bisect_left
 from collections import deque
 from typing import Any, Sequence
@@ -30,7 +31,8 @@ from arc_servo.controller import ARCController
 from arc_servo.errors import ScenarioError
 from arc_servo.scenario import parse_bounds, parse_controller, parse_plant_spec
 
-from .common import (QOS_PUBLISH, QOS_CONTROL, QOS_REFERENCE, Param, StartGate, Validator, declare, multiarray, nest, run_node)
+from .common import (QOS_CONTROL, QOS_PUBLISH, QOS_REFERENCE, Param, StartGate, Validator, declare, multiarray,
+                     nest, run_node)
 from .params import common_params, scenario_error, section_params
 
 
@@ -42,7 +44,7 @@ class ReferenceBuffer:
         size: Samples kept.
     """
 
-    def __init__(self, n: int, size: int = 512) -> None:
+    def __init__(self, n: int, size: int = 2000) -> None:
         self.n = n
         self.t: deque[float] = deque(maxlen=size)
         self.v: deque[Sequence[float]] = deque(maxlen=size)
@@ -129,6 +131,9 @@ class ArcControllerNode(Node):
         self.pending_state: deque[tuple[float, ...]] = deque(maxlen=64)
         self.latest_state: tuple[float, ...] | None = None
         self.desired_late = 0
+        self.no_reference = 0
+        self.failed = 0
+        self._last_fail_log = 0.0
         self.computed = 0
         self.v_state = Validator(self, TOPIC_STATE, state_fields(self.n))
         self.v_desired = Validator(self, TOPIC_DESIRED, desired_fields(self.n))
@@ -178,13 +183,25 @@ class ArcControllerNode(Node):
         t_s = state[0]
         xd, extrapolated = self.refs.at(t_s, self.tol)
         if xd is None:
-            return                                # no reference yet
+            self.no_reference += 1                # before the first reference sample
+            return
         if extrapolated:
             self.desired_late += 1
             if self.mode == 'lockstep' and self.desired_late == 1:
                 self.get_logger().warning(f'reference for t={t_s} not received; extrapolated '
                                           '(the run is no longer equal to the offline simulator)')
-        out = self.ctrl.step(t_s, state[1:], xd)
+        try:
+            out = self.ctrl.step(t_s, state[1:], xd)
+        except (OverflowError, FloatingPointError, ZeroDivisionError, ValueError) as exc:
+            # A finite but extreme state (e.g. exp(-x1) overflowing in a regressor): no
+            # command rather than a crash; the plant side holds or goes safe.
+            self.failed += 1
+            now = time.monotonic()
+            if now - self._last_fail_log > 1.0:
+                self._last_fail_log = now
+                self.get_logger().error(f'control law failed at t={t_s} for state {state[1:]!r}: '
+                                        f'{type(exc).__name__}: {exc} ({self.failed} so far)')
+            return
         t_cmd = t_s if self.mode == 'lockstep' else self.gate.now()
         self.cmd_msg.data = [t_cmd, out.u, t_s]
         self.pub_cmd.publish(self.cmd_msg)

@@ -9,7 +9,6 @@ import math
 import os
 import signal
 import time
-from array import array
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Sequence
 
@@ -19,14 +18,12 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, Int64, MultiArrayDimension
 
-from arc_servo.contract import SEPARATOR
+from arc_servo.contract import ABSURD, SEPARATOR, parse_labels
 
 TOPIC_START = '/servo/start'
 TOPIC_DONE = '/servo/done'
-TOPIC_PLANT_TIMING = '/servo/plant/timing'
 TOPIC_PROGRESS = '/servo/plant/progress'
 TOPIC_RECORDER_PROGRESS = '/servo/recorder/progress'
-PLANT_TIMING_FIELDS = ('t', 'dt', 'on_time', 'fresh', 'latency', 'cmd_age', 'late_total', 'invalid_total')
 
 # Control topics, reader side: reliable, shallow (a stale sample is useless to a servo loop).
 QOS_CONTROL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
@@ -181,9 +178,10 @@ class Validator:
         limit: Largest magnitude accepted for any field (absurd values are rejected).
     """
 
-    def __init__(self, node: Node, topic: str, labels: Sequence[str], limit: float = 1e6) -> None:
+    def __init__(self, node: Node, topic: str, labels: Sequence[str], limit: float = ABSURD) -> None:
         self.node = node
         self.topic = topic
+        self.fields = tuple(labels)
         self.labels = SEPARATOR.join(labels)
         self.size = len(labels)
         self.limit = limit
@@ -191,16 +189,30 @@ class Validator:
         self.last_t = -math.inf
         self._last_log = 0.0
 
+    def _layout_error(self, msg: Float64MultiArray) -> str | None:
+        dims = msg.layout.dim
+        if not dims:
+            return f'no layout dimension, expected labels {self.labels!r}'
+        if dims[0].label != self.labels:       # slow path: same names, other spacing?
+            try:
+                names = parse_labels(dims[0].label)
+            except Exception as exc:  # ContractError on an empty name and the like
+                return f'bad layout label {dims[0].label!r}: {exc}'
+            if names != self.fields:
+                return f'layout label {dims[0].label!r}, expected {self.labels!r}'
+        if dims[0].size != self.size:
+            return f'layout size {dims[0].size}, expected {self.size}'
+        return None
+
     def __call__(self, msg: Float64MultiArray) -> Sequence[float] | None:
         """Return the data if valid, else None (after counting and logging)."""
         data = msg.data
         reason = None
-        dims = msg.layout.dim
         if len(data) != self.size:
             reason = f'{len(data)} values, expected {self.size} ({self.labels})'
-        elif not dims or dims[0].label != self.labels:
-            reason = f'layout label {dims[0].label if dims else None!r}, expected {self.labels!r}'
         else:
+            reason = self._layout_error(msg)
+        if reason is None:
             for v in data:
                 if not (-self.limit <= v <= self.limit):   # False for NaN too
                     reason = f'non-finite or absurd value {v!r}'
@@ -336,8 +348,3 @@ class StartGate:
     def now(self) -> float:
         """Experiment time (s); negative before t = 0."""
         return (wall_ns(self.node) - (self.t0_ns or 0)) * 1e-9
-
-
-def data_array(values: Sequence[float]) -> array:
-    """Float64 buffer for ``msg.data`` (rclpy accepts array('d') without copying per element)."""
-    return array('d', values)

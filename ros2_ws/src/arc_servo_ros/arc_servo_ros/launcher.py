@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -30,11 +31,11 @@ from typing import Any
 
 import yaml
 
-from arc_servo.contract import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS,
+from arc_servo.contract import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_PLANT_TIMING,
                                 TOPIC_STATE, TOPIC_TRUTH)
 from arc_servo.scenario import Scenario
 
-from .common import TOPIC_DONE, TOPIC_PLANT_TIMING, TOPIC_PROGRESS, TOPIC_START, flatten
+from .common import TOPIC_DONE, TOPIC_PROGRESS, TOPIC_START, flatten
 
 LOOP_NODES = ('plant_sim', 'arc_controller', 'trajectory')
 PLANTS = {'sim': 'arc_servo_ros.plant_sim'}
@@ -190,15 +191,19 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     result = RunResult(bag, domain=domain)
     mon = None
     try:
+        levels = _rt_levels(rt_priority)
         for name, module in modules.items():
             log = work / f'{name}.log'
             with open(log, 'wb') as fh:
                 cmd = [sys.executable, '-m', module, '--ros-args', '--params-file', str(params_file),
                        '-r', f'__node:={name}']
-                procs[name] = Proc(name, subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
-                                                          start_new_session=True), log)
-        if rt_priority > 0:
-            _set_rt_priority(procs, rt_priority)
+                try:
+                    popen = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
+                                             start_new_session=True, preexec_fn=_fifo(levels.get(name)))
+                except subprocess.SubprocessError as exc:
+                    raise LaunchError(f'cannot start {name} under SCHED_FIFO priority {levels.get(name)} '
+                                      f'({exc}; needs root or CAP_SYS_NICE): run without --rt-priority') from None
+                procs[name] = Proc(name, popen, log)
         mon = subprocess.Popen([sys.executable, '-m', 'arc_servo_ros.launcher', 'monitor', mode, str(duration),
                                 str(timeout), '1' if progress else '0'], env=env, stdout=subprocess.PIPE,
                                start_new_session=True)
@@ -221,36 +226,41 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         for name in (*LOOP_NODES, 'recorder'):
             if name in procs:
                 result.exit_codes[name] = _stop(procs[name], 15.0 if name == 'recorder' else 5.0)
+        tails = {name: p.tail() for name, p in procs.items()}
         if bag.is_dir():
             logs = bag / 'logs'
             logs.mkdir(exist_ok=True)
             for p in procs.values():
                 if p.log.exists():
                     (logs / p.log.name).write_bytes(p.log.read_bytes())
+        shutil.rmtree(work, ignore_errors=True)
     bad = {k: v for k, v in result.exit_codes.items() if v != 0}
     if bad:
-        detail = '\n'.join(f'--- {k} (exit {v}):\n{procs[k].tail()}' for k, v in bad.items())
+        detail = '\n'.join(f'--- {k} (exit {v}):\n{tails[k]}' for k, v in bad.items())
         raise LaunchError(f'node(s) {", ".join(bad)} exited abnormally:\n{detail}')
     return result
 
 
-def _set_rt_priority(procs: dict[str, Proc], prio: int) -> None:
-    """SCHED_FIFO for the graph's nodes, set before they start threads (so all inherit it).
+def _rt_levels(prio: int) -> dict[str, int]:
+    """SCHED_FIFO level of each node for ``--rt-priority prio`` (empty: normal scheduling).
 
-    The recorder gets a FIFO level too, below the loop's: at normal priority the FIFO
-    loop starves it for seconds on two cores, and its queues then overflow (seen: the
-    first 2 s of a realtime run missing). In lockstep mode it is the bottleneck anyway
-    (the plant waits for it, see ``recorder_lag``).
+    The recorder gets a FIFO level too, below the loop's: at normal priority the FIFO loop
+    starves it for seconds on two cores and its queues overflow (seen: the first 2 s of a
+    realtime run missing). In lockstep mode it is the bottleneck anyway (the plant waits
+    for it, see ``recorder_lag``).
     """
-    levels = {'plant_sim': prio, 'arc_controller': prio, 'trajectory': max(prio - 1, 1),
-              'recorder': max(prio - 2, 1)}
-    for name, level in levels.items():
-        pid = procs[name].popen.pid
-        try:
-            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(level))
-        except (PermissionError, OSError) as exc:
-            raise LaunchError(f'cannot give {name} SCHED_FIFO priority {level}: {exc} '
-                              '(needs root or CAP_SYS_NICE; run without --rt-priority)') from None
+    if prio <= 0:
+        return {}
+    return {'plant_sim': prio, 'arc_controller': prio, 'trajectory': max(prio - 1, 1),
+            'recorder': max(prio - 2, 1)}
+
+
+def _fifo(level: int | None) -> Any:
+    """A ``preexec_fn`` that puts the child under SCHED_FIFO before it execs, so that every
+    thread it ever starts (DDS, executor) inherits the policy."""
+    if level is None:
+        return None
+    return lambda: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(level))
 
 
 def monitor(mode: str, duration: float, timeout: float, progress: bool) -> int:

@@ -85,8 +85,3 @@ def scenario_error(exc: ScenarioError) -> ParameterError:
     """Turn a library validation error into one naming the ROS parameter."""
     name = exc.field.split('[')[0] if exc.field else '?'
     return ParameterError(f'parameter {name!r}: {exc}')
-
-
-def pick(values: dict[str, Any], prefix: str) -> dict[str, Any]:
-    """The values whose names start with ``prefix.``."""
-    return {k: v for k, v in values.items() if k.startswith(prefix + '.')}

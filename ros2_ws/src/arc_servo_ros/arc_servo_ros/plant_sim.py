@@ -14,22 +14,20 @@ T and moves on: deterministic, and sample for sample the offline simulator.
 from __future__ import annotations
 
 import math
-import time
 from typing import Any
 
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray, Int64
 
-from arc_servo.contract import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_STATE, TOPIC_TRUTH, command_fields,
-                                state_fields, truth_fields)
+from arc_servo.contract import (ABSURD, PLANT_TIMING_FIELDS, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_PLANT_TIMING,
+                                TOPIC_STATE, TOPIC_TRUTH, command_fields, state_fields, truth_fields)
 from arc_servo.errors import ScenarioError
 from arc_servo.plant import Plant
 from arc_servo.scenario import PLANT_KEYS, parse_plant_spec, parse_plant_truth
 
-from .common import (QOS_PUBLISH, PLANT_TIMING_FIELDS, QOS_CONTROL, QOS_LATCHED, TOPIC_DONE, TOPIC_PLANT_TIMING,
-                     TOPIC_PROGRESS, TOPIC_RECORDER_PROGRESS, Param,
-                     StartGate, Validator, declare, multiarray, nest, run_node)
+from .common import (QOS_CONTROL, QOS_LATCHED, QOS_PUBLISH, TOPIC_DONE, TOPIC_PROGRESS, TOPIC_RECORDER_PROGRESS,
+                     Param, StartGate, Validator, declare, multiarray, nest, run_node)
 from .params import common_params, scenario_error, section_params
 
 
@@ -49,12 +47,8 @@ class PlantSim(Node):
             Param('state_subscribers', 1, 'lockstep: readers of /servo/state to wait for before step 0', 0, 100),
             Param('recorder_lag', 0.0, 'lockstep: simulated seconds the plant may run ahead of '
                   'the recorder (0: do not wait for a recorder)', 0.0, 1e6),
-            Param('lockstep_resend', 0.5, 'lockstep: resend the current state after this many seconds '
-                  'without its command (a message lost in the middle)', 0.01, 60.0),
         ])
         self.state_subscribers = values['state_subscribers']
-        self.resend_after = values['lockstep_resend']
-        self.resent = 0
         self.recorder_lag = values['recorder_lag']
         self.recorder_t = -math.inf
         self.held_state: float | None = None
@@ -72,12 +66,10 @@ class PlantSim(Node):
         self.steps = int(round(self.duration / self.period))
         self.k = 0
         self.finished_run = False
-        self.u_latched = params.u0
         self.pending: tuple[float, float, float] | None = None   # (u, t_state, t_arrival)
         self.applied_t_state = math.nan
         self.applied_latency = math.nan
         self.last_state_t = math.nan
-        self.sent_at = math.inf
         self.late_total = 0
         self.exit_code = 0
         self.cmd_valid = Validator(self, TOPIC_COMMAND, command_fields())
@@ -102,9 +94,10 @@ class PlantSim(Node):
         """t = 0: publish the first state (lockstep) or start the wall-clock timer."""
         self.get_logger().info(f'start: mode={self.mode}, {self.steps} steps of {self.period} s')
         if self.mode == 'lockstep':
-            # Step 0 only once its readers are matched (else the loop would wait forever),
-            # and the current state again if its command has not come back in time.
-            self.timer = self.create_timer(0.01, self.lockstep_watch)
+            # Step 0 only once its readers are matched: the gate opened when the launcher
+            # saw the graph, but this writer's own matching may lag, and a lost step 0
+            # would stop the loop for good (reliable delivery covers every later step).
+            self.timer = self.create_timer(0.01, self.lockstep_begin)
         else:
             self.timer = self.create_timer(self.period, self.on_tick)
 
@@ -115,22 +108,14 @@ class PlantSim(Node):
             t, self.held_state = self.held_state, None
             self.publish_state(t)
 
-    def lockstep_watch(self) -> None:
-        """Lockstep: start step 0 when matched; resend a state whose command got lost."""
-        now = time.monotonic()
-        if self.k == 0 and math.isnan(self.last_state_t):
-            if self.pub_state.get_subscription_count() >= self.state_subscribers:
-                self.publish_state(0.0)
-                self.sent_at = now
-        elif self.held_state is None and not self.finished_run and now - self.sent_at > self.resend_after:
-            self.resent += 1
-            self.get_logger().warning(f'no command for t={self.last_state_t:.3f} s after '
-                                      f'{self.resend_after} s; resending the state ({self.resent})')
-            self.publish_state(self.last_state_t)
+    def lockstep_begin(self) -> None:
+        """Lockstep: publish step 0 once ``state_subscribers`` readers are matched."""
+        if self.pub_state.get_subscription_count() >= self.state_subscribers:
+            self.timer.cancel()
+            self.publish_state(0.0)
 
     def publish_state(self, t: float) -> None:
         """Publish x(t) (and then /clock in lockstep: the state is on the critical path)."""
-        self.sent_at = time.monotonic()
         self.state_msg.data = [t, *self.plant.x]
         self.pub_state.publish(self.state_msg)
         self.last_state_t = t
@@ -161,16 +146,35 @@ class PlantSim(Node):
         self.get_logger().info(f'done after {self.k} steps; {self.cmd_valid.invalid} invalid commands, '
                                f'{self.late_total} late')
 
-    def diverge(self, t: float) -> None:
-        """The simulated state overflowed: stop the run and exit with code 3 (no quiet garbage)."""
-        self.get_logger().error(f'plant state diverged (overflow) at t={t:.4f} s, u={self.plant.u!r}; stopping')
+    def diverge(self, t: float, why: str) -> None:
+        """The simulated loop blew up: stop the run and exit with code 3 (no quiet garbage)."""
+        self.get_logger().error(f'closed loop diverged at t={t:.4f} s ({why}); stopping')
         self.exit_code = 3
         self.finish()
+
+    def integrate(self, dt: float, t: float) -> bool:
+        """Advance the plant by dt; False (and the run stopped) if the state blew up."""
+        try:
+            self.plant.advance(dt)
+        except (OverflowError, FloatingPointError, ZeroDivisionError, ValueError) as exc:
+            self.diverge(t, f'{type(exc).__name__}: {exc}, u={self.plant.u!r}')
+            return False
+        if not all(-ABSURD <= v <= ABSURD for v in self.plant.x):    # False for NaN too
+            self.diverge(t, f'state {self.plant.x!r}, u={self.plant.u!r}')
+            return False
+        return True
 
     def on_command(self, msg: Float64MultiArray) -> None:
         """Validate a command; lockstep applies it, realtime keeps it for the next tick."""
         data = self.cmd_valid(msg)
-        if data is None or self.finished_run or not self.gate.started:
+        if self.finished_run or not self.gate.started:
+            return
+        if data is None:
+            raw = msg.data
+            if (self.mode == 'lockstep' and len(raw) == 3
+                    and abs(raw[2] - self.k * self.period) <= 1e-7 * self.period):
+                # The only command for this step is unusable: the loop cannot go on.
+                self.diverge(self.k * self.period, f'invalid command {list(raw)!r} for the current step')
             return
         _, u, t_state = data
         if self.mode == 'lockstep':
@@ -179,10 +183,7 @@ class PlantSim(Node):
                 return                      # not for the current step
             self.plant.apply(u)
             truth = self.truth(t_k)
-            try:
-                self.plant.advance(self.period)
-            except (OverflowError, FloatingPointError):
-                self.diverge(t_k)
+            if not self.integrate(self.period, t_k):
                 return
             self.k += 1
             if self.k < self.steps:
@@ -208,12 +209,8 @@ class PlantSim(Node):
             return
         pl = self.plant
         dt = t - pl.t
-        if dt > 0:
-            try:
-                pl.advance(dt)         # with w held since the last tick
-            except (OverflowError, FloatingPointError):
-                self.diverge(t)
-                return
+        if dt > 0 and not self.integrate(dt, t):     # with w held since the last tick
+            return
         on_time = fresh = 0.0
         if self.pending is not None:
             fresh = 1.0

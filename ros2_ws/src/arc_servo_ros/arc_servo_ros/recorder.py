@@ -29,10 +29,11 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray
 
 from arc_servo.bag import CONFIG_KEY, SOURCE_KEY, BagWriter, decode_multiarray
-from arc_servo.contract import (CLOCK_MSGTYPE, MSGTYPE, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED,
-                                TOPIC_DIAGNOSTICS, TOPIC_STATE, TOPIC_TRUTH)
+from arc_servo.contract import (CLOCK_MSGTYPE, MSGTYPE, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS,
+                                TOPIC_PLANT_TIMING, TOPIC_STATE, TOPIC_TRUTH)
 
-from .common import QOS_CONTROL, QOS_RECORD, QOS_RECORD_LATCHED, TOPIC_PLANT_TIMING, TOPIC_RECORDER_PROGRESS, Param, ParameterError, declare, run_node, wall_ns
+from .common import (QOS_CONTROL, QOS_RECORD, QOS_RECORD_LATCHED, TOPIC_RECORDER_PROGRESS, Param, ParameterError,
+                     declare, run_node, wall_ns)
 
 GRAPH_KEY = 'arc_servo.graph'
 LOST_KEY = 'arc_servo.recorder_lost'
