@@ -215,7 +215,7 @@ def test_paper_estimates_stay_in_omega(paper):
 
 
 def test_paper_literal_remark1_diverges_at_1ms():
-    """(18) with the paper's bounds gives k2 ~ 1e6 >> 2/(T (mb)_max): the sampled loop blows up."""
+    """(18) with the paper's bounds gives k2 ~ 1e5 >> 2/(T (mb)_max): the sampled loop blows up."""
     sc = load_scenario('paper').with_overrides(controller={'robust': 'remark1'})
     r = simulate(sc, 0.1)
     # simulate stops at the first diverged sample and says when: within two samples here

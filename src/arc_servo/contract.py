@@ -39,10 +39,25 @@ Topics
                                        terms of the plant model (simulation only; a
                                        hardware driver does not publish it)
     ``/clock``                         ``rosgraph_msgs/msg/Clock`` (simulated time only)
+    ``/servo/plant/timing``            ``t,dt,on_time,fresh,latency,cmd_age,late_total,
+                                       invalid_total``: cycle timing of a realtime
+                                       plant_sim (:mod:`arc_servo.loopstats`), optional
+    ``/servo/start``                   ``std_msgs/msg/Int64``, latched: t = 0 of the
+                                       experiment in ROS-time nanoseconds
+    ``/servo/done``                    ``std_msgs/msg/Int64``, latched: the plant side
+                                       finished the run (number of steps)
     =================================  ===================================================
 
 A hardware driver publishes ``/servo/state`` and subscribes to
 ``/servo/command``; everything else is produced by the arc-servo nodes.
+
+Rules a subscriber enforces (and a publisher must meet): the label and size as above,
+every value finite and at most :data:`ABSURD` in magnitude, t never decreasing.
+
+QoS: reliable. Writers of recorded topics keep 5000 samples, so a recorder that is a few
+seconds behind can still be repaired. ``/servo/desired`` is transient-local (depth 1000):
+the reference is published ahead of time, and a controller that matches late or restarts
+must still get it; its publisher must therefore offer transient-local durability.
 
 """
 

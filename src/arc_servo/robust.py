@@ -3,8 +3,8 @@
 Both satisfy (16) s·u_s2 ≤ 0, being −k₂ s with k₂ ≥ 0. They differ in how large k₂ may be.
 
 * ``remark1``: k₂ = (‖ϑ̃_max‖‖φ‖ + Δ̄_max)² / (4ε), exactly (18). It meets (17) with the
-  chosen ε in continuous time. With the paper's bounds k₂ ≈ 10⁶ s⁻¹ along the paper
-  trajectory, while a loop sampled with period T and plant gain mb ≤ (mb)_max is stable
+  chosen ε in continuous time. With the paper's bounds k₂ ≈ 1.4·10⁵ s⁻¹ (median; 1.5·10⁴ to
+  3·10⁷) along the paper trajectory, while a loop sampled with period T and plant gain mb ≤ (mb)_max is stable
   only for T·mb·(k_s1 + k₂) < 2: at T = 1 ms that is k₂ ≲ 740. The literal law therefore
   diverges at 1 ms (see docs/robust_term.md for the figures).
 * ``sampled`` (default): the bound h(φ, ϑ̂) ≥ |ϑ̃ᵀφ + Δ̄| is taken component-wise,

@@ -37,7 +37,7 @@ QOS_PUBLISH = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,
 # and a reader that matches late (or restarts) still gets the window already sent.
 QOS_REFERENCE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                            history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-# Recorder side: deep enough to ride out a VM stall of ~1 s at 1 kHz without loss.
+# Recorder side: deep enough to ride out ~5 s of a starved recorder at 1 kHz without loss.
 QOS_RECORD = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,
                         history=HistoryPolicy.KEEP_LAST)
 QOS_RECORD_LATCHED = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,

@@ -1,13 +1,14 @@
 """recorder: writes every /servo topic (and /clock) to a rosbag2 bag with MCAP storage.
 
 Messages are subscribed in raw form and the bytes rclpy received are stored unchanged
-(no deserialisation, no re-serialisation), stamped with the middleware's receive time.
+(no deserialisation, no re-serialisation), stamped with the middleware's receive time
+(in a shared executor, with the callback's time).
 The run's configuration goes into the bag's custom_data. The bag is flushed every
 ``flush_period`` seconds, which bounds what a SIGKILL of this process can lose; on SIGINT
 the node drains what is still queued before it closes the bag.
 
 As a process of its own (``main``), the recorder does not wake up for every message: it
-takes whatever is queued every ``poll_period`` (the subscriptions' queues hold 2000
+takes whatever is queued every ``poll_period`` (the subscriptions' queues hold 5000
 samples per topic). On this machine each wake-up of an rclpy process costs 0.1–0.3 ms of
 CPU, and six topics at 1 kHz would otherwise keep a whole core busy beside the loop.
 Gaps in the publishers' sequence numbers are counted as lost messages, and the total goes
