@@ -236,6 +236,9 @@ def _add_run(p: argparse.ArgumentParser) -> None:
     p.add_argument('--plant', default='sim', help='plant-side node: sim (plant_sim)')
     p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
                    help='override a scenario field (repeatable)')
+    p.add_argument('--param', dest='node_params', action='append', default=[], metavar='NODE.NAME=VALUE',
+                   help='set one node parameter that is not part of the scenario, e.g. '
+                        'arc_controller.trigger=timer or trajectory.preview=0.05 (repeatable)')
     p.add_argument('--rt-priority', type=int, default=0, metavar='N',
                    help='run plant and controller under SCHED_FIFO priority N (1-99; needs root)')
     p.add_argument('--no-figures', action='store_true', help='skip the figures')
@@ -266,7 +269,8 @@ def run_graph(args: argparse.Namespace) -> int:
     bag = args.bag or Path('bags') / f'{scenario.name}_{args.mode}_{_time.strftime("%Y%m%d-%H%M%S")}'
     try:
         result = launch(scenario, mode=args.mode, duration=duration, bag=bag, plant=args.plant,
-                        progress=not args.quiet, rt_priority=args.rt_priority)
+                        progress=not args.quiet, rt_priority=args.rt_priority,
+                        node_params=parse_node_params(args.node_params))
     except LaunchError as exc:
         print(f'{PROG} run: {exc}', file=sys.stderr)
         return 1
@@ -295,6 +299,22 @@ def run_graph(args: argparse.Namespace) -> int:
         print(f'  WARNING: the recorder lost {metrics["recorder_lost"]} messages (sequence gaps)')
     print(f'wrote {result.bag / METRICS_FILE}' + (f', {len(figs)} figures' if figs else ''))
     return 0
+
+
+def parse_node_params(items: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """``['arc_controller.trigger=timer']`` -> ``{'arc_controller': {'trigger': 'timer'}}``.
+
+    Raises:
+        ScenarioError: An item without ``NODE.NAME=VALUE`` form.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        key, sep, value = item.partition('=')
+        node, dot, name = key.partition('.')
+        if not sep or not dot or not node or not name:
+            raise ScenarioError('--param', f'expected NODE.NAME=VALUE, got {item!r}')
+        out.setdefault(node, {})[name] = yaml.safe_load(value)
+    return out
 
 
 def loop_lines(loop: dict[str, Any]) -> list[str]:

@@ -148,7 +148,8 @@ class RunResult:
 
 
 def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 'sim',
-           progress: bool = True, timeout: float = 30.0, rt_priority: int = 0) -> RunResult:
+           progress: bool = True, timeout: float = 30.0, rt_priority: int = 0,
+           node_params: dict[str, dict[str, Any]] | None = None) -> RunResult:
     """Run the node graph once and record it.
 
     The ROS side of the launcher (waiting for the graph, the start stamp, progress, the end
@@ -166,6 +167,8 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         timeout: Seconds allowed for discovery.
         rt_priority: If > 0, run plant and controller under SCHED_FIFO at this priority
             (trajectory one below), as a servo loop would be; needs root or CAP_SYS_NICE.
+        node_params: Extra parameters per node (``{'arc_controller': {'trigger': 'timer'}}``);
+            the node checks them like any other.
 
     Returns:
         Where the bag is, with exit codes.
@@ -183,8 +186,14 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     env = graph_env(domain)
     work = Path(tempfile.mkdtemp(prefix='arc_servo_run_'))
     params_file = work / 'params.yaml'
-    write_params_file(node_parameters(sc, mode, duration, bag, 'node_graph',
-                                      {'plant': plant, 'domain_id': domain}), params_file)
+    params = node_parameters(sc, mode, duration, bag, 'node_graph',
+                             {'plant': plant, 'domain_id': domain, 'rt_priority': rt_priority,
+                              'node_params': node_params or {}})
+    for node, extra in (node_params or {}).items():
+        if node not in params:
+            raise LaunchError(f'--param: unknown node {node!r}; nodes: {", ".join(params)}')
+        params[node].update(extra)
+    write_params_file(params, params_file)
     modules = {'plant_sim': PLANTS[plant], 'arc_controller': 'arc_servo_ros.arc_controller',
                'trajectory': 'arc_servo_ros.trajectory', 'recorder': 'arc_servo_ros.recorder'}
     procs: dict[str, Proc] = {}
