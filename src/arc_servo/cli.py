@@ -378,6 +378,62 @@ def run_start(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_analyze(p: argparse.ArgumentParser) -> None:
+    p.add_argument('bags', nargs='+', type=Path, metavar='BAG', help='rosbag2 folders (offline, graph or hardware runs)')
+    p.add_argument('--out', type=Path, default=None, metavar='DIR',
+                   help='where to write (default: each bag\'s own folder; the comparison of several '
+                        'bags goes to DIR, default ./comparison)')
+    p.add_argument('--labels', nargs='+', default=None, metavar='LABEL', help='names of the runs in the comparison')
+    p.add_argument('--no-figures', action='store_true', help='metrics only')
+
+
+def run_analyze(args: argparse.Namespace) -> int:
+    """``arc-servo analyze BAG [BAG…]``: metrics.json and figures from bags alone, and a comparison."""
+    from .bag import SOURCE_KEY, read_bag  # noqa: PLC0415
+    from .compare import Run, metrics_table, write_comparison  # noqa: PLC0415
+    from .contract import TOPIC_PLANT_TIMING  # noqa: PLC0415
+    from .loopstats import loop_stats  # noqa: PLC0415
+    from .metrics import compute_metrics, series_from_bag  # noqa: PLC0415
+
+    labels = args.labels or [b.name for b in args.bags]
+    if len(labels) != len(args.bags):
+        raise ScenarioError('--labels', f'{len(labels)} labels for {len(args.bags)} bags')
+    runs = []
+    for bag_path, label in zip(args.bags, labels):
+        data = read_bag(bag_path)
+        series = series_from_bag(data)
+        metrics = compute_metrics(series)
+        if TOPIC_PLANT_TIMING in data.topics and len(data.topics[TOPIC_PLANT_TIMING]) > 1:
+            metrics['loop'] = loop_stats(data, float(series.config['controller']['period']))
+        outdir = bag_path if args.out is None else (args.out / label if len(args.bags) > 1 else args.out)
+        outdir.mkdir(parents=True, exist_ok=True)
+        (outdir / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + '\n')
+        figs = []
+        if not args.no_figures:
+            from .figures import plot_series  # noqa: PLC0415
+
+            figs = plot_series(series, outdir)
+        print(f'{label}: {bag_path} ({data.custom_data.get(SOURCE_KEY, "unknown source")}, '
+              f'{"with" if series.has_truth else "no"} plant truth) -> {outdir / METRICS_FILE}'
+              + (f', {len(figs)} figures' if figs else ''))
+        for line in summary_lines(metrics):
+            print(line)
+        if 'loop' in metrics:
+            for line in loop_lines(metrics['loop']):
+                print(line)
+        runs.append(Run(label, series, metrics, data.custom_data.get(SOURCE_KEY, '')))
+    if len(runs) > 1:
+        outdir = args.out or Path('comparison')
+        if args.no_figures:
+            outdir.mkdir(parents=True, exist_ok=True)
+            (outdir / 'comparison.md').write_text('# Comparison\n\n' + metrics_table(runs))
+        else:
+            write_comparison(runs, outdir)
+        print(f'comparison of {len(runs)} runs -> {outdir / "comparison.md"}')
+        print(metrics_table(runs), end='')
+    return 0
+
+
 # --------------------------------------------------------------------------
 # scenarios
 
@@ -417,6 +473,8 @@ SUBCOMMANDS: dict[str, Subcommand] = {
                            _add_simulate, run_simulate),
     'run': Subcommand('run the ROS 2 node graph (separate processes), record an MCAP bag, '
                       'write metrics and figures into it', _add_run, run_graph),
+    'analyze': Subcommand('metrics.json and figures for any bag, from the bag alone; with several bags '
+                          'also a comparison table and overlaid plots', _add_analyze, run_analyze),
     'params': Subcommand('write the nodes\' --params-file for a scenario (to start nodes by hand)',
                          _add_params, run_params),
     'start': Subcommand('publish the start stamp t = 0 for nodes started by hand', _add_start, run_start),

@@ -1,0 +1,97 @@
+"""Side-by-side comparison of several runs: a Markdown metrics table and overlaid plots.
+
+Every run is a :class:`~arc_servo.metrics.RunSeries` with its metrics, so offline, node
+graph and hardware bags compare alike (a bag without plant truth simply has no gap
+fraction).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from .metrics import RunSeries
+
+# (metrics key, column title, format)
+TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ('e_max_abs', 'max \\|e\\|', '.3e'),
+    ('e_rms', 'RMS e', '.3e'),
+    ('s_max_abs_window', 'max \\|s\\|', '.3e'),
+    ('u_max_abs_window', 'max \\|u\\|', '.4g'),
+    ('du_rms_window', 'chatter RMS Δu', '.4g'),
+    ('envelope_frac_inside_window', 'in envelope', '.3f'),
+    ('gap_fraction', 'in gap', '.3f'),
+)
+
+
+@dataclass(frozen=True)
+class Run:
+    """One run to compare.
+
+    Attributes:
+        label: Name in the table and legends.
+        series: Its signals.
+        metrics: Its metrics (:func:`~arc_servo.metrics.compute_metrics`).
+        source: What produced it (``simulate``, ``node_graph``, …).
+    """
+
+    label: str
+    series: RunSeries
+    metrics: Mapping[str, Any]
+    source: str = ''
+
+
+def _cell(v: Any, fmt: str) -> str:
+    return '—' if v is None else format(v, fmt)
+
+
+def metrics_table(runs: Sequence[Run]) -> str:
+    """Markdown table of the main metrics, one row per run (window: each run's own)."""
+    head = ['run', 'scenario', 'source', 'window', *(title for _, title, _ in TABLE_COLUMNS)]
+    lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
+    for r in runs:
+        m = r.metrics
+        cells = [r.label, str(r.series.config.get('name', '')), r.source or '—', m['window']['rule'],
+                 *(_cell(m.get(key), fmt) for key, _, fmt in TABLE_COLUMNS)]
+        lines.append('| ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines) + '\n'
+
+
+def write_comparison(runs: Sequence[Run], outdir: Path | str) -> list[Path]:
+    """Write ``comparison.md`` and overlaid plots of e, u and |s| into ``outdir``.
+
+    Args:
+        runs: The runs, at least one.
+        outdir: Directory (created if missing).
+
+    Returns:
+        The files written.
+    """
+    from .figures import _pyplot  # noqa: PLC0415 - matplotlib only when plotting
+
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    out = [outdir / 'comparison.md']
+    out[0].write_text('# Comparison\n\n' + metrics_table(runs))
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for r in runs:
+        s, win = r.series, r.series.window
+        axes[0].plot(s.t[win], (s.y - s.yd)[win], lw=0.8, label=r.label)
+        axes[1].plot(s.t[win], s.u[win], lw=0.8, label=r.label)
+        axes[2].semilogy(s.t, np.abs(s.s) + 1e-12, lw=0.8, label=r.label)
+    axes[0].set(ylabel='e = y − y_d (window)', title='Comparison')
+    axes[1].set(ylabel='u (window)')
+    axes[2].set(ylabel='|s|', xlabel='t (s)')
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc='upper right', fontsize=8)
+    fig.tight_layout()
+    path = outdir / 'comparison.png'
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    out.append(path)
+    return out
