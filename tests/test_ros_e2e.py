@@ -169,3 +169,22 @@ def test_run_stops_on_divergence(tmp_path: Path) -> None:
     assert proc.returncode == 1, proc.stderr
     assert 'plant_sim' in proc.stderr and 'diverged' in proc.stderr
     assert set(_graph_processes()) <= before
+
+
+def test_injected_stall_is_survived_and_reported(tmp_path: Path) -> None:
+    """plant_sim stalls itself for 100 ms every second: the loop rides through, the metrics say so."""
+    bag = tmp_path / 'bag'
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration', '4',
+                           '--bag', str(bag), '--quiet', '--no-figures',
+                           '--param', 'plant_sim.inject.stall_period=1.0',
+                           '--param', 'plant_sim.inject.stall_duration=0.1'],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    m = json.loads((bag / 'metrics.json').read_text())
+    assert m['loop']['stalls']['longest'] >= 0.1                # reported, not hidden
+    assert m['loop']['stalls']['count'] >= 3
+    # During 100 ms with the command held the error grows to ~1e-2 (the plant does not
+    # wait); afterwards the loop recovers: nothing runs away.
+    assert m['e_max_abs'] is not None and m['e_max_abs'] < 0.1
+    assert m['s_max_abs_window'] < 5.0

@@ -46,8 +46,11 @@ def _overrides(d: dict[str, Any]) -> list[Parameter]:
     return [Parameter(k, value=v) for k, v in d.items()]
 
 
-def _graph(mode: str, duration: float, bag: Path) -> tuple[list[Any], Any]:
-    sc = load_scenario('paper')
+NOISY = {'noise_std': [1e-4, 1e-2], 'quantization': [0.0015339807878856412, 0.0], 'seed': 3}
+
+
+def _graph(mode: str, duration: float, bag: Path, sensor: dict[str, Any] | None = None) -> tuple[list[Any], Any]:
+    sc = load_scenario('paper') if sensor is None else load_scenario('paper').with_overrides(sensor=sensor)
     params = node_parameters(sc, mode, duration, bag, 'test')
     nodes = [PlantSim(parameter_overrides=_overrides(params['plant_sim'])),
              ArcControllerNode(parameter_overrides=_overrides(params['arc_controller'])),
@@ -78,13 +81,14 @@ def _run(nodes: list[Any], ex: Any, duration: float, delay: float) -> float:
     return wall
 
 
-def test_lockstep_equals_offline(ros: None, tmp_path: Path) -> None:
-    """Lockstep graph = offline simulator, sample by sample (state, u, ϑ̂) to 1e-9."""
+@pytest.mark.parametrize('sensor', [None, NOISY], ids=['exact', 'noisy_sensor'])
+def test_lockstep_equals_offline(ros: None, tmp_path: Path, sensor: dict[str, Any] | None) -> None:
+    """Lockstep graph = offline simulator, sample by sample, bit for bit (noise included)."""
     dur = 1.5
-    nodes, ex = _graph('lockstep', dur, tmp_path / 'bag')
+    nodes, ex = _graph('lockstep', dur, tmp_path / 'bag', sensor)
     _run(nodes, ex, dur, 0.0)
     bag = read_bag(tmp_path / 'bag')
-    ref = simulate(load_scenario('paper'), duration=dur)
+    ref = simulate(load_scenario(bag.config), duration=dur)
     st, cm, dg = bag['/servo/state'], bag['/servo/command'], bag['/servo/controller/diagnostics']
     tr, de = bag['/servo/plant/truth'], bag['/servo/desired']
     assert len(st) == len(cm) == len(dg) == len(tr) == len(ref.t) == 1500

@@ -53,6 +53,18 @@ class Subcommand:
 # overrides
 
 
+def _numbers(value: Any) -> Any:
+    """YAML 1.1 reads ``1e-4`` (no dot) as a string; on the command line it means a number."""
+    if isinstance(value, list):
+        return [_numbers(v) for v in value]
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
 def parse_set(items: Sequence[str]) -> dict[str, Any]:
     """Parse ``--set section.key[.sub]=value`` items into a nested mapping.
 
@@ -74,7 +86,7 @@ def parse_set(items: Sequence[str]) -> dict[str, Any]:
         if not sep or not key or any(not p for p in key.split('.')):
             raise ScenarioError(key, f'--set expects section.key=value, got {item!r}')
         try:
-            value = yaml.safe_load(text)
+            value = _numbers(yaml.safe_load(text))
         except yaml.YAMLError as exc:
             raise ScenarioError(key, f'value {text!r} is no valid YAML: {exc}') from None
         *path, last = key.split('.')
@@ -313,7 +325,7 @@ def parse_node_params(items: Sequence[str]) -> dict[str, dict[str, Any]]:
         node, dot, name = key.partition('.')
         if not sep or not dot or not node or not name:
             raise ScenarioError('--param', f'expected NODE.NAME=VALUE, got {item!r}')
-        out.setdefault(node, {})[name] = yaml.safe_load(value)
+        out.setdefault(node, {})[name] = _numbers(yaml.safe_load(value))
     return out
 
 

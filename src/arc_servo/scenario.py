@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
@@ -25,10 +25,11 @@ from .controller import ControllerConfig
 from .errors import ScenarioError
 from .plant import PlantParams, PlantSpec
 from .robust import ROBUST_KINDS, delay_gain_limit
+from .sensor import SensorConfig, parse_sensor
 from .trajectory import Trajectory, make_trajectory
 
 _MISSING = object()
-SECTIONS = ('name', 'description', 'plant', 'bounds', 'controller', 'trajectory', 'run')
+SECTIONS = ('name', 'description', 'plant', 'sensor', 'bounds', 'controller', 'trajectory', 'run')
 
 
 def _num(sec: Mapping[str, Any], key: str, field: str, default: Any = _MISSING, *,
@@ -123,6 +124,7 @@ class Scenario:
         trajectory_cfg: Trajectory section (normalised).
         run: Run settings.
         raw: The normalised configuration (see :meth:`to_dict`).
+        sensor: Measurement model (ideal unless the scenario has a ``sensor`` section).
     """
 
     name: str
@@ -135,6 +137,7 @@ class Scenario:
     trajectory_cfg: Mapping[str, Any]
     run: RunSettings
     raw: Mapping[str, Any]
+    sensor: SensorConfig = field(default=None)  # type: ignore[assignment]  # set by _parse
 
     @property
     def trajectory(self) -> Trajectory:
@@ -348,6 +351,7 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
     pl = _section(raw, 'plant', PLANT_KEYS)
     spec = parse_plant_spec(pl)
     params, substeps = parse_plant_truth(pl, spec)
+    sensor = parse_sensor(raw.get('sensor'), spec.order)
     bounds = parse_bounds(_section(raw, 'bounds', BOUNDS_KEYS), spec.p)
     # The truth must satisfy what the controller is told (Assumptions 1 and 4).
     for i, (ai, iv) in enumerate(zip(params.a, bounds.a)):
@@ -374,6 +378,7 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
                   'disturbance': spec.disturbance, 'a': list(params.a), 'b': params.b,
                   'backlash': {'m': bl.m, 'B_r': bl.B_r, 'B_l': bl.B_l},
                   'x0': list(params.x0), 'w0': params.w0, 'u0': params.u0, 'substeps': substeps},
+        'sensor': sensor.to_dict(),
         'bounds': {'a_min': [iv.lo for iv in bounds.a], 'a_max': [iv.hi for iv in bounds.a],
                    'b_min': bounds.b.lo, 'b_max': bounds.b.hi, 'm_min': bb.m_min, 'm_max': bb.m_max,
                    'mBr_min': bb.mBr_min, 'mBr_max': bb.mBr_max, 'mBl_min': bb.mBl_min,
@@ -383,7 +388,7 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
         'trajectory': copy.deepcopy(dict(tr)),
         'run': {'duration': run.duration, 'transient': run.transient},
     }
-    return Scenario(name, desc, spec, params, substeps, bounds, cfg, norm['trajectory'], run, norm)
+    return Scenario(name, desc, spec, params, substeps, bounds, cfg, norm['trajectory'], run, norm, sensor)
 
 
 def builtin_scenarios() -> list[str]:

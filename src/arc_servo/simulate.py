@@ -39,6 +39,7 @@ from .ops import ARRAY, SCALAR, Ops
 from .backlash import model_error
 from .backlash import gap_mask
 from .plant import Plant
+from .sensor import Sensor
 from .scenario import Scenario
 
 DIVERGENCE_LIMIT = ABSURD
@@ -108,7 +109,8 @@ def _allocate(steps: int, n: int, q: int, shape: tuple[int, ...], period: float)
 
 
 def run_loop(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]], steps: int,
-             period: float, ops: Ops, shape: tuple[int, ...]) -> dict[str, Any]:
+             period: float, ops: Ops, shape: tuple[int, ...],
+             sense: Callable[[Sequence[float]], Sequence[float]] | None = None) -> dict[str, Any]:
     """Run ``steps`` control periods of the closed loop and record every signal.
 
     Args:
@@ -120,17 +122,22 @@ def run_loop(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[
         ops: Back-end.
         shape: ``()`` for one plant, ``(N,)`` for a batch.
 
+        sense: Measurement of the state (:class:`~arc_servo.sensor.Sensor`); None: exact.
+            One plant only. The recorded ``x`` is then what the sensor reported (what
+            /servo/state carries) and ``x_true`` the plant's state.
+
     Returns:
         Arrays of the recorded signals (see :class:`SimResult`), plus ``diverged_at`` and
         ``diverged_reason`` (module docstring).
     """
     if ops.name == 'scalar':
-        return _loop_scalar(ctrl, plant, ref, steps, period)
+        return _loop_scalar(ctrl, plant, ref, steps, period, sense)
     return _loop_array(ctrl, plant, ref, steps, period, shape)
 
 
 def _loop_scalar(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]],
-                 steps: int, period: float) -> dict[str, Any]:
+                 steps: int, period: float,
+                 sense: Callable[[Sequence[float]], Sequence[float]] | None) -> dict[str, Any]:
     """One plant on floats: record per sample, stop at the first diverged sample."""
     n, q = ctrl.n, len(ctrl.theta)
     rec = _allocate(steps, n, q, (), period)
@@ -140,11 +147,15 @@ def _loop_scalar(ctrl: ARCController, plant: Plant, ref: Callable[[float], Seque
     r_x, r_th, r_phi, r_gap, r_xd = rec['x'], rec['theta'], rec['phi'], rec['in_gap'], rec['xd']
     lim = DIVERGENCE_LIMIT
     done, diverged_at, reason = steps, None, None
+    r_xt = rec['x_true'] = np.empty_like(r_x) if sense is not None else r_x
     for k in range(steps):
         t = k * period
         try:
             x = plant.x
             xd = ref(t)
+            if sense is not None:
+                r_xt[k] = x
+                x = sense(x)                    # the controller sees the measurement only
             out = step(t, x, xd)
             u = out.u
             apply(u)
@@ -291,10 +302,13 @@ def simulate(scenario: Scenario, duration: float | None = None) -> SimResult:
     ctrl = ARCController(scenario.spec, scenario.bounds, scenario.controller, SCALAR)
     plant = Plant.from_params(scenario.spec, scenario.params, period=T, substeps=scenario.substeps)
     t0 = time.perf_counter()
-    rec = run_loop(ctrl, plant, _reference(scenario), steps, T, SCALAR, ())
+    sense = None if scenario.sensor.ideal else Sensor(scenario.sensor)
+    rec = run_loop(ctrl, plant, _reference(scenario), steps, T, SCALAR, (), sense)
     wall = time.perf_counter() - t0
     diverged_at, reason = rec.pop('diverged_at'), rec.pop('diverged_reason')
+    x_true = rec.pop('x_true')
     res = SimResult(scenario, wall_time=wall, **rec)
+    res.extra['x_true'] = x_true
     res.extra['diverged_at'] = diverged_at
     res.extra['diverged_reason'] = reason
     res.extra['adapt_dt_clamped'] = ctrl.adapt_dt_clamped
@@ -363,6 +377,9 @@ def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | No
         Signals with a trailing plant axis of length N; ``extra['diverged_at']`` is (N,),
         NaN for the plants that did not diverge (module docstring).
     """
+    if not scenario.sensor.ideal:
+        raise ModelError('the batch simulator models an exact measurement; remove the sensor section '
+                         '(noise and quantization are simulated by simulate() and plant_sim)')
     T = scenario.period
     N = params.size
     dur = scenario.run.duration if duration is None else duration

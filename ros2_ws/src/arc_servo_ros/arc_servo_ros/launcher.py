@@ -66,7 +66,8 @@ def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source:
               'use_sim_time': False}
     traj = {f'trajectory.{k}': v for k, v in d['trajectory'].items()}
     return {
-        'plant_sim': {**common, **flatten(d['plant'], 'plant'), 'state_subscribers': 2,
+        'plant_sim': {**common, **flatten(d['plant'], 'plant'), **flatten(d['sensor'], 'sensor'),
+                      'state_subscribers': 2,
                       'recorder_lag': 0.5 if mode == 'lockstep' else 0.0},
         'arc_controller': {**common, 'plant.order': d['plant']['order'],
                            'plant.regressors': d['plant']['regressors'],

@@ -30,6 +30,9 @@ _DESCRIPTIONS = {
     'controller.robust': 'robust term: sampled | remark1 | none', 'controller.loop_delay': 'samples of loop delay the gain cap allows',
     'controller.gain_margin': 'fraction of the sampled-loop stability limit used',
     'controller.max_adapt_dt': 'longest interval one adaptation step covers (s)',
+    'sensor.noise_std': 'white measurement noise sigma per state component',
+    'sensor.quantization': 'measurement quantization step per state component (0: none)',
+    'sensor.seed': 'seed of the measurement noise',
 }
 
 _LIMITS = {
@@ -38,6 +41,7 @@ _LIMITS = {
     'controller.period': (1e-5, 1.0), 'controller.lambda': (1e-9, 1e6), 'controller.k_s1': (1e-9, 1e9),
     'controller.epsilon': (1e-12, 1e9), 'controller.loop_delay': (0, 100),
     'controller.gain_margin': (1e-6, 1.0), 'controller.max_adapt_dt': (1e-6, 10.0),
+    'sensor.seed': (0, 2**31 - 1),
     'bounds.b_min': (1e-12, _BIG), 'bounds.m_min': (1e-12, _BIG), 'bounds.mBr_min': (1e-12, _BIG),
     'bounds.mBl_max': (-_BIG, -1e-12), 'bounds.B0': (0.0, _BIG), 'bounds.delta_d': (0.0, _BIG),
     'bounds.delta_Delta': (0.0, _BIG),
@@ -48,7 +52,7 @@ def section_params(section: str, only: tuple[str, ...] | None = None) -> list[Pa
     """Parameters of one scenario section with the paper's values as defaults.
 
     Args:
-        section: ``plant``, ``bounds`` or ``controller``.
+        section: ``plant``, ``sensor``, ``bounds`` or ``controller``.
         only: Restrict to these keys of the section.
 
     Returns:
@@ -61,7 +65,7 @@ def section_params(section: str, only: tuple[str, ...] | None = None) -> list[Pa
         if only is not None and key.split('.')[0] not in only:
             continue
         if isinstance(default, int) and not isinstance(default, bool) and name not in (
-                'plant.order', 'plant.substeps', 'controller.loop_delay'):
+                'plant.order', 'plant.substeps', 'controller.loop_delay', 'sensor.seed'):
             default = float(default)
         if isinstance(default, list) and default and not isinstance(default[0], str):
             default = [float(v) for v in default]

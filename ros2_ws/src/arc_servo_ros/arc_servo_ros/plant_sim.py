@@ -14,6 +14,8 @@ T and moves on: deterministic, and sample for sample the offline simulator.
 from __future__ import annotations
 
 import math
+import time
+from collections import deque
 from typing import Any
 
 from rclpy.node import Node
@@ -25,6 +27,7 @@ from arc_servo.contract import (ABSURD, PLANT_TIMING_FIELDS, TOPIC_CLOCK, TOPIC_
 from arc_servo.errors import ScenarioError
 from arc_servo.plant import Plant
 from arc_servo.scenario import PLANT_KEYS, parse_plant_spec, parse_plant_truth
+from arc_servo.sensor import Sensor, parse_sensor
 
 from .common import (QOS_CONTROL, QOS_LATCHED, QOS_PUBLISH, TOPIC_DONE, TOPIC_PROGRESS, TOPIC_RECORDER_PROGRESS,
                      Param, StartGate, Validator, declare, multiarray, nest, run_node)
@@ -43,8 +46,13 @@ class PlantSim(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('plant_sim', **kwargs)
-        values = declare(self, common_params() + section_params('plant') + [
+        values = declare(self, common_params() + section_params('plant') + section_params('sensor') + [
             Param('state_subscribers', 1, 'lockstep: readers of /servo/state to wait for before step 0', 0, 100),
+            Param('inject.command_delay', 0.0, 'realtime: extra seconds before a command can be '
+                  'latched (a slow link)', 0.0, 1.0),
+            Param('inject.stall_period', 0.0, 'realtime: stall the plant process every this many '
+                  'seconds (0: never)', 0.0, 1e6),
+            Param('inject.stall_duration', 0.0, 'realtime: length of each injected stall (s)', 0.0, 10.0),
             Param('recorder_lag', 0.0, 'lockstep: simulated seconds the plant may run ahead of '
                   'the recorder (0: do not wait for a recorder)', 0.0, 1e6),
         ])
@@ -59,6 +67,7 @@ class PlantSim(Node):
         try:
             spec = parse_plant_spec({k: v for k, v in pl.items() if k in PLANT_KEYS})
             params, substeps = parse_plant_truth(pl, spec)
+            self.sensor = Sensor(parse_sensor(nest(values, 'sensor'), spec.order))
         except ScenarioError as exc:
             raise scenario_error(exc) from None
         self.plant = Plant.from_params(spec, params, period=self.period, substeps=substeps)
@@ -66,7 +75,12 @@ class PlantSim(Node):
         self.steps = int(round(self.duration / self.period))
         self.k = 0
         self.finished_run = False
-        self.pending: tuple[float, float, float] | None = None   # (u, t_state, t_arrival)
+        self.pending: deque[tuple[float, float, float]] = deque(maxlen=1000)   # (u, t_state, t_arrival)
+        self.command_delay = values['inject.command_delay']
+        self.stall_period = values['inject.stall_period']
+        self.stall_duration = values['inject.stall_duration']
+        self.next_stall = self.stall_period if self.stall_period > 0 else math.inf
+        self.stalls_injected = 0
         self.applied_t_state = math.nan
         self.applied_latency = math.nan
         self.last_state_t = math.nan
@@ -116,7 +130,7 @@ class PlantSim(Node):
 
     def publish_state(self, t: float) -> None:
         """Publish x(t) (and then /clock in lockstep: the state is on the critical path)."""
-        self.state_msg.data = [t, *self.plant.x]
+        self.state_msg.data = [t, *self.sensor(self.plant.x)]   # what the sensor reports
         self.pub_state.publish(self.state_msg)
         self.last_state_t = t
         if self.pub_clock is not None:
@@ -196,7 +210,7 @@ class PlantSim(Node):
             if self.k >= self.steps:
                 self.finish()
         else:
-            self.pending = (u, t_state, self.gate.now())
+            self.pending.append((u, t_state, self.gate.now()))
 
     # -- realtime ---------------------------------------------------------------
     def on_tick(self) -> None:
@@ -212,13 +226,16 @@ class PlantSim(Node):
         if dt > 0 and not self.integrate(dt, t):     # with w held since the last tick
             return
         on_time = fresh = 0.0
-        if self.pending is not None:
+        # Latch the newest command that has arrived (and, with an injected delay, aged enough).
+        latched = None
+        while self.pending and self.pending[0][2] + self.command_delay <= t:
+            latched = self.pending.popleft()
+        if latched is not None:
             fresh = 1.0
-            u, t_state, t_arr = self.pending
-            self.pending = None
+            u, t_state, t_arr = latched
             on_time = 1.0 if t_state == self.last_state_t else 0.0
             pl.apply(u)
-            self.applied_t_state, self.applied_latency = t_state, t_arr - t_state
+            self.applied_t_state, self.applied_latency = t_state, t_arr + self.command_delay - t_state
         if self.k > 0 and not on_time:
             self.late_total += 1
         self.publish_state(t)
@@ -227,6 +244,10 @@ class PlantSim(Node):
                                 float(self.late_total), float(self.cmd_valid.invalid)]
         self.pub_timing.publish(self.timing_msg)
         self.k += 1
+        if t >= self.next_stall:                  # injected stall: the process stops, physics goes on
+            self.next_stall += self.stall_period
+            self.stalls_injected += 1
+            time.sleep(self.stall_duration)
 
 
 def main(args: list[str] | None = None) -> int:
