@@ -110,7 +110,8 @@ def _allocate(steps: int, n: int, q: int, shape: tuple[int, ...], period: float)
 
 def run_loop(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]], steps: int,
              period: float, ops: Ops, shape: tuple[int, ...],
-             sense: Callable[[Sequence[float]], Sequence[float]] | None = None) -> dict[str, Any]:
+             sense: Callable[[Sequence[float]], Sequence[float]] | None = None,
+             progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Run ``steps`` control periods of the closed loop and record every signal.
 
     Args:
@@ -126,13 +127,15 @@ def run_loop(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[
             One plant only. The recorded ``x`` is then what the sensor reported (what
             /servo/state carries) and ``x_true`` the plant's state.
 
+        progress: Called as ``progress(done, steps)`` every 500 samples (batch only).
+
     Returns:
         Arrays of the recorded signals (see :class:`SimResult`), plus ``diverged_at`` and
         ``diverged_reason`` (module docstring).
     """
     if ops.name == 'scalar':
         return _loop_scalar(ctrl, plant, ref, steps, period, sense)
-    return _loop_array(ctrl, plant, ref, steps, period, shape)
+    return _loop_array(ctrl, plant, ref, steps, period, shape, progress)
 
 
 def _loop_scalar(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]],
@@ -207,7 +210,8 @@ def _reraise_if_not_math(exc: Exception) -> None:
 
 
 def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]],
-                steps: int, period: float, shape: tuple[int, ...]) -> dict[str, Any]:
+                steps: int, period: float, shape: tuple[int, ...],
+                progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """N plants on arrays: same calls per sample; the truth signals are evaluated after the loop.
 
     d_b, Δ and in_gap are elementwise functions of recorded signals (w, u, x, t), so they
@@ -242,6 +246,8 @@ def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequen
             r_env[k] = out.envelope
             r_eps[k] = out.eps_eff
             r_w[k] = plant.w
+            if progress is not None and k % 500 == 499:
+                progress(k + 1, steps)
             if k % 1024 == 1023 and not np.any(np.abs(out.u) <= DIVERGENCE_LIMIT):
                 done = k + 1                # every plant has diverged: nothing left to run
                 break
@@ -365,13 +371,16 @@ def draw_parameters(scenario: Scenario, count: int, rng: np.random.Generator) ->
     return BatchParams(a, b, m, mbr / m, mbl / m)
 
 
-def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | None = None) -> SimResult:
+def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | None = None,
+                   progress: Callable[[int, int], None] | None = None) -> SimResult:
     """Run N plants with the scenario's controller, initial state and reference.
 
     Args:
         scenario: Controller, structure, reference and initial conditions.
         params: True parameters of the N plants.
         duration: Seconds (default: the scenario's).
+
+        progress: Called as ``progress(done, steps)`` every 500 samples (a progress bar).
 
     Returns:
         Signals with a trailing plant axis of length N; ``extra['diverged_at']`` is (N,),
@@ -398,7 +407,7 @@ def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | No
                   params.B_l, tuple(v * ones for v in p0.x0), p0.w0 * ones, p0.u0 * ones,
                   T / scenario.substeps)
     t0 = time.perf_counter()
-    rec = run_loop(ctrl, plant, _reference(scenario), steps, T, ARRAY, (N,))
+    rec = run_loop(ctrl, plant, _reference(scenario), steps, T, ARRAY, (N,), progress=progress)
     wall = time.perf_counter() - t0
     diverged_at, reason = rec.pop('diverged_at'), rec.pop('diverged_reason')
     res = SimResult(scenario, wall_time=wall, **rec)
