@@ -446,6 +446,131 @@ def run_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_replay(p: argparse.ArgumentParser) -> None:
+    p.add_argument('bag', type=Path, metavar='BAG', help='a bag with /servo/state and /servo/desired')
+    p.add_argument('--mode', choices=('realtime', 'lockstep'), default='realtime',
+                   help='realtime: original timing; lockstep: each state waits for the previous command')
+    p.add_argument('--rate', type=float, default=1.0, help='realtime playback speed factor')
+    p.add_argument('--loop', action='store_true', help='play again at the end (t keeps increasing)')
+    p.add_argument('--start', type=float, default=0.0, metavar='S', help='skip the first S seconds')
+    p.add_argument('--clock', action='store_true', help='publish /clock')
+    p.add_argument('--remap', action='append', default=[], metavar='FROM:=TO',
+                   help='remap a player topic (then bring your own controller: --no-controller)')
+    p.add_argument('--no-controller', action='store_true', help='play only; do not start arc_controller')
+    p.add_argument('--check', action='store_true',
+                   help='compare the new commands with the recorded ones (exit 1 above --tolerance)')
+    p.add_argument('--tolerance', type=float, default=1e-9, help='largest accepted |u_new - u_recorded|')
+    p.add_argument('--quiet', action='store_true')
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    """``arc-servo replay BAG``: a fresh arc_controller against the recorded state and reference."""
+    from .shm import clean_shm  # noqa: PLC0415
+
+    try:
+        from arc_servo_ros.launcher import LaunchError, replay  # noqa: PLC0415
+    except ImportError as exc:
+        print(f'{PROG} replay: the ROS workspace is not available ({exc}); source scripts/env.sh', file=sys.stderr)
+        return 2
+    try:
+        report = replay(args.bag, mode=args.mode, rate=args.rate, loop=args.loop, start_offset=args.start,
+                        clock=args.clock, check=args.check, remaps=args.remap,
+                        controller=not args.no_controller, progress=not args.quiet)
+    except LaunchError as exc:
+        print(f'{PROG} replay: {exc}', file=sys.stderr)
+        return 1
+    finally:
+        clean_shm()
+    print(f'replayed {report["states_sent"]} states of {args.bag} ({args.mode}); '
+          f'{report["commands"]} commands came back')
+    if args.check:
+        diff = report['max_abs_u_diff']
+        ok = diff is not None and diff <= args.tolerance and report['unmatched_commands'] == 0 \
+            and report['commands'] == report['states_sent']
+        print(f'check: max |u_new - u_recorded| = {diff:.3g} over {report["commands"]} commands '
+              f'({report["unmatched_commands"]} without a recorded command) -> '
+              + ('OK' if ok else f'FAILED (tolerance {args.tolerance:g})'))
+        return 0 if ok else 1
+    return 0
+
+
+def _add_montecarlo(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--scenario', default='paper', metavar='NAME|PATH',
+                   help='scenario whose uncertainty box is sampled (built-in name or YAML file)')
+    p.add_argument('--n', type=int, default=1000, metavar='N', help='number of plants drawn (default 1000)')
+    p.add_argument('--seed', type=int, default=1, help='seed of numpy.random.default_rng (default 1)')
+    p.add_argument('--duration', type=float, default=None, metavar='S',
+                   help='seconds per plant (default: the scenario\'s run.duration)')
+    p.add_argument('--worst', type=int, default=5, metavar='K',
+                   help='write the K plants with the largest max|e| (and up to K diverged ones) '
+                        'as scenario files (default 5)')
+    p.add_argument('--out', required=True, type=Path, metavar='DIR',
+                   help='output directory: summary.json, per_plant.csv, histograms.png, worst/*.yaml')
+    p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
+                   help='override a scenario entry before sampling, e.g. plant.substeps=1 (repeatable)')
+    p.add_argument('--verify', action='store_true',
+                   help='re-run each worst case with the single-plant simulator and compare max|e|')
+    p.add_argument('--no-figures', action='store_true', help='do not draw histograms.png')
+    p.add_argument('--quiet', action='store_true', help='no progress bar')
+    p.add_argument('--force', action='store_true', help='overwrite the results of an earlier run in DIR')
+
+
+def run_montecarlo(args: argparse.Namespace) -> int:
+    """``arc-servo montecarlo``: N plants from the uncertainty box through the batch simulator.
+
+    Args:
+        args: Parsed options.
+
+    Returns:
+        Exit code 0 (1 if ``--verify`` finds a worst case that does not reproduce).
+
+    Raises:
+        ArcServoError: Invalid scenario, override or option, results already in DIR.
+    """
+    from . import montecarlo as mc  # noqa: PLC0415
+    from .scenario import load_scenario  # noqa: PLC0415
+
+    scenario = apply_overrides(load_scenario(args.scenario), parse_set(args.overrides))
+    out: Path = args.out
+    if (out / mc.SUMMARY_FILE).exists() and not args.force:
+        raise ArcServoError(f'{out / mc.SUMMARY_FILE} exists already; choose another --out or pass --force')
+    bar = None if args.quiet else mc.progress_bar(scenario.period)
+    try:
+        result = mc.run_montecarlo(scenario, args.n, args.seed, args.duration, args.worst, progress=bar)
+    finally:
+        if bar is not None:
+            sys.stderr.write('\n')
+    out.mkdir(parents=True, exist_ok=True)
+    worst_dir = out / mc.WORST_DIR
+    if args.force and worst_dir.is_dir():
+        for old in worst_dir.glob('*.yaml'):     # files of the earlier run
+            old.unlink()
+    summary = result.summary()
+    files = mc.write_worst_cases(result, worst_dir)
+    summary['worst_files'] = [str(f) for f in files]
+    status = 0
+    if args.verify:
+        summary['verify'] = mc.verify_worst(result)
+        status = 0 if all(chk['ok'] for chk in summary['verify']) else 1
+    (out / mc.SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + '\n')
+    mc.write_per_plant_csv(result, out / mc.PER_PLANT_FILE)
+    if not args.no_figures:
+        mc.write_histograms(result, out / mc.HISTOGRAM_FILE)
+    for line in mc.summary_table(summary):
+        print(line)
+    for case in result.worst:
+        tag = 'DIVERGED' if case.diverged else f'max|e| {case.e_max_abs:.4g}'
+        print(f'  worst: {worst_dir / (case.name + ".yaml")}  ({tag}'
+              + (', a parameter moved into its box by rounding' if case.clipped else '') + ')')
+    for chk in summary.get('verify', []):
+        d = chk['abs_diff']
+        print(f"  verify {chk['name']}: single run max|e| {_fmt(chk['single_e_max_abs'])}, "
+              f"|diff| {_fmt(d, '.3g')} -> {'OK' if chk['ok'] else 'MISMATCH'}")
+    print(f'wrote {out / mc.SUMMARY_FILE}, {out / mc.PER_PLANT_FILE}'
+          + ('' if args.no_figures else f', {out / mc.HISTOGRAM_FILE}') + f', {len(files)} files in {worst_dir}')
+    return status
+
+
 # --------------------------------------------------------------------------
 # scenarios
 
@@ -487,11 +612,17 @@ SUBCOMMANDS: dict[str, Subcommand] = {
                       'write metrics and figures into it', _add_run, run_graph),
     'analyze': Subcommand('metrics.json and figures for any bag, from the bag alone; with several bags '
                           'also a comparison table and overlaid plots', _add_analyze, run_analyze),
+    'replay': Subcommand('play a bag\'s state and reference to a fresh arc_controller (realtime or '
+                         'lockstep), optionally checking the new commands against the recorded ones',
+                         _add_replay, run_replay),
     'params': Subcommand('write the nodes\' --params-file for a scenario (to start nodes by hand)',
                          _add_params, run_params),
     'start': Subcommand('publish the start stamp t = 0 for nodes started by hand', _add_start, run_start),
     'scenarios': Subcommand('list the built-in scenarios', _add_scenarios, run_scenarios),
     'scenario': Subcommand('inspect a scenario (`scenario show NAME`)', _add_scenario, run_scenario),
+    'montecarlo': Subcommand('Monte Carlo over the uncertainty box with the batch simulator: '
+                             'distributions of tracking error and envelope violations, worst cases '
+                             'as scenario files', _add_montecarlo, run_montecarlo),
 }
 """Extension point: subcommand name → definition (``run``, ``analyze``, ``bag`` go here)."""
 

@@ -20,6 +20,8 @@ from typing import Any, Mapping
 import yaml
 
 from .backlash import BacklashBounds, BacklashParams
+from .baselines import (ANTIWINDUP_KINDS, CONTROLLER_TYPES, InverseConfig, PIDConfig, inverse_boxes,
+                        inverse_defaults)
 from .bounds import Interval, ParameterBounds, theta_true
 from .controller import ControllerConfig
 from .errors import ScenarioError
@@ -29,7 +31,8 @@ from .sensor import SensorConfig, parse_sensor
 from .trajectory import Trajectory, make_trajectory
 
 _MISSING = object()
-SECTIONS = ('name', 'description', 'plant', 'sensor', 'bounds', 'controller', 'trajectory', 'run')
+SECTIONS = ('name', 'description', 'plant', 'sensor', 'bounds', 'controller', 'pid', 'inverse',
+            'trajectory', 'run')
 
 
 def _num(sec: Mapping[str, Any], key: str, field: str, default: Any = _MISSING, *,
@@ -125,6 +128,10 @@ class Scenario:
         run: Run settings.
         raw: The normalised configuration (see :meth:`to_dict`).
         sensor: Measurement model (ideal unless the scenario has a ``sensor`` section).
+        controller_type: ``controller.type``: ``arc`` (default), ``pid`` or ``inverse``
+            (:mod:`arc_servo.baselines`).
+        pid: Gains of the PID baseline (section ``pid``; defaults when type is ``pid``).
+        inverse: Settings of the smooth-inverse baseline (section ``inverse``).
     """
 
     name: str
@@ -138,6 +145,9 @@ class Scenario:
     run: RunSettings
     raw: Mapping[str, Any]
     sensor: SensorConfig = field(default=None)  # type: ignore[assignment]  # set by _parse
+    controller_type: str = 'arc'
+    pid: PIDConfig | None = None
+    inverse: InverseConfig | None = None
 
     @property
     def trajectory(self) -> Trajectory:
@@ -171,10 +181,12 @@ class Scenario:
         return load_scenario(d)
 
 
+PID_KEYS = {'kp', 'ki', 'kd', 'i_clamp', 'u_max', 'antiwindup', 'tracking_time'}
+INVERSE_KEYS = {'k', 'kappa', 'gamma', 'a_hat0', 'bm_hat0', 'bmBr_hat0', 'bmBl_hat0'}
 PLANT_KEYS = {'order', 'regressors', 'disturbance', 'a', 'b', 'backlash', 'x0', 'w0', 'u0', 'substeps'}
 BOUNDS_KEYS = {'a_min', 'a_max', 'b_min', 'b_max', 'm_min', 'm_max', 'mBr_min', 'mBr_max', 'mBl_min',
                'mBl_max', 'B0', 'delta_d', 'delta_Delta'}
-CONTROLLER_KEYS = {'period', 'lambda', 'k_s1', 'epsilon', 'gamma', 'theta0', 'robust', 'loop_delay',
+CONTROLLER_KEYS = {'type', 'period', 'lambda', 'k_s1', 'epsilon', 'gamma', 'theta0', 'robust', 'loop_delay',
                    'gain_margin', 'max_adapt_dt'}
 
 
@@ -328,6 +340,69 @@ def parse_controller(ct: Mapping[str, Any], bounds: ParameterBounds) -> Controll
     return cfg
 
 
+def parse_controller_type(ct: Mapping[str, Any]) -> str:
+    """``controller.type``: which law runs (default ``arc``)."""
+    kind = ct.get('type', 'arc')
+    if kind not in CONTROLLER_TYPES:
+        raise ScenarioError('controller.type', f'must be one of {CONTROLLER_TYPES}, got {kind!r}')
+    return kind
+
+
+def parse_pid(sec: Mapping[str, Any] | None) -> PIDConfig:
+    """Parse the ``pid`` section (missing keys: the tuned defaults of docs/baselines.md).
+
+    Raises:
+        ScenarioError: An unknown key or a bad value, naming the field.
+    """
+    sec = {} if sec is None else _section({'pid': sec}, 'pid', PID_KEYS)
+    d = PIDConfig()
+    aw = sec.get('antiwindup', d.antiwindup)
+    if aw not in ANTIWINDUP_KINDS:
+        raise ScenarioError('pid.antiwindup', f'must be one of {ANTIWINDUP_KINDS}, got {aw!r}')
+    return PIDConfig(kp=_num(sec, 'kp', 'pid', d.kp, positive=True),
+                     ki=_num(sec, 'ki', 'pid', d.ki, nonneg=True),
+                     kd=_num(sec, 'kd', 'pid', d.kd, nonneg=True),
+                     i_clamp=_num(sec, 'i_clamp', 'pid', d.i_clamp, positive=True),
+                     u_max=_num(sec, 'u_max', 'pid', d.u_max, positive=True),
+                     antiwindup=aw,
+                     tracking_time=_num(sec, 'tracking_time', 'pid', d.tracking_time, nonneg=True))
+
+
+def parse_inverse(sec: Mapping[str, Any] | None, bounds: ParameterBounds) -> InverseConfig:
+    """Parse the ``inverse`` section against the bounds (missing keys: :func:`inverse_defaults`).
+
+    Raises:
+        ScenarioError: An unknown key, a bad value, an initial estimate outside its box.
+    """
+    sec = {} if sec is None else _section({'inverse': sec}, 'inverse', INVERSE_KEYS)
+    d = inverse_defaults(bounds)
+    p = bounds.p
+    g = sec.get('gamma', d['gamma'])
+    if isinstance(g, (int, float)) and not isinstance(g, bool):
+        gamma = (_num(sec, 'gamma', 'inverse', positive=True),) * (p + 3)
+    else:
+        gamma = _nums(sec, 'gamma', 'inverse', p + 3, d['gamma'])
+        for i, gi in enumerate(gamma):
+            if gi <= 0:
+                raise ScenarioError(f'inverse.gamma[{i}]', f'must be > 0, got {gi}')
+    a_hat0 = _nums(sec, 'a_hat0', 'inverse', p, d['a_hat0'])
+    box = inverse_boxes(bounds)
+    for i, (v, iv) in enumerate(zip(a_hat0, box)):
+        if v not in iv:
+            raise ScenarioError(f'inverse.a_hat0[{i}]', f'{v} outside the bounds [{iv.lo}, {iv.hi}]')
+    est = {}
+    for j, key in enumerate(('bm_hat0', 'bmBr_hat0', 'bmBl_hat0')):
+        v = _num(sec, key, 'inverse', d[key])
+        iv = box[p + j]
+        if v not in iv:
+            raise ScenarioError(f'inverse.{key}', f'{v} outside its box [{iv.lo:.6g}, {iv.hi:.6g}] '
+                                '(interval products of the bounds)')
+        est[key] = v
+    return InverseConfig(k=_num(sec, 'k', 'inverse', d['k'], positive=True),
+                         kappa=_num(sec, 'kappa', 'inverse', d['kappa'], positive=True),
+                         gamma=gamma, a_hat0=a_hat0, **est)
+
+
 def controller_dict(cfg: ControllerConfig) -> dict[str, Any]:
     """Normalised ``controller`` section of a configuration."""
     return {'period': cfg.period, 'lambda': cfg.lam, 'k_s1': cfg.k_s1, 'epsilon': cfg.epsilon,
@@ -363,7 +438,13 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
     if not bounds.backlash.contains(bl):
         raise ScenarioError('plant.backlash', f'm={bl.m}, mB_r={bl.m * bl.B_r:.6g}, '
                             f'mB_l={bl.m * bl.B_l:.6g} violate the bounds of Assumption 4')
-    cfg = parse_controller(_section(raw, 'controller', CONTROLLER_KEYS), bounds)
+    ct = _section(raw, 'controller', CONTROLLER_KEYS)
+    cfg = parse_controller(ct, bounds)
+    ctype = parse_controller_type(ct)
+    # a baseline section is validated when given, and filled with defaults when the type needs it
+    pid = parse_pid(raw.get('pid')) if raw.get('pid') is not None or ctype == 'pid' else None
+    inverse = (parse_inverse(raw.get('inverse'), bounds) if raw.get('inverse') is not None
+               or ctype == 'inverse' else None)
     tr = raw.get('trajectory')
     if not isinstance(tr, Mapping):
         raise ScenarioError('trajectory', 'expected a mapping')
@@ -384,11 +465,14 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
                    'mBr_min': bb.mBr_min, 'mBr_max': bb.mBr_max, 'mBl_min': bb.mBl_min,
                    'mBl_max': bb.mBl_max, 'B0': bounds.B0, 'delta_d': bounds.delta_d,
                    'delta_Delta': bounds.delta_Delta},
-        'controller': controller_dict(cfg),
+        'controller': {'type': ctype, **controller_dict(cfg)},
+        **({'pid': pid.to_dict()} if pid is not None else {}),
+        **({'inverse': inverse.to_dict()} if inverse is not None else {}),
         'trajectory': copy.deepcopy(dict(tr)),
         'run': {'duration': run.duration, 'transient': run.transient},
     }
-    return Scenario(name, desc, spec, params, substeps, bounds, cfg, norm['trajectory'], run, norm, sensor)
+    return Scenario(name, desc, spec, params, substeps, bounds, cfg, norm['trajectory'], run, norm, sensor,
+                    ctype, pid, inverse)
 
 
 def builtin_scenarios() -> list[str]:

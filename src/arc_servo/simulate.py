@@ -34,7 +34,8 @@ import numpy as np
 from .bounds import midpoint_d_c, theta_true
 from .contract import ABSURD
 from .errors import ModelError
-from .controller import ARCController
+from .baselines import Controller, make_controller
+from .controller import ARCController  # noqa: F401  (the batch path)
 from .ops import ARRAY, SCALAR, Ops
 from .backlash import model_error
 from .backlash import gap_mask
@@ -108,7 +109,7 @@ def _allocate(steps: int, n: int, q: int, shape: tuple[int, ...], period: float)
     return rec
 
 
-def run_loop(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]], steps: int,
+def run_loop(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence[float]], steps: int,
              period: float, ops: Ops, shape: tuple[int, ...],
              sense: Callable[[Sequence[float]], Sequence[float]] | None = None,
              progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
@@ -138,7 +139,7 @@ def run_loop(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[
     return _loop_array(ctrl, plant, ref, steps, period, shape, progress)
 
 
-def _loop_scalar(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]],
+def _loop_scalar(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence[float]],
                  steps: int, period: float,
                  sense: Callable[[Sequence[float]], Sequence[float]] | None) -> dict[str, Any]:
     """One plant on floats: record per sample, stop at the first diverged sample."""
@@ -305,7 +306,7 @@ def simulate(scenario: Scenario, duration: float | None = None) -> SimResult:
     T = scenario.period
     dur = scenario.run.duration if duration is None else duration
     steps = int(round(dur / T))
-    ctrl = ARCController(scenario.spec, scenario.bounds, scenario.controller, SCALAR)
+    ctrl = make_controller(scenario, SCALAR)
     plant = Plant.from_params(scenario.spec, scenario.params, period=T, substeps=scenario.substeps)
     t0 = time.perf_counter()
     sense = None if scenario.sensor.ideal else Sensor(scenario.sensor)
@@ -386,6 +387,9 @@ def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | No
         Signals with a trailing plant axis of length N; ``extra['diverged_at']`` is (N,),
         NaN for the plants that did not diverge (module docstring).
     """
+    if scenario.controller_type != 'arc':
+        raise ModelError(f'the batch simulator runs controller.type arc only, got '
+                         f'{scenario.controller_type!r}; simulate() runs the baselines one plant at a time')
     if not scenario.sensor.ideal:
         raise ModelError('the batch simulator models an exact measurement; remove the sensor section '
                          '(noise and quantization are simulated by simulate() and plant_sim)')
@@ -401,7 +405,7 @@ def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | No
                          f'of plant {bad} at u(0)={p0.u0}')
     ones = np.ones(N)
     theta0 = tuple(th * ones for th in scenario.controller.theta0)
-    ctrl = ARCController(scenario.spec, scenario.bounds, scenario.controller, ARRAY)
+    ctrl = make_controller(scenario, ARRAY)
     ctrl.reset(theta0)
     plant = Plant(scenario.spec.compile(ARRAY), tuple(params.a), params.b, params.m, params.B_r,
                   params.B_l, tuple(v * ones for v in p0.x0), p0.w0 * ones, p0.u0 * ones,

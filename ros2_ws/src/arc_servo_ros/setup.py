@@ -29,6 +29,7 @@ setup(
             "arc_controller = arc_servo_ros.arc_controller:main",
             "trajectory = arc_servo_ros.trajectory:main",
             "recorder = arc_servo_ros.recorder:main",
+            "bag_player = arc_servo_ros.bag_player:main",
         ],
     },
 )

@@ -1,5 +1,9 @@
 """arc_controller: the ARC law (13)–(18) of the arc_servo library behind the servo topics.
 
+``controller.type`` selects the law (``arc``, or the baselines ``pid`` and ``inverse`` of
+:mod:`arc_servo.baselines`, with their ``pid.*`` / ``inverse.*`` parameters); the same
+library objects run in the offline simulator.
+
 The node knows only what Assumption 5 allows: the state, the reference, the plant
 structure (order, Y_i) and the parameter bounds; never /servo/plant/truth. It does not
 know whether the plant is plant_sim, a hardware driver or a bag player.
@@ -27,9 +31,10 @@ from std_msgs.msg import Float64MultiArray
 
 from arc_servo.contract import (TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_STATE,
                                 command_fields, desired_fields, diagnostics_fields, state_fields)
-from arc_servo.controller import ARCController
-from arc_servo.errors import ScenarioError
-from arc_servo.scenario import parse_bounds, parse_controller, parse_plant_spec
+from arc_servo.baselines import ControllerParts, make_controller
+from arc_servo.errors import ModelError, ScenarioError
+from arc_servo.scenario import (parse_bounds, parse_controller, parse_controller_type, parse_inverse, parse_pid,
+                                parse_plant_spec)
 
 from .common import (QOS_CONTROL, QOS_PUBLISH, QOS_REFERENCE, Param, StartGate, Validator, declare, multiarray,
                      nest, run_node)
@@ -115,16 +120,26 @@ class ArcControllerNode(Node):
             Param('trigger', 'state', 'state: compute on each state arrival; timer: on a timer',
                   choices=('state', 'timer')),
         ] + section_params('plant', only=('order', 'regressors')) + section_params('bounds')
-            + section_params('controller'))
+            + section_params('controller') + section_params('pid') + section_params('inverse'))
         self.mode = values['mode']
         self.trigger = values['trigger']
         try:
             spec = parse_plant_spec(nest(values, 'plant'), with_disturbance=False)
             bounds = parse_bounds(nest(values, 'bounds'), spec.p)
-            cfg = parse_controller(nest(values, 'controller'), bounds)
+            ct = nest(values, 'controller')
+            cfg = parse_controller(ct, bounds)
+            kind = parse_controller_type(ct)
+            parts = ControllerParts(spec, bounds, cfg, kind,
+                                    pid=parse_pid(nest(values, 'pid')) if kind == 'pid' else None,
+                                    inverse=parse_inverse(nest(values, 'inverse'), bounds)
+                                    if kind == 'inverse' else None)
         except ScenarioError as exc:
             raise scenario_error(exc) from None
-        self.ctrl = ARCController(spec, bounds, cfg)
+        try:
+            self.ctrl = make_controller(parts)
+        except ModelError as exc:
+            raise scenario_error(ScenarioError('controller.type', str(exc))) from None
+        self.controller_type = kind
         self.n, self.p = spec.order, spec.p
         self.tol = 1e-6 * cfg.period
         self.refs = ReferenceBuffer(self.n)

@@ -71,7 +71,9 @@ def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source:
                       'recorder_lag': 0.5 if mode == 'lockstep' else 0.0},
         'arc_controller': {**common, 'plant.order': d['plant']['order'],
                            'plant.regressors': d['plant']['regressors'],
-                           **flatten(d['bounds'], 'bounds'), **flatten(d['controller'], 'controller')},
+                           **flatten(d['bounds'], 'bounds'), **flatten(d['controller'], 'controller'),
+                           **{k: v for sec in ('pid', 'inverse') if sec in d
+                              for k, v in flatten(d[sec], sec).items()}},
         'trajectory': {**common, 'order': d['plant']['order'], **traj},
         'recorder': {'bag': str(bag), 'config_json': json.dumps(d, sort_keys=True),
                      'graph_json': json.dumps({'mode': mode, **(extra or {})}, sort_keys=True),
@@ -214,9 +216,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
                     raise LaunchError(f'cannot start {name} under SCHED_FIFO priority {levels.get(name)} '
                                       f'({exc}; needs root or CAP_SYS_NICE): run without --rt-priority') from None
                 procs[name] = Proc(name, popen, log)
-        mon = subprocess.Popen([sys.executable, '-m', 'arc_servo_ros.launcher', 'monitor', mode, str(duration),
-                                str(timeout), '1' if progress else '0'], env=env, stdout=subprocess.PIPE,
-                               start_new_session=True)
+        mon = _start_monitor(mode, duration, timeout, progress, env)
         while mon.poll() is None:
             for p in procs.values():
                 rc = p.popen.poll()
@@ -273,7 +273,8 @@ def _fifo(level: int | None) -> Any:
     return lambda: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(level))
 
 
-def monitor(mode: str, duration: float, timeout: float, progress: bool) -> int:
+def monitor(mode: str, duration: float, timeout: float, progress: bool,
+            endpoints: dict[str, tuple[int, int]] | None = None) -> int:
     """The launcher's ROS side, in a process of its own (``python -m arc_servo_ros.launcher monitor``).
 
     Waits until every publisher/subscriber pair of the graph is matched, publishes the
@@ -297,7 +298,7 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool) -> int:
         node.create_subscription(Float64, TOPIC_PROGRESS, lambda m: state.update(t=m.data), QOS_CONTROL)
         # Wait for every publisher/subscriber pair (discovery here can take 2–3 s).
         deadline = time.monotonic() + timeout
-        exp = expected_endpoints(mode)
+        exp = expected_endpoints(mode) if endpoints is None else endpoints
         while True:
             missing = [f'{t} (pub {node.count_publishers(t)}/{np_}, sub {node.count_subscribers(t)}/{ns})'
                        for t, (np_, ns) in exp.items()
@@ -388,7 +389,104 @@ def _say(enabled: bool, text: str, end: str = '\n') -> None:
         print(text, end=end, file=sys.stderr, flush=True)
 
 
+
+def _start_monitor(mode: str, duration: float, timeout: float, progress: bool, env: dict[str, str],
+                   endpoints: dict[str, tuple[int, int]] | None = None) -> subprocess.Popen[bytes]:
+    args = [sys.executable, '-m', 'arc_servo_ros.launcher', 'monitor', mode, str(duration), str(timeout),
+            '1' if progress else '0']
+    if endpoints is not None:
+        args.append(json.dumps(endpoints))
+    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, start_new_session=True)
+
+
+def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start_offset: float = 0.0,
+           clock: bool = False, check: bool = False, remaps: list[str] | None = None,
+           controller: bool = True, progress: bool = True, timeout: float = 30.0) -> dict[str, Any]:
+    """Re-run a fresh arc_controller against a bag's recorded state and reference.
+
+    Args:
+        bag: The bag (its custom_data configures the controller).
+        mode: ``realtime`` (original timing) or ``lockstep``.
+        rate: Realtime playback speed factor.
+        loop: Play again at the end (realtime, not with ``check``).
+        start_offset: Seconds of the recording to skip.
+        clock: Publish /clock.
+        check: Compare the new commands with the recorded ones.
+        remaps: ROS remapping rules for the player (``/servo/state:=/other``).
+        controller: Start arc_controller (False: bring your own).
+        progress: Print progress.
+        timeout: Seconds allowed for discovery.
+
+    Returns:
+        The player's report (states sent, commands, ``max_abs_u_diff`` …).
+
+    Raises:
+        LaunchError: A node died, discovery or the run timed out.
+    """
+    from arc_servo.bag import read_bag
+    from arc_servo.scenario import load_scenario
+
+    data = read_bag(bag)
+    if data.config is None:
+        raise LaunchError(f'{bag}: no configuration in custom_data, cannot configure the controller')
+    sc = load_scenario(data.config)
+    st = data[TOPIC_STATE]['t']
+    duration = float(st.max() - max(st.min(), start_offset))
+    domain = fresh_domain_id()
+    env = graph_env(domain)
+    work = Path(tempfile.mkdtemp(prefix='arc_servo_replay_'))
+    report = work / 'report.json'
+    params = node_parameters(sc, mode, duration, work / 'unused_bag', 'replay')
+    params = {'arc_controller': params['arc_controller'],
+              'bag_player': {'bag': str(bag), 'mode': mode, 'rate': rate, 'loop': loop,
+                             'start_offset': start_offset, 'clock': clock, 'check': check,
+                             'report': str(report)}}
+    params_file = work / 'params.yaml'
+    write_params_file(params, params_file)
+    names = ['bag_player'] + (['arc_controller'] if controller else [])
+    procs: dict[str, Proc] = {}
+    mon = None
+    try:
+        for name in names:
+            log = work / f'{name}.log'
+            extra = [a for r in (remaps or []) for a in ('-r', r)] if name == 'bag_player' else []
+            with open(log, 'wb') as fh:
+                cmd = [sys.executable, '-m', f'arc_servo_ros.{name}', '--ros-args', '--params-file',
+                       str(params_file), '-r', f'__node:={name}', *extra]
+                procs[name] = Proc(name, subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
+                                                          start_new_session=True), log)
+        endpoints = {TOPIC_START: (1, len(names))}
+        if controller and not remaps:
+            endpoints.update({TOPIC_STATE: (1, 1), TOPIC_DESIRED: (1, 1), TOPIC_COMMAND: (1, 1)})
+        mon = _start_monitor(mode, duration / rate if mode == 'realtime' else duration, timeout, progress,
+                             env, endpoints)
+        while mon.poll() is None:
+            for p in procs.values():
+                rc = p.popen.poll()
+                if rc is not None:
+                    raise LaunchError(f'node {p.name} died (exit code {rc}) during the replay:\n{p.tail()}')
+            time.sleep(0.05)
+        if mon.returncode != 0:
+            out = mon.stdout.read().decode() if mon.stdout else ''
+            raise LaunchError(out.strip() or f'monitor exited with code {mon.returncode}')
+        deadline = time.monotonic() + 5.0
+        while not report.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if not report.exists():
+            raise LaunchError(f'bag_player wrote no report:\n{procs["bag_player"].tail()}')
+        return json.loads(report.read_text())
+    finally:
+        if mon is not None and mon.poll() is None:
+            mon.kill()
+            mon.wait()
+        for name in names:
+            if name in procs:
+                _stop(procs[name], 5.0)
+        shutil.rmtree(work, ignore_errors=True)
+
 if __name__ == '__main__':
-    if len(sys.argv) == 6 and sys.argv[1] == 'monitor':
-        raise SystemExit(monitor(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5] == '1'))
-    raise SystemExit('usage: python -m arc_servo_ros.launcher monitor MODE DURATION TIMEOUT PROGRESS(0|1)')
+    if len(sys.argv) in (6, 7) and sys.argv[1] == 'monitor':
+        eps = {k: tuple(v) for k, v in json.loads(sys.argv[6]).items()} if len(sys.argv) == 7 else None
+        raise SystemExit(monitor(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5] == '1', eps))
+    raise SystemExit('usage: python -m arc_servo_ros.launcher monitor MODE DURATION TIMEOUT PROGRESS(0|1) '
+                     '[ENDPOINTS_JSON]')

@@ -9,12 +9,17 @@ from __future__ import annotations
 
 from typing import Any
 
+from arc_servo.baselines import ANTIWINDUP_KINDS, CONTROLLER_TYPES
 from arc_servo.errors import ScenarioError
+from arc_servo.robust import ROBUST_KINDS
 from arc_servo.scenario import load_scenario
 
 from .common import MODES, Param, ParameterError, flatten
 
 _PAPER = load_scenario('paper').to_dict()
+# the baseline sections (arc_servo.baselines) with their defaults for the paper's bounds
+_PAPER.update({k: v for k, v in load_scenario({**_PAPER, 'pid': {}, 'inverse': {}}).to_dict().items()
+               if k in ('pid', 'inverse')})
 _BIG = 1e9
 
 _DESCRIPTIONS = {
@@ -30,6 +35,15 @@ _DESCRIPTIONS = {
     'controller.robust': 'robust term: sampled | remark1 | none', 'controller.loop_delay': 'samples of loop delay the gain cap allows',
     'controller.gain_margin': 'fraction of the sampled-loop stability limit used',
     'controller.max_adapt_dt': 'longest interval one adaptation step covers (s)',
+    'controller.type': 'control law: arc | pid | inverse (docs/baselines.md)',
+    'pid.kp': 'PID proportional gain on e = x1 - yd', 'pid.ki': 'PID integral gain',
+    'pid.kd': 'PID derivative gain on x2 - yd_d1', 'pid.i_clamp': 'bound of the PID integral term',
+    'pid.u_max': 'PID output clamp', 'pid.antiwindup': 'conditional | back_calculation | none',
+    'pid.tracking_time': 'back-calculation time constant (s); 0: sqrt(kd/ki)',
+    'inverse.k': 'smooth-inverse feedback gain on s (1/s)', 'inverse.kappa': 'kappa of the smooth switching',
+    'inverse.gamma': 'adaptation rates of [a_1..a_p, bm, bmB_r, bmB_l]', 'inverse.a_hat0': 'a_hat(0)',
+    'inverse.bm_hat0': '(bm)_hat(0)', 'inverse.bmBr_hat0': '(b m B_r)_hat(0)',
+    'inverse.bmBl_hat0': '(b m B_l)_hat(0)',
     'sensor.noise_std': 'white measurement noise sigma per state component',
     'sensor.quantization': 'measurement quantization step per state component (0: none)',
     'sensor.seed': 'seed of the measurement noise',
@@ -42,17 +56,24 @@ _LIMITS = {
     'controller.epsilon': (1e-12, 1e9), 'controller.loop_delay': (0, 100),
     'controller.gain_margin': (1e-6, 1.0), 'controller.max_adapt_dt': (1e-6, 10.0),
     'sensor.seed': (0, 2**31 - 1),
+    'pid.kp': (1e-12, _BIG), 'pid.ki': (0.0, _BIG), 'pid.kd': (0.0, _BIG), 'pid.i_clamp': (1e-12, _BIG),
+    'pid.u_max': (1e-12, _BIG), 'pid.tracking_time': (0.0, _BIG),
+    'inverse.k': (1e-9, 1e9), 'inverse.kappa': (1e-12, _BIG),
     'bounds.b_min': (1e-12, _BIG), 'bounds.m_min': (1e-12, _BIG), 'bounds.mBr_min': (1e-12, _BIG),
     'bounds.mBl_max': (-_BIG, -1e-12), 'bounds.B0': (0.0, _BIG), 'bounds.delta_d': (0.0, _BIG),
     'bounds.delta_Delta': (0.0, _BIG),
 }
 
 
+_CHOICES = {'controller.robust': ROBUST_KINDS, 'controller.type': CONTROLLER_TYPES,
+            'pid.antiwindup': ANTIWINDUP_KINDS}
+
+
 def section_params(section: str, only: tuple[str, ...] | None = None) -> list[Param]:
     """Parameters of one scenario section with the paper's values as defaults.
 
     Args:
-        section: ``plant``, ``sensor``, ``bounds`` or ``controller``.
+        section: ``plant``, ``sensor``, ``bounds``, ``controller``, ``pid`` or ``inverse``.
         only: Restrict to these keys of the section.
 
     Returns:
@@ -70,7 +91,7 @@ def section_params(section: str, only: tuple[str, ...] | None = None) -> list[Pa
         if isinstance(default, list) and default and not isinstance(default[0], str):
             default = [float(v) for v in default]
         lo, hi = _LIMITS.get(name, (None, None))
-        choices = ('sampled', 'remark1', 'none') if name == 'controller.robust' else ()
+        choices = _CHOICES.get(name, ())
         out.append(Param(name, default, _DESCRIPTIONS.get(name, name), lo, hi, choices))
     return out
 
