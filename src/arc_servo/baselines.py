@@ -102,7 +102,7 @@ class PIDConfig:
     """
 
     kp: float = 3700.0
-    ki: float = 0.0
+    ki: float = 222000.0
     kd: float = 185.0
     i_clamp: float = 20.0
     u_max: float = 50.0
@@ -271,7 +271,7 @@ def inverse_defaults(bounds: ParameterBounds) -> dict[str, Any]:
     bc = 0.5 * (bounds.b.lo + bounds.b.hi)
     mc = 0.5 * (bb.m_min + bb.m_max)
     p = len(bounds.a)
-    return {'k': 200.0, 'kappa': 1.0, 'gamma': [10.0] * (p + 3),
+    return {'k': 100.0, 'kappa': 1.0, 'gamma': [1.0] * p + [10.0, 1.0, 1.0],
             'a_hat0': [0.5 * (iv.lo + iv.hi) for iv in bounds.a],
             'bm_hat0': _clip(bc * mc, bounds.mb), 'bmBr_hat0': _clip(bc * 0.5 * (bb.mBr_min + bb.mBr_max),
                                                                       inverse_boxes(bounds)[p + 1]),

@@ -35,7 +35,7 @@ from arc_servo.contract import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC
                                 TOPIC_STATE, TOPIC_TRUTH)
 from arc_servo.scenario import Scenario
 
-from .common import TOPIC_DONE, TOPIC_PROGRESS, TOPIC_START, flatten
+from .common import TOPIC_DONE, TOPIC_PROGRESS, TOPIC_RECORDER_PROGRESS, TOPIC_START, flatten
 
 LOOP_NODES = ('plant_sim', 'arc_controller', 'trajectory')
 PLANTS = {'sim': 'arc_servo_ros.plant_sim'}
@@ -293,9 +293,11 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
     node = rclpy.create_node('arc_servo_launcher')
     try:
         start_pub = node.create_publisher(Int64, TOPIC_START, QOS_LATCHED)
-        state = {'done': False, 't': 0.0}
+        state = {'done': False, 't': 0.0, 'rec': -1.0}
         node.create_subscription(Int64, TOPIC_DONE, lambda m: state.update(done=True), QOS_LATCHED)
         node.create_subscription(Float64, TOPIC_PROGRESS, lambda m: state.update(t=m.data), QOS_CONTROL)
+        node.create_subscription(Float64, TOPIC_RECORDER_PROGRESS, lambda m: state.update(rec=m.data),
+                                 QOS_CONTROL)
         # Wait for every publisher/subscriber pair (discovery here can take 2–3 s).
         deadline = time.monotonic() + timeout
         exp = expected_endpoints(mode) if endpoints is None else endpoints
@@ -329,8 +331,22 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
                 last_print = now
                 _say(progress, f'[run] t = {state["t"]:6.2f} / {duration:g} s   '
                                f'(wall {now - t_start:5.1f} s)', end='\r')
+        wall = time.monotonic() - t_start
         _say(progress, '')
-        print(json.dumps({'wall_time': time.monotonic() - t_start}), flush=True)
+        # The writers must outlive the delivery of their last samples: a stopped process
+        # takes its unsent history with it. So wait until the recorder holds every loop
+        # topic up to the plant's last step (the final progress precedes done).
+        if node.count_publishers(TOPIC_RECORDER_PROGRESS):
+            settle = time.monotonic() + 0.2
+            while time.monotonic() < settle:
+                rclpy.spin_once(node, timeout_sec=0.02)
+            deadline = time.monotonic() + 20.0
+            while state['rec'] < state['t'] - 1e-9 and time.monotonic() < deadline:
+                rclpy.spin_once(node, timeout_sec=0.05)
+            if state['rec'] < state['t'] - 1e-9:
+                print(f'warning: the recorder holds data up to t = {state["rec"]:.3f} s only '
+                      f'(plant reached {state["t"]:.3f} s)', file=sys.stderr, flush=True)
+        print(json.dumps({'wall_time': wall}), flush=True)
         return 0
     finally:
         node.destroy_node()

@@ -156,6 +156,7 @@ class PlantSim(Node):
         self.finished_run = True
         if self.timer is not None:
             self.timer.cancel()
+        self.pub_progress.publish(Float64(data=self.last_state_t))   # the final t, for the launcher
         self.pub_done.publish(Int64(data=self.k))
         self.get_logger().info(f'done after {self.k} steps; {self.cmd_valid.invalid} invalid commands, '
                                f'{self.late_total} late')

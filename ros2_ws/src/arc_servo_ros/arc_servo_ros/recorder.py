@@ -13,8 +13,9 @@ samples per topic). On this machine each wake-up of an rclpy process costs 0.1â€
 CPU, and six topics at 1 kHz would otherwise keep a whole core busy beside the loop.
 Gaps in the publishers' sequence numbers are counted as lost messages, and the total goes
 into custom_data (``arc_servo.recorder_lost``) when the bag closes. After each take the
-recorder publishes the t of the newest state it has written on /servo/recorder/progress:
-in lockstep mode plant_sim does not run more than ``recorder_lag`` seconds of simulated
+recorder publishes on /servo/recorder/progress the t up to which it holds every
+``progress_topics`` stream (the smallest newest t among them; delivery is in order per
+topic, not across topics). In lockstep mode plant_sim does not run more than ``recorder_lag`` seconds of simulated
 time ahead of it, so a loop faster than the recorder cannot overflow its queues. Inside a
 shared executor (tests), the subscriptions' callbacks write the messages instead.
 """
@@ -61,6 +62,9 @@ class Recorder(Node):
             Param('graph_json', '{}', 'how the graph ran (mode, plant, domain), stored in custom_data'),
             Param('source', 'node_graph', 'what produced the bag, stored in custom_data'),
             Param('flush_period', 0.25, 'seconds between flushes: the most a SIGKILL can lose', 0.01, 60.0),
+            Param('progress_topics', [TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS, TOPIC_TRUTH],
+                  'topics whose newest t bounds the progress this recorder reports (each must '
+                  'also be recorded; the launcher drops truth for a hardware plant)'),
             Param('poll_period', 0.005, 'seconds between takes of the queued messages (process mode)', 1e-4, 1.0),
         ])
         if not values['bag']:
@@ -79,7 +83,11 @@ class Recorder(Node):
             self.writer.open()
         except Exception as exc:
             raise ParameterError(f"parameter 'bag': {exc}") from None
+        missing = [t for t in values['progress_topics'] if t not in values['topics']]
+        if missing:
+            raise ParameterError(f"parameter 'progress_topics': {missing} not in 'topics'")
         self.counts = {t: 0 for t in values['topics']}
+        self.newest = {t: -1.0 for t in values['progress_topics']}
         self.lost = {t: 0 for t in values['topics']}
         self._seq: dict[tuple[str, bytes], tuple[int, int]] = {}   # (highest seq, received)
         self.last_rx = time.monotonic()
@@ -94,7 +102,7 @@ class Recorder(Node):
                                                               qos, raw=True)))
         self.create_timer(self.flush_period, self._flush)
         self.pub_progress = self.create_publisher(Float64, TOPIC_RECORDER_PROGRESS, QOS_CONTROL)
-        self.state_t = -1.0
+        self.state_t = -1.0     # the progress: every progress topic is held up to here
         self.get_logger().info(f'recording {len(self.counts)} topics to {values["bag"]}')
 
     def _writer_for(self, topic: str) -> Any:
@@ -105,10 +113,17 @@ class Recorder(Node):
             write(topic, wall_ns(self), raw)
             counts[topic] += 1
             self.last_rx = time.monotonic()
-            if topic == TOPIC_STATE:   # (no message info here: loss is counted in poll() only)
-                self.state_t = float(decode_multiarray(raw)[1][0])
-                self.pub_progress.publish(Float64(data=self.state_t))
+            if topic in self.newest:   # (no message info here: loss is counted in poll() only)
+                self._advance(topic, raw)
         return on_msg
+
+    def _advance(self, topic: str, raw: bytes) -> None:
+        """The newest message of a progress topic arrived: publish the progress if it moved."""
+        self.newest[topic] = float(decode_multiarray(raw)[1][0])
+        t = min(self.newest.values())
+        if t > self.state_t:
+            self.state_t = t
+            self.pub_progress.publish(Float64(data=t))
 
     def poll(self) -> int:
         """Take and write every queued message; returns how many."""
@@ -127,9 +142,8 @@ class Recorder(Node):
                     self._check_seq(topic, info)
                     n += 1
                     last = raw
-            if topic == TOPIC_STATE and n and last is not None:
-                self.state_t = float(decode_multiarray(last)[1][0])
-                self.pub_progress.publish(Float64(data=self.state_t))
+            if topic in self.newest and last is not None:
+                self._advance(topic, last)
             last = None
         if n:
             self.last_rx = time.monotonic()
