@@ -110,7 +110,7 @@ def test_contract_fields() -> None:
     assert fields[TOPIC_STATE] == ('t', 'x1', 'x2')
     assert fields[TOPIC_COMMAND] == ('t', 'u', 't_state')
     assert fields[TOPIC_DIAGNOSTICS] == (
-        't', 's', 'u_a', 'u_s1', 'u_s2', 'theta1', 'theta2', 'theta3', 'theta4', 'envelope',
+        't', 's', 'u_a', 'u_s1', 'u_s2', 'theta1', 'theta2', 'theta3', 'theta4', 'envelope', 'stale',
     )  # fmt: skip
     assert fields[TOPIC_TRUTH] == ('t', 'u_applied', 'w', 'd_b', 'Delta')
     assert parse_labels('t, x1,x2') == ('t', 'x1', 'x2')

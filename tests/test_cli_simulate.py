@@ -14,6 +14,7 @@ from arc_servo.contract import TOPIC_COMMAND, TOPIC_STATE, TOPIC_TRUTH, contract
 from arc_servo.figures import FIGURE_NAMES
 from arc_servo.metrics import METRIC_KEYS
 from arc_servo.scenario import load_scenario
+from arc_servo.simulate import simulate
 
 DURATION = 2.0
 
@@ -97,12 +98,27 @@ def test_scenarios_listing(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_literal_remark1_divergence_reported(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """(18) literally at T = 1 ms: exit 3, the record up to the blow-up kept, metrics say when."""
+    """(18) literally at T = 1 ms, actuator unlimited: exit 3, the record up to the blow-up
+    kept, metrics say when."""
     out = tmp_path / 'literal'
     assert main(['simulate', '--scenario', 'paper', '--robust', 'remark1', '--duration', '0.2',
-                 '--out', str(out), '--no-figures']) == 3
+                 '--set', 'safety.u_limit=1e15', '--out', str(out), '--no-figures']) == 3
     assert 'DIVERGED' in capsys.readouterr().err
     metrics = json.loads((out / 'metrics.json').read_text())
     assert metrics['diverged_at'] is not None and metrics['diverged_at'] < 0.01
     u = read_bag(out / 'bag')[TOPIC_COMMAND]['u']
     assert 0 < len(u) < 200 and np.max(np.abs(u)) > 1e12
+
+
+def test_literal_remark1_bounded_only_by_the_actuator_limit(tmp_path: Path) -> None:
+    """With the default limit the plant stays bounded, but (18) commands far beyond it and
+    the applied u is bang-bang at ±u_limit."""
+    sc = load_scenario('paper').with_overrides(controller={'robust': 'remark1'})
+    res = simulate(sc, duration=0.5)
+    lim = sc.safety.u_limit
+    assert res.extra['diverged_at'] is None
+    assert np.max(np.abs(res.u)) > 100 * lim
+    assert np.max(np.abs(res.u_applied)) == lim
+    assert np.mean(np.abs(res.u_applied[100:]) == lim) > 0.5
+    ok = simulate(load_scenario('paper'), duration=0.5)
+    assert np.array_equal(ok.u, ok.u_applied)          # the sampled law never meets the limit

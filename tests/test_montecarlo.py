@@ -140,7 +140,8 @@ def test_cli_library_errors_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture
 
 def test_divergence_counted_and_written_first(scenario: Scenario) -> None:
     """The literal (18) diverges at T = 1 ms for every plant: counted, quantiles None, files first."""
-    sc = scenario.with_overrides(controller={'robust': 'remark1'}, run={'transient': 0.002})
+    sc = scenario.with_overrides(controller={'robust': 'remark1'}, run={'transient': 0.002},
+                             safety={'u_limit': 1e15})
     res = run_montecarlo(sc, 4, seed=1, duration=0.01, worst=2)
     s = res.summary()
     assert s['diverged'] == 4 and s['quantiles']['e_max_abs']['median'] is None

@@ -159,12 +159,13 @@ def test_run_reports_killed_node(tmp_path: Path) -> None:
 
 
 def test_run_stops_on_divergence(tmp_path: Path) -> None:
-    """The literal (18) at T = 1 ms blows up: plant_sim stops with exit 3 and the run says so."""
+    """The literal (18) at T = 1 ms blows up (actuator unlimited): plant_sim stops with exit 3 and the run says so."""
     bag = tmp_path / 'bag'
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     before = set(_graph_processes())
     proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'lockstep', '--duration', '2',
-                           '--bag', str(bag), '--quiet', '--no-figures', '--set', 'controller.robust=remark1'],
+                           '--bag', str(bag), '--quiet', '--no-figures', '--set', 'controller.robust=remark1',
+                           '--set', 'safety.u_limit=1e15'],
                           capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 1, proc.stderr
     assert 'plant_sim' in proc.stderr and 'diverged' in proc.stderr

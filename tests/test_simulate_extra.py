@@ -12,7 +12,7 @@ from arc_servo.simulate import DIVERGENCE_LIMIT, BatchParams, simulate, simulate
 
 
 def _remark1():
-    return load_scenario('paper').with_overrides(controller={'robust': 'remark1'})
+    return load_scenario('paper').with_overrides(controller={'robust': 'remark1'}, safety={'u_limit': 1e15})
 
 
 def test_simulate_remark1_stops_at_divergence_and_truncates():

@@ -215,8 +215,9 @@ def test_paper_estimates_stay_in_omega(paper):
 
 
 def test_paper_literal_remark1_diverges_at_1ms():
-    """(18) with the paper's bounds gives k2 ~ 1e5 >> 2/(T (mb)_max): the sampled loop blows up."""
-    sc = load_scenario('paper').with_overrides(controller={'robust': 'remark1'})
+    """(18) with the paper's bounds gives k2 ~ 1e5 >> 2/(T (mb)_max): the sampled loop blows up
+    (an unlimited actuator; the default safety.u_limit turns it into bang-bang instead)."""
+    sc = load_scenario('paper').with_overrides(controller={'robust': 'remark1'}, safety={'u_limit': 1e15})
     r = simulate(sc, 0.1)
     # simulate stops at the first diverged sample and says when: within two samples here
     assert r.extra['diverged_at'] is not None and r.extra['diverged_at'] <= 2 * sc.period

@@ -59,6 +59,14 @@ SOURCE_KEY = 'arc_servo.source'
 STATUS_KEY = 'arc_servo.status'
 """custom_data key set by :class:`BagWriter`: ``'complete'`` or ``'aborted: ...'``."""
 
+SIDECAR_FILE = 'arc_servo_custom_data.json'
+"""File in the bag folder with the custom_data and topics, written by :class:`BagWriter` at open.
+
+JSON ``{"custom_data": {key: value}, "topics": {name: msgtype}}``, replaced atomically
+whenever it changes (open, :meth:`BagWriter.set_custom_data`, :meth:`BagWriter.add_topic`,
+close). See :meth:`BagWriter.open` for why it exists; :mod:`arc_servo.repair` reads it.
+"""
+
 CDR_LE = b'\x00\x01\x00\x00'
 """CDR encapsulation header, little endian."""
 
@@ -392,8 +400,9 @@ class BagWriter:
     the exception under :data:`STATUS_KEY`.
 
     Data safety: rosbags keeps the current MCAP chunk in memory until it
-    exceeds 1 MiB; the summary, ``metadata.yaml`` and custom_data are written
-    only by :meth:`close`. See :meth:`flush` for what survives a SIGKILL.
+    exceeds 1 MiB; the summary and ``metadata.yaml`` are written only by
+    :meth:`close`, the custom_data also at :meth:`open`, to :data:`SIDECAR_FILE`.
+    See :meth:`flush` for what survives a SIGKILL.
 
     """
 
@@ -459,10 +468,23 @@ class BagWriter:
         return codec.labels
 
     def open(self) -> None:
-        """Create the bag directory and add all topics.
+        """Create the bag directory, add all topics and write :data:`SIDECAR_FILE`.
+
+        rosbags writes custom_data only at :meth:`close` (into ``metadata.yaml``
+        and an MCAP metadata record), so a SIGKILLed writer would lose the run
+        configuration. It is therefore also kept in a small JSON sidecar in the
+        bag folder, complete from the start and replaced atomically (temporary
+        file + rename), so a kill at any moment leaves either the old or the
+        new version. A sidecar rather than an extra MCAP metadata record
+        written at open: rosbags' summary (metadata index, statistics) only
+        knows its own record, so an extra one would be unindexed and make the
+        statistics wrong, and custom_data set later (status, recorder losses)
+        could not be updated in place in an append-only file. rosbags,
+        ``ros2 bag`` and the mcap tools ignore files that ``metadata.yaml``
+        does not list.
 
         Raises:
-            BagError: Path exists or bag already opened.
+            BagError: Path exists, bag already opened, or the sidecar cannot be written.
 
         """
         if self._writer is not None or self._closed:
@@ -477,6 +499,18 @@ class BagWriter:
         self._writer = writer
         for topic in self._topics.values():
             self._connect(topic)
+        self._write_sidecar()
+
+    def _write_sidecar(self) -> None:
+        """Replace :data:`SIDECAR_FILE` atomically with the current custom_data and topics."""
+        text = json.dumps({'custom_data': self.custom_data, 'topics': self.topics}, indent=1, sort_keys=True)
+        tmp = self.path / f'.{SIDECAR_FILE}.tmp'
+        try:
+            tmp.write_text(text + '\n', 'utf8')
+            tmp.replace(self.path / SIDECAR_FILE)
+        except OSError as exc:
+            msg = f'Cannot write {self.path / SIDECAR_FILE}: {exc}'
+            raise BagError(msg) from exc
 
     def _connect(self, topic: _Topic) -> None:
         assert self._writer is not None
@@ -542,6 +576,8 @@ class BagWriter:
         if self._writer is not None:
             self._connect(topic)
         self._topics[name] = topic
+        if self._writer is not None:
+            self._write_sidecar()
 
     def _get(self, topic: str) -> _Topic:
         try:
@@ -612,7 +648,7 @@ class BagWriter:
         self._store(self._get(TOPIC_CLOCK), t_ns, encode_clock(clock_ns))
 
     def set_custom_data(self, key: str, value: str) -> None:
-        """Set a custom_data entry, stored in the metadata on :meth:`close`.
+        """Set a custom_data entry, stored in the metadata on :meth:`close` (and in :data:`SIDECAR_FILE` now).
 
         Args:
             key: Key.
@@ -626,6 +662,8 @@ class BagWriter:
             msg = f'custom_data key and value must be strings, got {key!r}: {value!r}.'
             raise BagError(msg)
         self.custom_data[key] = value
+        if self._writer is not None:
+            self._write_sidecar()
 
     def flush(self, *, fsync: bool = False) -> None:
         """Push all messages written so far into the MCAP file.
@@ -634,10 +672,11 @@ class BagWriter:
         memory) and flushes the file buffer. After ``flush()`` returns, a
         SIGKILL loses only messages written after it: flushed chunks are
         complete records in the file. The killed bag has no MCAP summary,
-        footer, ``metadata.yaml`` or custom_data though, so it must be read
-        linearly, e.g. with ``read_with_mcap(path, allow_truncated=True)``, or
-        be repaired (``mcap recover``). Without ``flush()``, a SIGKILL loses up
-        to the last ~1 MiB of messages. ``fsync=True`` also survives an OS
+        footer or ``metadata.yaml`` though (the custom_data is in
+        :data:`SIDECAR_FILE`), so it must be read linearly, e.g. with
+        ``read_with_mcap(path, allow_truncated=True)``, or be repaired with
+        ``arc-servo bag repair`` (:func:`arc_servo.repair.repair_bag`). Without
+        ``flush()``, a SIGKILL loses up to the last ~1 MiB of messages. ``fsync=True`` also survives an OS
         crash or power loss. Each flush adds a chunk (~100 bytes overhead on
         disk and of index in memory), so flush periodically (e.g. every
         second), not after each message.
@@ -687,6 +726,7 @@ class BagWriter:
         except (WriterError, OSError) as exc:
             msg = f'Cannot finalize bag {self.path}: {exc}'
             raise BagError(msg) from exc
+        self._write_sidecar()
 
     def __enter__(self) -> Self:
         """Open the bag."""
@@ -849,7 +889,8 @@ def read_bag(path: Path | str, *, topics: Iterable[str] | None = None) -> BagDat
         if any(path.glob('*.mcap')):
             hint = (
                 ' It has an .mcap file: probably a recording that was not closed; '
-                'use read_with_mcap(path, allow_truncated=True) or `mcap recover`.'
+                'repair it with `arc-servo bag repair DIR`, or read it with '
+                'read_with_mcap(path, allow_truncated=True).'
             )
         msg = f'{path} is not a rosbag2 directory (no metadata.yaml).{hint}'
         raise BagError(msg)

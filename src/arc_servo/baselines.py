@@ -55,7 +55,8 @@ class Controller(Protocol):
     @property
     def theta(self) -> Any: ...  # noqa: E704
 
-    def step(self, t: float, x: Sequence[Any], xd: Sequence[Any]) -> ControlOutput: ...  # noqa: E704
+    def step(self, t: float, x: Sequence[Any], xd: Sequence[Any],  # noqa: E704
+             adapt: bool = True) -> ControlOutput: ...
 
     def reset(self) -> None: ...  # noqa: E704
 
@@ -180,15 +181,16 @@ class PIDController:
         self._prev: tuple[float, float, float, float] | None = None   # t, e, u_unsat, u_sat
         self.adapt_dt_clamped = 0
 
-    def step(self, t: float, x: Sequence[float], xd: Sequence[float]) -> ControlOutput:
-        """Command for the state sample taken at t (x: n values, xd: n + 1 values)."""
+    def step(self, t: float, x: Sequence[float], xd: Sequence[float], adapt: bool = True) -> ControlOutput:
+        """Command for the state sample taken at t (x: n values, xd: n + 1 values; adapt=False:
+        stale inputs, the integrator holds)."""
         p, n = self.pid, self.n
         e = x[0] - xd[0]
         if n >= 2:
             de = x[1] - xd[1]
         else:
             de = 0.0 if self._prev is None or t <= self._prev[0] else (e - self._prev[1]) / (t - self._prev[0])
-        if self._prev is not None:
+        if self._prev is not None and adapt:
             t0, _, u_un0, u_sat0 = self._prev
             dt = t - t0
             if dt > self.config.max_adapt_dt:
@@ -349,10 +351,11 @@ class InverseController:
         self._v_prev: tuple[float, float] | None = None
         self.adapt_dt_clamped = 0
 
-    def step(self, t: float, x: Sequence[float], xd: Sequence[float]) -> ControlOutput:
-        """Command for the state sample taken at t (x: n values, xd: n + 1 values)."""
+    def step(self, t: float, x: Sequence[float], xd: Sequence[float], adapt: bool = True) -> ControlOutput:
+        """Command for the state sample taken at t (x: n values, xd: n + 1 values; adapt=False:
+        stale inputs, the estimates hold)."""
         inv, p, n = self.inv, self.p, self.n
-        if self._prev is not None:
+        if self._prev is not None and adapt:
             t0, s0, reg0 = self._prev
             dt = t - t0
             if dt > self.config.max_adapt_dt:

@@ -342,6 +342,10 @@ def loop_lines(loop: dict[str, Any]) -> list[str]:
                      f'max {ms(lat["max"])}')
         st = loop['stalls']
         lines.append(f'  stalls > {st["threshold"] * 1e3:.0f} ms: {st["count"]}, longest {ms(st["longest"])}')
+        wd = loop.get('watchdog')
+        if wd is not None:
+            lines.append(f'  watchdog: {wd["trips"]} trips, {wd["safe_cycles"]} cycles ({ms(wd["safe_time"])}) '
+                         f'at the safe command; {wd["limited_commands"]} commands clamped at the actuator limit')
     return lines
 
 
@@ -494,6 +498,41 @@ def run_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_bag(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest='action', metavar='ACTION', required=True)
+    info = sub.add_parser('info', help='topics, message counts, duration, custom_data keys, ok or damaged '
+                                       '(exit 1 if damaged)')
+    info.add_argument('bag', type=Path, metavar='DIR', help='bag folder')
+    rep = sub.add_parser('repair', help='recover a bag whose recorder was killed (no metadata.yaml, '
+                                        'truncated MCAP) up to its last flushed data')
+    rep.add_argument('bag', type=Path, metavar='DIR', help='bag folder (repaired in place, originals '
+                                                           'kept as *.damaged, unless --out)')
+    rep.add_argument('--out', type=Path, default=None, metavar='DIR2',
+                     help='write the repaired bag here instead and leave DIR unchanged')
+
+
+def run_bag(args: argparse.Namespace) -> int:
+    """``arc-servo bag info|repair DIR``: inspect a bag, or repair one whose writer was killed.
+
+    Args:
+        args: Parsed options.
+
+    Returns:
+        Exit code: 0 (``info`` of a damaged bag: 1).
+
+    Raises:
+        BagError: No bag folder, no MCAP file, nothing recoverable, ``--out`` exists.
+    """
+    from .repair import bag_info, repair_bag  # noqa: PLC0415
+
+    if args.action == 'info':
+        info = bag_info(args.bag)
+        print('\n'.join(info.lines()))
+        return 0 if info.ok else 1
+    print('\n'.join(repair_bag(args.bag, out=args.out).lines()))
+    return 0
+
+
 def _add_montecarlo(p: argparse.ArgumentParser) -> None:
     p.add_argument('--scenario', default='paper', metavar='NAME|PATH',
                    help='scenario whose uncertainty box is sampled (built-in name or YAML file)')
@@ -571,6 +610,109 @@ def run_montecarlo(args: argparse.Namespace) -> int:
     return status
 
 
+def _add_compare(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--scenario', default='paper', metavar='NAME|PATH',
+                   help='base scenario (built-in name or YAML file; default paper)')
+    p.add_argument('--duration', type=float, default=20.0, metavar='S', help='seconds per case (default 20)')
+    p.add_argument('--out', type=Path, default=Path('bags/compare'), metavar='DIR',
+                   help='bags (DIR/noise_<off|on>/<controller>_<engine>), summary.json, comparison.md, '
+                        'figures (default bags/compare)')
+    p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
+                   help='override a base-scenario entry for every case (repeatable)')
+    flags = {'--no-lockstep': 'offline simulator only (no ROS needed)',
+             '--docs': 'also write the table into docs/comparison.md (between its markers) and the '
+                       'figures to docs/figures/compare_*.png',
+             '--no-figures': 'no figures in DIR', '--force': 'replace the bags of an earlier study in DIR',
+             '--quiet': 'no per-case progress lines'}
+    for flag, text in flags.items():
+        p.add_argument(flag, action='store_true', help=text)
+
+
+def run_compare(args: argparse.Namespace) -> int:
+    """``arc-servo compare``: ARC and the baselines, noise off/on, offline and lockstep.
+
+    Args:
+        args: Parsed options.
+
+    Returns:
+        Exit code 0; 1 if offline and lockstep disagree (above 1e-9) for some controller.
+
+    Raises:
+        ArcServoError: Invalid scenario or option, bags in the way, no ROS for the lockstep half.
+    """
+    from . import study as st  # noqa: PLC0415
+    from .scenario import load_scenario  # noqa: PLC0415
+
+    base = apply_overrides(load_scenario(args.scenario), parse_set(args.overrides))
+    say = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    result = st.run_study(base, args.duration, args.out, lockstep=not args.no_lockstep, force=args.force,
+                          progress=say)
+    files = st.write_outputs(result, args.out, figures=not args.no_figures)
+    if args.docs:
+        cmd = f'{PROG} compare --scenario {args.scenario} --duration {args.duration:g} --docs' \
+            + (' --no-lockstep' if args.no_lockstep else '')
+        files += st.update_docs(result, Path('docs') / 'comparison.md', Path('docs') / 'figures', cmd)
+    for line in st.describe(result):
+        print(line)
+    print('wrote ' + ', '.join(str(f) for f in files))
+    if result.agreement and not st.agreement_ok(result):
+        print(f'{PROG} compare: offline and lockstep runs DISAGREE (see the agreement table)', file=sys.stderr)
+        return 1
+    return 0
+
+
+def _add_device(p: argparse.ArgumentParser) -> None:
+    from .device import DEFAULT_LINK  # noqa: PLC0415
+
+    p.add_argument('--scenario', default='paper', metavar='NAME|PATH', help='built-in name or YAML file')
+    p.add_argument('--link', default=DEFAULT_LINK, metavar='PATH',
+                   help=f'symlink to the pseudo-terminal, the "serial port" (default {DEFAULT_LINK})')
+    p.add_argument('--u-limit', type=float, default=None, metavar='U',
+                   help='largest |u| applied; beyond it u is clamped and LIMITED set (default: none)')
+    p.add_argument('--watchdog', type=float, default=0.02, metavar='S',
+                   help='apply --safe-u after S seconds without a valid command (default 0.02)')
+    p.add_argument('--safe-u', type=float, default=0.0, metavar='U', help='input applied by the watchdog')
+    p.add_argument('--duration', type=float, default=None, metavar='S',
+                   help='seconds to run (default: until SIGINT/SIGTERM)')
+    p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
+                   help='override a scenario entry, e.g. plant.backlash.m=1.0 (repeatable)')
+
+
+def run_device(args: argparse.Namespace) -> int:
+    """``arc-servo device``: the simulated plant as a serial servo drive behind a pseudo-terminal.
+
+    Args:
+        args: Parsed options.
+
+    Returns:
+        Exit code 0 (3 if the simulated plant diverged).
+
+    Raises:
+        ArcServoError: Invalid scenario, override or option; no pseudo-terminal or link.
+    """
+    import signal  # noqa: PLC0415
+
+    from .device import DeviceConfig, VirtualServo  # noqa: PLC0415
+    from .scenario import load_scenario  # noqa: PLC0415
+
+    scenario = apply_overrides(load_scenario(args.scenario), parse_set(args.overrides))
+    config = DeviceConfig(link=args.link, u_limit=args.u_limit, watchdog=args.watchdog,
+                          safe_u=args.safe_u, duration=args.duration)
+    servo = VirtualServo(scenario, config)
+    old = {sig: signal.signal(sig, lambda *_: servo.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        slave = servo.open()
+        print(f'{PROG} device: {scenario.name} (n={servo.spec.n}, period {servo.period_us} us) on '
+              f'{config.link} -> {slave}', flush=True)
+        stats = servo.run()
+    finally:
+        servo.close()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    print(f'{PROG} device: {stats.summary()}', flush=True)
+    return 3 if stats.diverged else 0
+
+
 # --------------------------------------------------------------------------
 # scenarios
 
@@ -615,14 +757,21 @@ SUBCOMMANDS: dict[str, Subcommand] = {
     'replay': Subcommand('play a bag\'s state and reference to a fresh arc_controller (realtime or '
                          'lockstep), optionally checking the new commands against the recorded ones',
                          _add_replay, run_replay),
+    'bag': Subcommand('inspect a bag (`bag info DIR`) or repair one whose recorder was killed '
+                      '(`bag repair DIR [--out DIR2]`)', _add_bag, run_bag),
     'params': Subcommand('write the nodes\' --params-file for a scenario (to start nodes by hand)',
                          _add_params, run_params),
     'start': Subcommand('publish the start stamp t = 0 for nodes started by hand', _add_start, run_start),
+    'device': Subcommand('virtual servo drive: the scenario\'s plant behind a pseudo-terminal, speaking '
+                         'the serial protocol (docs/protocol.md)', _add_device, run_device),
     'scenarios': Subcommand('list the built-in scenarios', _add_scenarios, run_scenarios),
     'scenario': Subcommand('inspect a scenario (`scenario show NAME`)', _add_scenario, run_scenario),
     'montecarlo': Subcommand('Monte Carlo over the uncertainty box with the batch simulator: '
                              'distributions of tracking error and envelope violations, worst cases '
                              'as scenario files', _add_montecarlo, run_montecarlo),
+    'compare': Subcommand('comparison study: ARC and the baselines (ARC without robust term, PID, smooth '
+                          'inverse), noise off/on, offline and lockstep; table, figures, agreement check',
+                          _add_compare, run_compare),
 }
 """Extension point: subcommand name → definition (``run``, ``analyze``, ``bag`` go here)."""
 

@@ -29,19 +29,20 @@ Topics
     ``/servo/state``                   ``t,x1,...,x{n}``: measured plant state
     ``/servo/command``                 ``t,u,t_state``: control input u and the ``t`` of
                                        the state sample it was computed from
-    ``/servo/controller/diagnostics``  ``t,s,u_a,u_s1,u_s2,theta1,...,theta{p+2},envelope``:
+    ``/servo/controller/diagnostics``  ``t,s,u_a,u_s1,u_s2,theta1,...,theta{p+2},envelope,stale``:
                                        error variable s, model compensation u_a, robust
                                        terms u_s1 and u_s2, parameter estimates
                                        theta_hat_1 ... theta_hat_{p+2}, and the
-                                       guaranteed error envelope
+                                       guaranteed error envelope; stale-input flags
     ``/servo/plant/truth``             ``t,u_applied,w,d_b,Delta``: input actually applied
                                        and the ground-truth disturbance / uncertainty
                                        terms of the plant model (simulation only; a
                                        hardware driver does not publish it)
     ``/clock``                         ``rosgraph_msgs/msg/Clock`` (simulated time only)
     ``/servo/plant/timing``            ``t,dt,on_time,fresh,latency,cmd_age,late_total,
-                                       invalid_total``: cycle timing of a realtime
-                                       plant_sim (:mod:`arc_servo.loopstats`), optional
+                                       invalid_total,safe,watchdog_trips,limited_total``:
+                                       cycle timing and safety layer of a realtime
+                                       plant side (:mod:`arc_servo.loopstats`), optional
     ``/servo/start``                   ``std_msgs/msg/Int64``, latched: t = 0 of the
                                        experiment in ROS-time nanoseconds
     ``/servo/done``                    ``std_msgs/msg/Int64``, latched: the plant side
@@ -80,6 +81,11 @@ TOPIC_DESIRED = '/servo/desired'
 TOPIC_STATE = '/servo/state'
 TOPIC_COMMAND = '/servo/command'
 TOPIC_DIAGNOSTICS = '/servo/controller/diagnostics'
+STALE_STATE = 1
+"""Diagnostics ``stale`` flag: the state sample was older than the controller's ``stale_timeout``."""
+STALE_DESIRED = 2
+"""Diagnostics ``stale`` flag: no reference sample within ``stale_timeout`` of the state's t
+(the reference was extrapolated further)."""
 TOPIC_TRUTH = '/servo/plant/truth'
 TOPIC_CLOCK = '/clock'
 
@@ -91,7 +97,8 @@ ABSURD = 1e12
 non-finite) value, and the simulator calls a run diverged past it."""
 
 TOPIC_PLANT_TIMING = '/servo/plant/timing'
-PLANT_TIMING_FIELDS = ('t', 'dt', 'on_time', 'fresh', 'latency', 'cmd_age', 'late_total', 'invalid_total')
+PLANT_TIMING_FIELDS = ('t', 'dt', 'on_time', 'fresh', 'latency', 'cmd_age', 'late_total', 'invalid_total',
+                       'safe', 'watchdog_trips', 'limited_total')
 """Cycle timing of a realtime plant_sim (see :mod:`arc_servo.loopstats`); not required of a driver."""
 
 
@@ -152,7 +159,9 @@ def diagnostics_fields(p: int) -> tuple[str, ...]:
         p: Number of regressors.
 
     Returns:
-        ``('t', 's', 'u_a', 'u_s1', 'u_s2', 'theta1', ..., 'theta{p+2}', 'envelope')``.
+        ``('t', 's', 'u_a', 'u_s1', 'u_s2', 'theta1', ..., 'theta{p+2}', 'envelope', 'stale')``;
+        ``stale`` holds the flags :data:`STALE_STATE` | :data:`STALE_DESIRED` (0: fresh inputs;
+        otherwise the estimates were not adapted for this sample).
 
     Raises:
         ContractError: p is not a non-negative integer.
@@ -167,6 +176,7 @@ def diagnostics_fields(p: int) -> tuple[str, ...]:
         'u_s2',
         *(f'theta{i}' for i in range(1, p + 3)),
         'envelope',
+        'stale',
     )
 
 

@@ -166,19 +166,21 @@ class ARCController:
         self._eps_prev: Any = None
         self.adapt_dt_clamped = 0
 
-    def step(self, t: float, x: Sequence[Any], xd: Sequence[Any]) -> ControlOutput:
+    def step(self, t: float, x: Sequence[Any], xd: Sequence[Any], adapt: bool = True) -> ControlOutput:
         """Compute the command for the state sample taken at time t.
 
         Args:
             t: Time of the state sample (s).
             x: State [x, ẋ, …, x⁽ⁿ⁻¹⁾] (n components).
             xd: Reference [y_d, ẏ_d, …, y_d⁽ⁿ⁾] at t (n + 1 components).
+            adapt: False on stale inputs: the estimates stay where they are (still in Ω)
+                instead of integrating Γφs over an interval they do not describe.
 
         Returns:
             The command and its diagnostics.
         """
         cfg, n, ops = self.config, self.n, self.ops
-        if self._prev is not None:
+        if self._prev is not None and adapt:
             t0, s0, phi0 = self._prev
             dt = t - t0
             if dt > cfg.max_adapt_dt:

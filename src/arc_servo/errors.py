@@ -42,3 +42,11 @@ class ModelError(ArcServoError):
 
 class InputError(ArcServoError):
     """A runtime input (state, reference, time) is malformed: wrong length, NaN/inf, time going back."""
+
+
+class ProtocolError(ArcServoError):
+    """A serial-protocol frame cannot be encoded or decoded (bad value, length, type or version)."""
+
+
+class DeviceError(ArcServoError):
+    """The virtual servo device cannot be set up or run (pseudo-terminal, link, configuration)."""

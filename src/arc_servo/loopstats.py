@@ -1,14 +1,17 @@
 """Timing statistics of a realtime servo-loop run, from its bag.
 
 plant_sim publishes ``/servo/plant/timing`` once per drive cycle with the fields
-``t, dt, on_time, fresh, latency, cmd_age, late_total, invalid_total``:
+``t, dt, on_time, fresh, latency, cmd_age, late_total, invalid_total, safe,
+watchdog_trips, limited_total``:
 
 * ``dt``: real time since the previous cycle (a stall shows as a long dt, and the plant
   integrated over it);
 * ``on_time``: 1 when the command computed from the previous state arrived before this
   cycle (it is then applied here, one period after its state);
 * ``fresh``: 1 when a new command was latched in this cycle;
-* ``latency``: arrival time − t_state of the latched command (state → command at the plant).
+* ``latency``: arrival time − t_state of the latched command (state → command at the plant);
+* ``safe``: 1 while the watchdog applies the safe command (:mod:`arc_servo.safety`);
+  ``watchdog_trips`` and ``limited_total`` count trips and clamped commands so far.
 
 These are turned into the numbers the run reports next to its tracking metrics.
 """
@@ -42,7 +45,8 @@ def loop_stats(bag: BagData, period: float) -> dict[str, Any]:
         per topic), ``on_time_fraction``, ``latency`` (median, p99, max in s),
         ``missed_cycles`` (cycles the plant did not run on time: Σ round(dt/T) − 1),
         ``late_commands``, ``stalls`` (count and longest dt above 2 ms) and
-        ``invalid_commands``. Missing timing topic (offline or lockstep run): only rates
+        ``invalid_commands``, ``watchdog`` (trips, cycles and seconds in the safe state,
+        clamped commands). Missing timing topic (offline or lockstep run): only rates
         and gaps.
     """
     out: dict[str, Any] = {'rates': {}, 'longest_gap': {}, 'period': period}
@@ -74,4 +78,9 @@ def loop_stats(bag: BagData, period: float) -> dict[str, Any]:
                    'threshold': STALL_THRESHOLD},
         'invalid_commands': int(tm['invalid_total'][-1]),
     })
+    if 'safe' in tm.fields:                    # bags from before the safety layer lack these
+        safe = tm['safe'] > 0.5
+        out['watchdog'] = {'trips': int(tm['watchdog_trips'][-1]), 'safe_cycles': int(np.sum(safe)),
+                           'safe_time': float(np.sum(tm['dt'][safe])),
+                           'limited_commands': int(tm['limited_total'][-1])}
     return out

@@ -27,11 +27,12 @@ from .controller import ControllerConfig
 from .errors import ScenarioError
 from .plant import PlantParams, PlantSpec
 from .robust import ROBUST_KINDS, delay_gain_limit
+from .safety import SafetyConfig, parse_safety
 from .sensor import SensorConfig, parse_sensor
 from .trajectory import Trajectory, make_trajectory
 
 _MISSING = object()
-SECTIONS = ('name', 'description', 'plant', 'sensor', 'bounds', 'controller', 'pid', 'inverse',
+SECTIONS = ('name', 'description', 'plant', 'sensor', 'safety', 'bounds', 'controller', 'pid', 'inverse',
             'trajectory', 'run')
 
 
@@ -132,6 +133,8 @@ class Scenario:
             (:mod:`arc_servo.baselines`).
         pid: Gains of the PID baseline (section ``pid``; defaults when type is ``pid``).
         inverse: Settings of the smooth-inverse baseline (section ``inverse``).
+        safety: Actuator limit and watchdog of the plant side (section ``safety``,
+            :mod:`arc_servo.safety`).
     """
 
     name: str
@@ -148,6 +151,7 @@ class Scenario:
     controller_type: str = 'arc'
     pid: PIDConfig | None = None
     inverse: InverseConfig | None = None
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     @property
     def trajectory(self) -> Trajectory:
@@ -427,6 +431,9 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
     spec = parse_plant_spec(pl)
     params, substeps = parse_plant_truth(pl, spec)
     sensor = parse_sensor(raw.get('sensor'), spec.order)
+    safety = parse_safety(raw.get('safety'))
+    if abs(params.u0) > safety.u_limit:
+        raise ScenarioError('plant.u0', f'|{params.u0}| exceeds safety.u_limit {safety.u_limit}')
     bounds = parse_bounds(_section(raw, 'bounds', BOUNDS_KEYS), spec.p)
     # The truth must satisfy what the controller is told (Assumptions 1 and 4).
     for i, (ai, iv) in enumerate(zip(params.a, bounds.a)):
@@ -460,6 +467,7 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
                   'backlash': {'m': bl.m, 'B_r': bl.B_r, 'B_l': bl.B_l},
                   'x0': list(params.x0), 'w0': params.w0, 'u0': params.u0, 'substeps': substeps},
         'sensor': sensor.to_dict(),
+        'safety': safety.to_dict(),
         'bounds': {'a_min': [iv.lo for iv in bounds.a], 'a_max': [iv.hi for iv in bounds.a],
                    'b_min': bounds.b.lo, 'b_max': bounds.b.hi, 'm_min': bb.m_min, 'm_max': bb.m_max,
                    'mBr_min': bb.mBr_min, 'mBr_max': bb.mBr_max, 'mBl_min': bb.mBl_min,
@@ -472,7 +480,7 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
         'run': {'duration': run.duration, 'transient': run.transient},
     }
     return Scenario(name, desc, spec, params, substeps, bounds, cfg, norm['trajectory'], run, norm, sensor,
-                    ctype, pid, inverse)
+                    ctype, pid, inverse, safety)
 
 
 def builtin_scenarios() -> list[str]:

@@ -10,7 +10,7 @@ Rows, one message per topic and control sample k, log time round(t_k·10⁹) ns:
 - ``/servo/state``: t, x1 … xn (the sample the controller read)
 - ``/servo/command``: t, u, t_state = t
 - ``/servo/controller/diagnostics``: t, s, u_a, u_s1, u_s2, ϑ̂ used for u, envelope
-- ``/servo/plant/truth``: t, u_applied = u, w, d_b, Δ (w after u_k was applied)
+- ``/servo/plant/truth``: t, u_applied (u after the actuator limit), w, d_b, Δ (w after u_k was applied)
 """
 
 from __future__ import annotations
@@ -57,8 +57,8 @@ def result_rows(res: SimResult) -> dict[str, np.ndarray]:
         TOPIC_STATE: np.hstack([t, res.x]),
         TOPIC_COMMAND: np.hstack([t, col(res.u), t]),
         TOPIC_DIAGNOSTICS: np.hstack([t, col(res.s), col(res.u_a), col(res.u_s1), col(res.u_s2),
-                                      res.theta, col(res.envelope)]),
-        TOPIC_TRUTH: np.hstack([t, col(res.u), col(res.w), col(res.d_b), col(res.Delta)]),
+                                      res.theta, col(res.envelope), np.zeros_like(t)]),
+        TOPIC_TRUTH: np.hstack([t, col(res.u_applied), col(res.w), col(res.d_b), col(res.Delta)]),
     }
 
 

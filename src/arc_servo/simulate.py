@@ -40,6 +40,7 @@ from .ops import ARRAY, SCALAR, Ops
 from .backlash import model_error
 from .backlash import gap_mask
 from .plant import Plant
+from .safety import ActuatorGuard
 from .sensor import Sensor
 from .scenario import Scenario
 
@@ -62,6 +63,8 @@ class SimResult:
         s, u_a, u_s1, u_s2, envelope, eps_eff: Controller diagnostics.
         theta: Estimates used for u (K, p + 2) [(K, p + 2, N)].
         w, d_b, Delta: Plant truth: backlash output, model error, disturbance.
+        u_applied: The command that reached the backlash (u after the actuator limit of
+            the ``safety`` section).
         in_gap: Whether w was inside the gap over the period.
         phi: Regressor φ of (12) used for u (K, p + 2) [(K, p + 2, N)].
         wall_time: Seconds the loop took.
@@ -85,6 +88,7 @@ class SimResult:
     d_b: np.ndarray
     Delta: np.ndarray
     in_gap: np.ndarray
+    u_applied: np.ndarray
     phi: np.ndarray = field(default_factory=lambda: np.empty((0, 0)))
     wall_time: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
@@ -95,7 +99,7 @@ class SimResult:
         return self.x[:, 0] - self.xd[:, 0]
 
 
-_SIGNALS = ('u', 's', 'u_a', 'u_s1', 'u_s2', 'envelope', 'eps_eff', 'w', 'd_b', 'Delta')
+_SIGNALS = ('u', 'u_applied', 's', 'u_a', 'u_s1', 'u_s2', 'envelope', 'eps_eff', 'w', 'd_b', 'Delta')
 
 
 def _allocate(steps: int, n: int, q: int, shape: tuple[int, ...], period: float) -> dict[str, np.ndarray]:
@@ -112,7 +116,8 @@ def _allocate(steps: int, n: int, q: int, shape: tuple[int, ...], period: float)
 def run_loop(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence[float]], steps: int,
              period: float, ops: Ops, shape: tuple[int, ...],
              sense: Callable[[Sequence[float]], Sequence[float]] | None = None,
-             progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+             progress: Callable[[int, int], None] | None = None,
+             limit: Callable[[Any], Any] | None = None) -> dict[str, Any]:
     """Run ``steps`` control periods of the closed loop and record every signal.
 
     Args:
@@ -129,25 +134,31 @@ def run_loop(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence[flo
             /servo/state carries) and ``x_true`` the plant's state.
 
         progress: Called as ``progress(done, steps)`` every 500 samples (batch only).
+        limit: The actuator limit between controller and plant
+            (:meth:`~arc_servo.safety.ActuatorGuard.limit`); None: none. ``u`` records
+            the controller's command, ``u_applied`` what reached the backlash.
 
     Returns:
         Arrays of the recorded signals (see :class:`SimResult`), plus ``diverged_at`` and
         ``diverged_reason`` (module docstring).
     """
+    lim = limit if limit is not None else (lambda u: u)
     if ops.name == 'scalar':
-        return _loop_scalar(ctrl, plant, ref, steps, period, sense)
-    return _loop_array(ctrl, plant, ref, steps, period, shape, progress)
+        return _loop_scalar(ctrl, plant, ref, steps, period, sense, lim)
+    return _loop_array(ctrl, plant, ref, steps, period, shape, progress, lim)
 
 
 def _loop_scalar(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence[float]],
                  steps: int, period: float,
-                 sense: Callable[[Sequence[float]], Sequence[float]] | None) -> dict[str, Any]:
+                 sense: Callable[[Sequence[float]], Sequence[float]] | None,
+                 limit: Callable[[Any], Any]) -> dict[str, Any]:
     """One plant on floats: record per sample, stop at the first diverged sample."""
     n, q = ctrl.n, len(ctrl.theta)
     rec = _allocate(steps, n, q, (), period)
     step, apply, advance = ctrl.step, plant.apply, plant.advance
     r_u, r_s, r_ua, r_us1, r_us2 = rec['u'], rec['s'], rec['u_a'], rec['u_s1'], rec['u_s2']
     r_env, r_eps, r_w, r_db, r_D = rec['envelope'], rec['eps_eff'], rec['w'], rec['d_b'], rec['Delta']
+    r_uap = rec['u_applied']
     r_x, r_th, r_phi, r_gap, r_xd = rec['x'], rec['theta'], rec['phi'], rec['in_gap'], rec['xd']
     lim = DIVERGENCE_LIMIT
     done, diverged_at, reason = steps, None, None
@@ -162,7 +173,8 @@ def _loop_scalar(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence
                 x = sense(x)                    # the controller sees the measurement only
             out = step(t, x, xd)
             u = out.u
-            apply(u)
+            apply(limit(u))
+            r_uap[k] = plant.u
             r_x[k] = x
             r_xd[k] = xd
             r_u[k] = u
@@ -212,7 +224,7 @@ def _reraise_if_not_math(exc: Exception) -> None:
 
 def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]],
                 steps: int, period: float, shape: tuple[int, ...],
-                progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+                progress: Callable[[int, int], None] | None, limit: Callable[[Any], Any]) -> dict[str, Any]:
     """N plants on arrays: same calls per sample; the truth signals are evaluated after the loop.
 
     d_b, Δ and in_gap are elementwise functions of recorded signals (w, u, x, t), so they
@@ -224,6 +236,7 @@ def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequen
     step, apply, advance = ctrl.step, plant.apply, plant.advance
     r_u, r_s, r_ua, r_us1, r_us2 = rec['u'], rec['s'], rec['u_a'], rec['u_s1'], rec['u_s2']
     r_env, r_eps, r_w = rec['envelope'], rec['eps_eff'], rec['w']
+    r_uap = rec['u_applied']
     r_x, r_th, r_phi, r_xd = rec['x'], rec['theta'], rec['phi'], rec['xd']
     done = steps
     with np.errstate(all='ignore'):       # diverging plants become inf/NaN; found below
@@ -232,7 +245,8 @@ def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequen
             x = plant.x
             xd = ref(t)
             out = step(t, x, xd)
-            apply(out.u)
+            apply(limit(out.u))
+            r_uap[k] = plant.u
             rk = r_x[k]
             for i in range(n):
                 rk[i] = x[i]
@@ -259,13 +273,13 @@ def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequen
                     v[done:] = np.nan
             rec['xd'][done:] = [ref(k * period) for k in range(done, steps)]
         # plant truth, from the recorded signals (same functions as Plant.d_b, .disturbance, .in_gap)
-        u, w, X = rec['u'], rec['w'], rec['x']
+        u, w, X = rec['u_applied'], rec['w'], rec['x']
         rec['d_b'][...] = model_error(w, u, plant.m)
         tcol = rec['t'].reshape(-1, *([1] * len(shape)))
         rec['Delta'][...] = plant.compiled.disturbance(tcol, *(X[:, i] for i in range(n)))
         rec['in_gap'][...] = gap_mask(w, u, plant.m, plant.B_r, plant.B_l)
         # divergence, per plant: first sample with a non-finite or absurd state or command
-        bad = ~(np.abs(u) <= DIVERGENCE_LIMIT)
+        bad = ~(np.abs(rec['u']) <= DIVERGENCE_LIMIT)     # the controller's command
         for i in range(n):
             bad |= ~(np.abs(X[:, i]) <= DIVERGENCE_LIMIT)
         any_bad = bad.any(axis=0)
@@ -310,7 +324,8 @@ def simulate(scenario: Scenario, duration: float | None = None) -> SimResult:
     plant = Plant.from_params(scenario.spec, scenario.params, period=T, substeps=scenario.substeps)
     t0 = time.perf_counter()
     sense = None if scenario.sensor.ideal else Sensor(scenario.sensor)
-    rec = run_loop(ctrl, plant, _reference(scenario), steps, T, SCALAR, (), sense)
+    rec = run_loop(ctrl, plant, _reference(scenario), steps, T, SCALAR, (), sense,
+                   limit=ActuatorGuard(scenario.safety).limit)
     wall = time.perf_counter() - t0
     diverged_at, reason = rec.pop('diverged_at'), rec.pop('diverged_reason')
     x_true = rec.pop('x_true')
@@ -411,7 +426,8 @@ def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | No
                   params.B_l, tuple(v * ones for v in p0.x0), p0.w0 * ones, p0.u0 * ones,
                   T / scenario.substeps)
     t0 = time.perf_counter()
-    rec = run_loop(ctrl, plant, _reference(scenario), steps, T, ARRAY, (N,), progress=progress)
+    rec = run_loop(ctrl, plant, _reference(scenario), steps, T, ARRAY, (N,), progress=progress,
+                   limit=ActuatorGuard(scenario.safety, ARRAY).limit)
     wall = time.perf_counter() - t0
     diverged_at, reason = rec.pop('diverged_at'), rec.pop('diverged_reason')
     res = SimResult(scenario, wall_time=wall, **rec)

@@ -16,6 +16,15 @@ Reference: /servo/desired samples are buffered by their own time stamps and the 
 the state's t is used (linear interpolation between the two neighbours when t falls
 between grid points). If the newest sample is older than t, it is extrapolated with its
 derivatives and counted as ``desired_late``.
+
+Stale inputs (realtime): a state whose stamp is older than ``stale_timeout`` when it is
+processed (it waited in a queue: a stall, a slow link), or a reference extrapolated more
+than ``stale_timeout`` past the newest sample (the trajectory node died or lags), is
+flagged in the diagnostics' ``stale`` field (bits STALE_STATE, STALE_DESIRED), counted,
+logged with throttling, and the law runs with ``adapt=False``: the command is still
+computed, but the estimates are not integrated over data that no longer describes the
+loop. They stay in Ω in any case (the projection, P1). Without a state at all the node
+sends nothing, and the plant side's watchdog goes safe.
 """
 
 from __future__ import annotations
@@ -29,8 +38,8 @@ from typing import Any, Sequence
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from arc_servo.contract import (TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_STATE,
-                                command_fields, desired_fields, diagnostics_fields, state_fields)
+from arc_servo.contract import (STALE_DESIRED, STALE_STATE, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS,
+                                TOPIC_STATE, command_fields, desired_fields, diagnostics_fields, state_fields)
 from arc_servo.baselines import ControllerParts, make_controller
 from arc_servo.errors import ModelError, ScenarioError
 from arc_servo.scenario import (parse_bounds, parse_controller, parse_controller_type, parse_inverse, parse_pid,
@@ -119,10 +128,16 @@ class ArcControllerNode(Node):
         values = declare(self, common_params() + [
             Param('trigger', 'state', 'state: compute on each state arrival; timer: on a timer',
                   choices=('state', 'timer')),
+            Param('stale_timeout', 0.005, 'realtime: a state older than this, or a reference '
+                  'extrapolated further than this, is stale: flagged, and no adaptation (s)', 1e-4, 10.0),
         ] + section_params('plant', only=('order', 'regressors')) + section_params('bounds')
             + section_params('controller') + section_params('pid') + section_params('inverse'))
         self.mode = values['mode']
         self.trigger = values['trigger']
+        self.stale_timeout = values['stale_timeout']
+        self.stale_state = 0
+        self.stale_desired = 0
+        self._last_stale_log = -math.inf
         try:
             spec = parse_plant_spec(nest(values, 'plant'), with_disturbance=False)
             bounds = parse_bounds(nest(values, 'bounds'), spec.p)
@@ -200,13 +215,31 @@ class ArcControllerNode(Node):
         if xd is None:
             self.no_reference += 1                # before the first reference sample
             return
+        stale = 0
         if extrapolated:
             self.desired_late += 1
             if self.mode == 'lockstep' and self.desired_late == 1:
                 self.get_logger().warning(f'reference for t={t_s} not received; extrapolated '
                                           '(the run is no longer equal to the offline simulator)')
+            if self.mode == 'realtime' and t_s - self.refs.newest() > self.stale_timeout:
+                stale |= STALE_DESIRED
+                self.stale_desired += 1
+        if self.mode == 'realtime':
+            age = self.gate.now() - t_s
+            if age > self.stale_timeout:
+                stale |= STALE_STATE
+                self.stale_state += 1
+        if stale:
+            now = time.monotonic()
+            if now - self._last_stale_log > 1.0:
+                self._last_stale_log = now
+                what = ' and '.join(w for bit, w in ((STALE_STATE, 'state'), (STALE_DESIRED, 'reference'))
+                                    if stale & bit)
+                self.get_logger().warning(
+                    f'stale {what} at t={t_s:.4f}: no adaptation on it '
+                    f'({self.stale_state} stale states, {self.stale_desired} stale references so far)')
         try:
-            out = self.ctrl.step(t_s, state[1:], xd)
+            out = self.ctrl.step(t_s, state[1:], xd, adapt=not stale)
         except (OverflowError, FloatingPointError, ZeroDivisionError, ValueError) as exc:
             # A finite but extreme state (e.g. exp(-x1) overflowing in a regressor): no
             # command rather than a crash; the plant side holds or goes safe.
@@ -220,7 +253,7 @@ class ArcControllerNode(Node):
         t_cmd = t_s if self.mode == 'lockstep' else self.gate.now()
         self.cmd_msg.data = [t_cmd, out.u, t_s]
         self.pub_cmd.publish(self.cmd_msg)
-        self.diag_msg.data = [t_s, out.s, out.u_a, out.u_s1, out.u_s2, *out.theta, out.envelope]
+        self.diag_msg.data = [t_s, out.s, out.u_a, out.u_s1, out.u_s2, *out.theta, out.envelope, float(stale)]
         self.pub_diag.publish(self.diag_msg)
         self.computed += 1
 

@@ -67,6 +67,7 @@ def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source:
     traj = {f'trajectory.{k}': v for k, v in d['trajectory'].items()}
     return {
         'plant_sim': {**common, **flatten(d['plant'], 'plant'), **flatten(d['sensor'], 'sensor'),
+                      **flatten(d['safety'], 'safety'),
                       'state_subscribers': 2,
                       'recorder_lag': 0.5 if mode == 'lockstep' else 0.0},
         'arc_controller': {**common, 'plant.order': d['plant']['order'],

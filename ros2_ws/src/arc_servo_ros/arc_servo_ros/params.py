@@ -47,6 +47,9 @@ _DESCRIPTIONS = {
     'sensor.noise_std': 'white measurement noise sigma per state component',
     'sensor.quantization': 'measurement quantization step per state component (0: none)',
     'sensor.seed': 'seed of the measurement noise',
+    'safety.u_limit': 'actuator limit |u| <= u_limit applied by the plant side',
+    'safety.watchdog': 'realtime: seconds without a valid command before safe_u is applied',
+    'safety.safe_u': 'command applied while the watchdog has tripped',
 }
 
 _LIMITS = {
@@ -56,6 +59,7 @@ _LIMITS = {
     'controller.epsilon': (1e-12, 1e9), 'controller.loop_delay': (0, 100),
     'controller.gain_margin': (1e-6, 1.0), 'controller.max_adapt_dt': (1e-6, 10.0),
     'sensor.seed': (0, 2**31 - 1),
+    'safety.u_limit': (1e-9, 1e20), 'safety.watchdog': (1e-4, 10.0), 'safety.safe_u': (-_BIG, _BIG),
     'pid.kp': (1e-12, _BIG), 'pid.ki': (0.0, _BIG), 'pid.kd': (0.0, _BIG), 'pid.i_clamp': (1e-12, _BIG),
     'pid.u_max': (1e-12, _BIG), 'pid.tracking_time': (0.0, _BIG),
     'inverse.k': (1e-9, 1e9), 'inverse.kappa': (1e-12, _BIG),
@@ -73,7 +77,7 @@ def section_params(section: str, only: tuple[str, ...] | None = None) -> list[Pa
     """Parameters of one scenario section with the paper's values as defaults.
 
     Args:
-        section: ``plant``, ``sensor``, ``bounds``, ``controller``, ``pid`` or ``inverse``.
+        section: ``plant``, ``sensor``, ``safety``, ``bounds``, ``controller``, ``pid`` or ``inverse``.
         only: Restrict to these keys of the section.
 
     Returns:

@@ -26,6 +26,7 @@ from arc_servo.contract import (ABSURD, PLANT_TIMING_FIELDS, TOPIC_CLOCK, TOPIC_
                                 TOPIC_STATE, TOPIC_TRUTH, command_fields, state_fields, truth_fields)
 from arc_servo.errors import ScenarioError
 from arc_servo.plant import Plant
+from arc_servo.safety import ActuatorGuard, parse_safety
 from arc_servo.scenario import PLANT_KEYS, parse_plant_spec, parse_plant_truth
 from arc_servo.sensor import Sensor, parse_sensor
 
@@ -46,7 +47,8 @@ class PlantSim(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('plant_sim', **kwargs)
-        values = declare(self, common_params() + section_params('plant') + section_params('sensor') + [
+        values = declare(self, common_params() + section_params('plant') + section_params('sensor')
+                         + section_params('safety') + [
             Param('state_subscribers', 1, 'lockstep: readers of /servo/state to wait for before step 0', 0, 100),
             Param('inject.command_delay', 0.0, 'realtime: extra seconds before a command can be '
                   'latched (a slow link)', 0.0, 1.0),
@@ -68,9 +70,12 @@ class PlantSim(Node):
             spec = parse_plant_spec({k: v for k, v in pl.items() if k in PLANT_KEYS})
             params, substeps = parse_plant_truth(pl, spec)
             self.sensor = Sensor(parse_sensor(nest(values, 'sensor'), spec.order))
+            self.guard = ActuatorGuard(parse_safety(nest(values, 'safety')))
         except ScenarioError as exc:
             raise scenario_error(exc) from None
         self.plant = Plant.from_params(spec, params, period=self.period, substeps=substeps)
+        self.u_cmd = self.plant.u          # the latched (limited) command, before the watchdog
+        self.safe = False
         self.n = spec.order
         self.steps = int(round(self.duration / self.period))
         self.k = 0
@@ -107,6 +112,13 @@ class PlantSim(Node):
     def on_start(self) -> None:
         """t = 0: publish the first state (lockstep) or start the wall-clock timer."""
         self.get_logger().info(f'start: mode={self.mode}, {self.steps} steps of {self.period} s')
+        now = max(self.gate.now(), 0.0)
+        if self.mode == 'realtime' and now > 0.0:
+            # Started (or restarted) after t = 0: the plant starts from x0 now, in the run's
+            # time base, instead of integrating the time it did not exist.
+            self.plant.t = now
+            self.get_logger().warn(f'joined the run at t = {now:.3f} s')
+        self.guard.last_valid = now        # the controller gets one watchdog time for its first command
         if self.mode == 'lockstep':
             # Step 0 only once its readers are matched: the gate opened when the launcher
             # saw the graph, but this writer's own matching may lag, and a lost step 0
@@ -196,7 +208,7 @@ class PlantSim(Node):
             t_k = self.k * self.period
             if abs(t_state - t_k) > 1e-7 * self.period:
                 return                      # not for the current step
-            self.plant.apply(u)
+            self.plant.apply(self.guard.command(u, t_k))    # the limit; no watchdog in simulated time
             truth = self.truth(t_k)
             if not self.integrate(self.period, t_k):
                 return
@@ -211,7 +223,8 @@ class PlantSim(Node):
             if self.k >= self.steps:
                 self.finish()
         else:
-            self.pending.append((u, t_state, self.gate.now()))
+            now = self.gate.now()
+            self.pending.append((self.guard.command(u, now), t_state, now))
 
     # -- realtime ---------------------------------------------------------------
     def on_tick(self) -> None:
@@ -235,14 +248,26 @@ class PlantSim(Node):
             fresh = 1.0
             u, t_state, t_arr = latched
             on_time = 1.0 if t_state == self.last_state_t else 0.0
-            pl.apply(u)
+            self.u_cmd = u
             self.applied_t_state, self.applied_latency = t_state, t_arr + self.command_delay - t_state
+        # Watchdog: no valid command for safety.watchdog seconds -> safe_u.
+        u_out, safe = self.guard.output(t, self.u_cmd)
+        if latched is not None or safe != self.safe:
+            pl.apply(u_out)
+            if safe != self.safe:
+                self.safe = safe
+                if safe:
+                    self.get_logger().warn(f'watchdog: no valid command for {self.guard.config.watchdog} s at '
+                                           f't = {t:.3f} s, applying safe u = {u_out} (trip {self.guard.trips})')
+                else:
+                    self.get_logger().info(f'watchdog: valid commands again at t = {t:.3f} s')
         if self.k > 0 and not on_time:
             self.late_total += 1
         self.publish_state(t)
         self.publish_truth(self.truth(t))
         self.timing_msg.data = [t, dt, on_time, fresh, self.applied_latency, t - self.applied_t_state,
-                                float(self.late_total), float(self.cmd_valid.invalid)]
+                                float(self.late_total), float(self.cmd_valid.invalid), float(safe),
+                                float(self.guard.trips), float(self.guard.limited)]
         self.pub_timing.publish(self.timing_msg)
         self.k += 1
         if t >= self.next_stall:                  # injected stall: the process stops, physics goes on

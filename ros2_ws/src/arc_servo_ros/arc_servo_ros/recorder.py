@@ -61,7 +61,7 @@ class Recorder(Node):
             Param('config_json', '{}', 'run configuration (JSON) stored in custom_data'),
             Param('graph_json', '{}', 'how the graph ran (mode, plant, domain), stored in custom_data'),
             Param('source', 'node_graph', 'what produced the bag, stored in custom_data'),
-            Param('flush_period', 0.25, 'seconds between flushes: the most a SIGKILL can lose', 0.01, 60.0),
+            Param('flush_period', 0.1, 'seconds between flushes: a SIGKILL loses about this much', 0.01, 60.0),
             Param('progress_topics', [TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS, TOPIC_TRUTH],
                   'topics whose newest t bounds the progress this recorder reports (each must '
                   'also be recorded; the launcher drops truth for a hardware plant)'),
