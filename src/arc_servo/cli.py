@@ -245,7 +245,12 @@ def _add_run(p: argparse.ArgumentParser) -> None:
     p.add_argument('--duration', type=float, default=None, metavar='S', help='seconds (default: the scenario)')
     p.add_argument('--bag', type=Path, default=None, metavar='DIR',
                    help='bag folder to create (default: bags/<scenario>_<mode>_<time>)')
-    p.add_argument('--plant', default='sim', help='plant-side node: sim (plant_sim)')
+    p.add_argument('--plant', choices=('sim', 'driver'), default='sim',
+                   help='plant-side node: sim (plant_sim) or driver (servo_driver: a serial drive on --port, '
+                        'e.g. the virtual drive of `arc-servo device`; realtime only)')
+    p.add_argument('--port', default=None, metavar='DEV', help='serial device of the drive (--plant driver)')
+    p.add_argument('--respawn', action='append', default=[], metavar='NODE',
+                   help='restart this node if it dies during the run (repeatable), as launch_ros respawn')
     p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
                    help='override a scenario field (repeatable)')
     p.add_argument('--param', dest='node_params', action='append', default=[], metavar='NODE.NAME=VALUE',
@@ -282,7 +287,8 @@ def run_graph(args: argparse.Namespace) -> int:
     try:
         result = launch(scenario, mode=args.mode, duration=duration, bag=bag, plant=args.plant,
                         progress=not args.quiet, rt_priority=args.rt_priority,
-                        node_params=parse_node_params(args.node_params))
+                        node_params=parse_node_params(args.node_params), port=args.port,
+                        respawn=args.respawn)
     except LaunchError as exc:
         print(f'{PROG} run: {exc}', file=sys.stderr)
         return 1
@@ -296,6 +302,7 @@ def run_graph(args: argparse.Namespace) -> int:
     metrics['loop'] = loop_stats(data, scenario.period)
     lost = data.custom_data.get('arc_servo.recorder_lost')
     metrics['recorder_lost'] = None if lost is None else int(lost)
+    metrics['restarts'] = result.restarts
     (result.bag / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + '\n')
     figs = []
     if not args.no_figures:
@@ -307,6 +314,8 @@ def run_graph(args: argparse.Namespace) -> int:
         print(line)
     for line in loop_lines(metrics['loop']):
         print(line)
+    for name, count in result.restarts.items():
+        print(f'  WARNING: {name} died and was respawned {count} time(s)')
     if metrics['recorder_lost']:
         print(f'  WARNING: the recorder lost {metrics["recorder_lost"]} messages (sequence gaps)')
     print(f'wrote {result.bag / METRICS_FILE}' + (f', {len(figs)} figures' if figs else ''))

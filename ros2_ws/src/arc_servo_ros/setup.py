@@ -30,6 +30,7 @@ setup(
             "trajectory = arc_servo_ros.trajectory:main",
             "recorder = arc_servo_ros.recorder:main",
             "bag_player = arc_servo_ros.bag_player:main",
+            "servo_driver = arc_servo_ros.servo_driver:main",
         ],
     },
 )

@@ -177,6 +177,8 @@ class ArcControllerNode(Node):
 
     def on_start(self) -> None:
         """Timer trigger: start the timer at the control period."""
+        self.get_logger().info(f'start: {self.controller_type} law, trigger {self.trigger}, '
+                               f't = {self.gate.now():.3f} s')
         if self.trigger == 'timer':
             self.create_timer(self.ctrl.config.period, self.on_timer)
 

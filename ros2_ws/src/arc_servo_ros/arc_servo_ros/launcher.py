@@ -16,6 +16,7 @@ There is no ``launch`` package on this platform, so the project launches itself:
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import random
@@ -27,7 +28,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import yaml
 
@@ -38,7 +39,13 @@ from arc_servo.scenario import Scenario
 from .common import TOPIC_DONE, TOPIC_PROGRESS, TOPIC_RECORDER_PROGRESS, TOPIC_START, flatten
 
 LOOP_NODES = ('plant_sim', 'arc_controller', 'trajectory')
-PLANTS = {'sim': 'arc_servo_ros.plant_sim'}
+PLANTS = {'sim': 'arc_servo_ros.plant_sim', 'driver': 'arc_servo_ros.servo_driver'}
+"""``--plant`` choice -> module of the plant-side node (its node name is the module's)."""
+
+
+def plant_node(plant: str) -> str:
+    """Node name of a ``--plant`` choice (``plant_sim``, ``servo_driver``)."""
+    return PLANTS[plant].rsplit('.', 1)[1]
 
 
 class LaunchError(Exception):
@@ -46,7 +53,8 @@ class LaunchError(Exception):
 
 
 def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source: str,
-                    extra: dict[str, Any] | None = None) -> dict[str, dict[str, Any]]:
+                    extra: dict[str, Any] | None = None, plant: str = 'sim',
+                    port: str | None = None) -> dict[str, dict[str, Any]]:
     """ROS parameters of each node for a scenario (the content of the params file).
 
     Args:
@@ -56,6 +64,8 @@ def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source:
         bag: Bag folder for the recorder.
         source: Stored in the bag's custom_data.
         extra: Additional run information stored with the configuration.
+        plant: ``sim`` (plant_sim) or ``driver`` (servo_driver on ``port``).
+        port: Serial device of the drive (``driver``).
 
     Returns:
         node name -> parameters.
@@ -65,7 +75,7 @@ def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source:
     common = {'mode': mode, 'period': sc.period, 'duration': duration,
               'use_sim_time': False}
     traj = {f'trajectory.{k}': v for k, v in d['trajectory'].items()}
-    return {
+    out = {
         'plant_sim': {**common, **flatten(d['plant'], 'plant'), **flatten(d['sensor'], 'sensor'),
                       **flatten(d['safety'], 'safety'),
                       'state_subscribers': 2,
@@ -80,6 +90,14 @@ def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source:
                      'graph_json': json.dumps({'mode': mode, **(extra or {})}, sort_keys=True),
                      'source': source, 'use_sim_time': False},
     }
+    if plant == 'driver':
+        # A drive has no ground truth: no truth topic, and the recorder's progress
+        # (flow control, end of run) does not wait for one.
+        del out['plant_sim']
+        out = {'servo_driver': {**common, 'plant.order': d['plant']['order'], **flatten(d['safety'], 'safety'),
+                                'port': str(port or '')}, **out}
+        out['recorder']['progress_topics'] = [TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS]
+    return out
 
 
 def write_params_file(params: dict[str, dict[str, Any]], path: Path) -> None:
@@ -115,11 +133,11 @@ def graph_env(domain: int) -> dict[str, str]:
     return env
 
 
-def expected_endpoints(mode: str) -> dict[str, tuple[int, int]]:
+def expected_endpoints(mode: str, plant: str = 'sim') -> dict[str, tuple[int, int]]:
     """topic -> (publishers, subscribers) the graph must show before t = 0."""
     exp = {TOPIC_STATE: (1, 2), TOPIC_COMMAND: (1, 2), TOPIC_DESIRED: (1, 2),
-           TOPIC_DIAGNOSTICS: (1, 1), TOPIC_TRUTH: (1, 1), TOPIC_PLANT_TIMING: (1, 1),
-           TOPIC_START: (1, 3)}
+           TOPIC_DIAGNOSTICS: (1, 1), TOPIC_TRUTH: (1, 1) if plant == 'sim' else (0, 1),
+           TOPIC_PLANT_TIMING: (1, 1), TOPIC_START: (1, 3)}
     if mode == 'lockstep':
         exp[TOPIC_CLOCK] = (1, 1)
     return exp
@@ -149,11 +167,13 @@ class RunResult:
     exit_codes: dict[str, int | None] = field(default_factory=dict)
     wall_time: float = 0.0
     domain: int = 0
+    restarts: dict[str, int] = field(default_factory=dict)
 
 
 def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 'sim',
            progress: bool = True, timeout: float = 30.0, rt_priority: int = 0,
-           node_params: dict[str, dict[str, Any]] | None = None) -> RunResult:
+           node_params: dict[str, dict[str, Any]] | None = None, port: str | None = None,
+           respawn: Sequence[str] = ()) -> RunResult:
     """Run the node graph once and record it.
 
     The ROS side of the launcher (waiting for the graph, the start stamp, progress, the end
@@ -166,13 +186,17 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         mode: ``realtime`` or ``lockstep``.
         duration: Experiment seconds.
         bag: Bag folder to create (must not exist).
-        plant: Plant-side node (``sim``).
+        plant: Plant-side node: ``sim`` (plant_sim) or ``driver`` (servo_driver, realtime only).
         progress: Print progress to stderr.
         timeout: Seconds allowed for discovery.
         rt_priority: If > 0, run plant and controller under SCHED_FIFO at this priority
             (trajectory one below), as a servo loop would be; needs root or CAP_SYS_NICE.
         node_params: Extra parameters per node (``{'arc_controller': {'trigger': 'timer'}}``);
             the node checks them like any other.
+        port: Serial device of the drive (``plant='driver'``).
+        respawn: Nodes restarted when they die (as launch_ros' ``respawn=True``); each
+            restart is counted in ``RunResult.restarts`` and logged. Other nodes that die
+            end the run with an error.
 
     Returns:
         Where the bag is, with exit codes.
@@ -183,6 +207,16 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     """
     if plant not in PLANTS:
         raise LaunchError(f'unknown plant {plant!r}; choose from {", ".join(PLANTS)}')
+    if plant == 'driver' and mode != 'realtime':
+        raise LaunchError('--plant driver runs in realtime mode only (a drive does not follow simulated time)')
+    if plant == 'driver' and not port:
+        raise LaunchError('--plant driver needs --port (the drive\'s serial device, e.g. the link of '
+                          '`arc-servo device`)')
+    pnode = plant_node(plant)
+    names = (pnode, 'arc_controller', 'trajectory', 'recorder')
+    bad = sorted(set(respawn) - set(names))
+    if bad:
+        raise LaunchError(f'--respawn: unknown node {bad[0]!r}; nodes: {", ".join(names)}')
     if bag.exists():
         raise LaunchError(f'{bag} exists already; choose another --bag')
     bag.parent.mkdir(parents=True, exist_ok=True)
@@ -192,23 +226,25 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     params_file = work / 'params.yaml'
     params = node_parameters(sc, mode, duration, bag, 'node_graph',
                              {'plant': plant, 'domain_id': domain, 'rt_priority': rt_priority,
-                              'node_params': node_params or {}})
+                              'node_params': node_params or {}, **({'port': port} if port else {})},
+                             plant=plant, port=port)
     for node, extra in (node_params or {}).items():
         if node not in params:
             raise LaunchError(f'--param: unknown node {node!r}; nodes: {", ".join(params)}')
         params[node].update(extra)
     write_params_file(params, params_file)
-    modules = {'plant_sim': PLANTS[plant], 'arc_controller': 'arc_servo_ros.arc_controller',
+    modules = {pnode: PLANTS[plant], 'arc_controller': 'arc_servo_ros.arc_controller',
                'trajectory': 'arc_servo_ros.trajectory', 'recorder': 'arc_servo_ros.recorder'}
     procs: dict[str, Proc] = {}
     result = RunResult(bag, domain=domain)
     mon = None
     try:
-        levels = _rt_levels(rt_priority)
-        for name, module in modules.items():
+        levels = _rt_levels(rt_priority, pnode)
+
+        def start(name: str) -> None:
             log = work / f'{name}.log'
-            with open(log, 'wb') as fh:
-                cmd = [sys.executable, '-m', module, '--ros-args', '--params-file', str(params_file),
+            with open(log, 'ab') as fh:
+                cmd = [sys.executable, '-m', modules[name], '--ros-args', '--params-file', str(params_file),
                        '-r', f'__node:={name}']
                 try:
                     popen = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
@@ -216,14 +252,24 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
                 except subprocess.SubprocessError as exc:
                     raise LaunchError(f'cannot start {name} under SCHED_FIFO priority {levels.get(name)} '
                                       f'({exc}; needs root or CAP_SYS_NICE): run without --rt-priority') from None
-                procs[name] = Proc(name, popen, log)
-        mon = _start_monitor(mode, duration, timeout, progress, env)
+            procs[name] = Proc(name, popen, log)
+
+        for name in modules:
+            start(name)
+        mon = _start_monitor(mode, duration, timeout, progress, env, expected_endpoints(mode, plant))
         while mon.poll() is None:
-            for p in procs.values():
+            for p in list(procs.values()):
                 rc = p.popen.poll()
-                if rc is not None:
-                    raise LaunchError(f'node {p.name} died (exit code {rc}) before the run ended:\n'
-                                      f'{p.tail()}')
+                if rc is None:
+                    continue
+                if p.name in respawn:
+                    result.restarts[p.name] = result.restarts.get(p.name, 0) + 1
+                    _say(progress, f'\n[run] {p.name} died (exit code {rc}); respawning '
+                                   f'(restart {result.restarts[p.name]})')
+                    start(p.name)
+                    continue
+                raise LaunchError(f'node {p.name} died (exit code {rc}) before the run ended:\n'
+                                  f'{p.tail()}')
             time.sleep(0.05)
         out = mon.stdout.read().decode() if mon.stdout else ''
         if mon.returncode != 0:
@@ -234,7 +280,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
             mon.kill()
             mon.wait()
         # Loop nodes first, then the recorder, so it can drain what they sent last.
-        for name in (*LOOP_NODES, 'recorder'):
+        for name in names:
             if name in procs:
                 result.exit_codes[name] = _stop(procs[name], 15.0 if name == 'recorder' else 5.0)
         tails = {name: p.tail() for name, p in procs.items()}
@@ -252,7 +298,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     return result
 
 
-def _rt_levels(prio: int) -> dict[str, int]:
+def _rt_levels(prio: int, plant: str = 'plant_sim') -> dict[str, int]:
     """SCHED_FIFO level of each node for ``--rt-priority prio`` (empty: normal scheduling).
 
     The recorder gets a FIFO level too, below the loop's: at normal priority the FIFO loop
@@ -262,16 +308,24 @@ def _rt_levels(prio: int) -> dict[str, int]:
     """
     if prio <= 0:
         return {}
-    return {'plant_sim': prio, 'arc_controller': prio, 'trajectory': max(prio - 1, 1),
+    return {plant: prio, 'arc_controller': prio, 'trajectory': max(prio - 1, 1),
             'recorder': max(prio - 2, 1)}
 
 
 def _fifo(level: int | None) -> Any:
-    """A ``preexec_fn`` that puts the child under SCHED_FIFO before it execs, so that every
-    thread it ever starts (DDS, executor) inherits the policy."""
-    if level is None:
-        return None
-    return lambda: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(level))
+    """A ``preexec_fn`` for a node process.
+
+    It asks the kernel to send the node SIGTERM when the launcher dies
+    (PR_SET_PDEATHSIG), so that a killed launcher does not leave a graph running. With a
+    level, it also puts the child under SCHED_FIFO before it execs, so that every thread
+    it ever starts (DDS, executor) inherits the policy.
+    """
+    def preexec() -> None:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM, 0, 0, 0)          # PR_SET_PDEATHSIG
+        if level is not None:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(level))
+    return preexec
 
 
 def monitor(mode: str, duration: float, timeout: float, progress: bool,
@@ -413,7 +467,7 @@ def _start_monitor(mode: str, duration: float, timeout: float, progress: bool, e
             '1' if progress else '0']
     if endpoints is not None:
         args.append(json.dumps(endpoints))
-    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, start_new_session=True)
+    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, start_new_session=True, preexec_fn=_fifo(None))
 
 
 def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start_offset: float = 0.0,

@@ -31,8 +31,9 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray
 
 from arc_servo.bag import CONFIG_KEY, SOURCE_KEY, BagWriter, decode_multiarray
-from arc_servo.contract import (CLOCK_MSGTYPE, MSGTYPE, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS,
-                                TOPIC_PLANT_TIMING, TOPIC_STATE, TOPIC_TRUTH)
+from arc_servo.contract import (ABSURD, CLOCK_MSGTYPE, MSGTYPE, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED,
+                                TOPIC_DIAGNOSTICS, TOPIC_PLANT_TIMING, TOPIC_STATE, TOPIC_TRUTH)
+from arc_servo.errors import BagError, ContractError
 
 from .common import (QOS_CONTROL, QOS_RECORD, QOS_RECORD_LATCHED, TOPIC_RECORDER_PROGRESS, Param, ParameterError,
                      declare, run_node, wall_ns)
@@ -118,8 +119,20 @@ class Recorder(Node):
         return on_msg
 
     def _advance(self, topic: str, raw: bytes) -> None:
-        """The newest message of a progress topic arrived: publish the progress if it moved."""
-        self.newest[topic] = float(decode_multiarray(raw)[1][0])
+        """The newest message of a progress topic arrived: publish the progress if it moved.
+
+        Every message is recorded as received, malformed ones too; but only a usable t (the
+        message decodes, one value per field, t finite and within ABSURD) counts, and the
+        progress of a topic never goes back: a malformed message neither crashes the node
+        nor moves (or, in lockstep, stalls) the progress.
+        """
+        try:
+            labels, data = decode_multiarray(raw)
+        except (BagError, ContractError):
+            return
+        if not len(data) or len(data) != len(labels) or not -ABSURD <= data[0] <= ABSURD:
+            return
+        self.newest[topic] = max(self.newest[topic], float(data[0]))
         t = min(self.newest.values())
         if t > self.state_t:
             self.state_t = t

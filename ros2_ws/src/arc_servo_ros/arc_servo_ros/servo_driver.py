@@ -1,0 +1,354 @@
+"""servo_driver: a serial servo drive behind the servo topics (the hardware twin of plant_sim).
+
+The node meets plant_sim's topic contract (/servo/state, /servo/plant/timing, progress
+and done; no /servo/plant/truth: a real drive has no ground truth), so arc_controller,
+trajectory and the recorder run unchanged. It talks to the drive over a serial line
+(pyserial) in the protocol of :mod:`arc_servo.protocol` (docs/protocol.md): the drive
+sends one STATE frame per period, the driver answers with COMMAND frames.
+
+* A reader thread blocks on the port and publishes each STATE as soon as it arrives
+  (a polling timer would add up to a period of latency). t is the drive's clock mapped
+  into the run's time base: offset = host time − drive time, taken at the first frame
+  after (re)connecting or after a drive reset, and lowered whenever a frame arrives
+  with less delay (the smallest delay is the best estimate of the true offset).
+* Commands are validated (layout, finite, time), put through the safety layer
+  (:class:`arc_servo.safety.ActuatorGuard`: limit, watchdog) and sent at once, stamped
+  with the drive time of the state they answer.
+* Watchdog: a timer at the period sends ``safety.safe_u`` when no valid command arrived
+  for ``safety.watchdog`` seconds (the drive has its own watchdog for a dead host).
+* Link: no STATE for ``link_timeout`` seconds, a read error or a vanished port close
+  the port; the reader re-opens it every ``reconnect_period`` seconds, asks for HELLO
+  and checks the drive's order, period and scaling against this node's parameters.
+
+Realtime mode only: a drive does not run in simulated time.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import OrderedDict
+from typing import Any
+
+from rclpy.node import Node
+from std_msgs.msg import Float64, Float64MultiArray, Int64
+
+from arc_servo.contract import (PLANT_TIMING_FIELDS, TOPIC_COMMAND, TOPIC_PLANT_TIMING, TOPIC_STATE, command_fields,
+                                state_fields)
+from arc_servo.errors import ArcServoError, ScenarioError
+from arc_servo.protocol import (FLAG_RANGE, FLAG_RESET, FLAG_WATCHDOG, TYPE_HELLO, TYPE_STATE, FrameParser,
+                                ProtocolSpec, SeqTracker, check_hello, decode_hello, decode_state, encode_command,
+                                encode_info_request, next_seq)
+from arc_servo.safety import ActuatorGuard, parse_safety
+
+from .common import (QOS_CONTROL, QOS_LATCHED, QOS_PUBLISH, TOPIC_DONE, TOPIC_PROGRESS, Param, ParameterError,
+                     StartGate, Validator, declare, multiarray, nest, run_node)
+from .params import common_params, scenario_error, section_params
+
+
+class ServoDriver(Node):
+    """Serial servo-drive node (see the module docstring).
+
+    Args:
+        **kwargs: Passed to rclpy's Node.
+
+    Raises:
+        ParameterError: An invalid parameter (the message names it), or lockstep mode.
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__('servo_driver', **kwargs)
+        values = declare(self, common_params() + section_params('plant', only=('order',))
+                         + section_params('safety') + [
+            Param('port', '/tmp/arc_servo_tty', 'serial device of the drive (or the virtual drive\'s link)'),
+            Param('baud', 1000000, 'baud rate (ignored by pseudo-terminals and USB CDC)', 1200, 100000000),
+            Param('link_timeout', 0.1, 'seconds without a STATE frame before the link counts as lost', 0.005, 60.0),
+            Param('reconnect_period', 0.5, 'seconds between attempts to re-open a lost link', 0.01, 60.0),
+            Param('hello_timeout', 1.0, 'seconds to wait for the drive\'s HELLO after opening', 0.01, 60.0),
+            Param('protocol.x_scale', [0.0], 'state units per count, one per component ([0.0]: '
+                  'ProtocolSpec.default)'),
+            Param('protocol.u_scale', 0.0, 'command units per count (0: ProtocolSpec.default)', 0.0, 1e9),
+        ])
+        self.mode = values['mode']
+        if self.mode != 'realtime':
+            raise ParameterError("parameter 'mode': servo_driver runs in realtime mode only "
+                                 '(a drive does not follow simulated time)')
+        self.period = values['period']
+        self.duration = values['duration']
+        self.n = int(values['plant.order'])
+        try:
+            self.guard = ActuatorGuard(parse_safety(nest(values, 'safety')))
+        except ScenarioError as exc:
+            raise scenario_error(exc) from None
+        default = ProtocolSpec.default(self.n)
+        xs = values['protocol.x_scale']
+        try:
+            self.spec = ProtocolSpec(self.n, default.x_scale if xs == [0.0] else tuple(float(v) for v in xs),
+                                     values['protocol.u_scale'] or default.u_scale)
+        except ArcServoError as exc:
+            raise ParameterError(f"parameter 'protocol.x_scale': {exc}") from None
+        self.port_name = values['port']
+        if not self.port_name:
+            raise ParameterError("parameter 'port': a serial device is required")
+        self.baud = values['baud']
+        self.link_timeout = values['link_timeout']
+        self.reconnect_period = values['reconnect_period']
+        self.hello_timeout = values['hello_timeout']
+        self.period_us = int(round(self.period * 1e6))
+
+        self.lock = threading.Lock()          # serial writes and the shared state below
+        self.last_rx = time.monotonic()
+        self.ser: Any = None
+        self.parser = FrameParser()
+        self.seqs = SeqTracker()
+        self.tx_seq = 0
+        self.offset: float | None = None       # host t − drive t
+        self.sent_states: OrderedDict[float, int] = OrderedDict()   # published t -> drive t_us
+        self.last_state_t = math.nan
+        self.last_t_us = -1
+        self.answered_t = math.nan            # t_state of the newest command sent
+        self.latency = math.nan
+        self.t_prev_dev = math.nan
+        self.k = 0
+        self.late_total = 0
+        self.finished_run = False
+        self.safe = False
+        self.links = 0                         # successful (re)connections
+        self.link_losses = 0
+        self.resets = 0
+        self.range_flags = 0
+        self._last_log: dict[str, float] = {}
+
+        self.cmd_valid = Validator(self, TOPIC_COMMAND, command_fields())
+        self.state_msg = multiarray(state_fields(self.n))
+        self.timing_msg = multiarray(PLANT_TIMING_FIELDS)
+        self.pub_state = self.create_publisher(Float64MultiArray, TOPIC_STATE, QOS_PUBLISH)
+        self.pub_timing = self.create_publisher(Float64MultiArray, TOPIC_PLANT_TIMING, QOS_PUBLISH)
+        self.pub_done = self.create_publisher(Int64, TOPIC_DONE, QOS_LATCHED)
+        self.pub_progress = self.create_publisher(Float64, TOPIC_PROGRESS, QOS_CONTROL)
+        self.create_subscription(Float64MultiArray, TOPIC_COMMAND, self.on_command, QOS_CONTROL)
+        self.gate = StartGate(self, self.on_start, values['start_immediately'])
+        self.watchdog_timer = None
+        self._running = True
+        self.reader = threading.Thread(target=self._reader_loop, name='servo_driver_reader', daemon=True)
+        self.reader.start()
+
+    # -- helpers ----------------------------------------------------------------
+    def _log(self, key: str, level: str, text: str, every: float = 1.0) -> None:
+        """Throttled logging (per key)."""
+        now = time.monotonic()
+        if now - self._last_log.get(key, -math.inf) >= every:
+            self._last_log[key] = now
+            getattr(self.get_logger(), level)(text)
+
+    def _send(self, u: float, t_state: float) -> bool:
+        """Write one COMMAND frame answering the state published at t_state."""
+        with self.lock:
+            if self.ser is None:
+                return False
+            t_us = self.sent_states.get(t_state, self.last_t_us)
+            frame = encode_command(self.spec, self.tx_seq, max(t_us, 0), u)
+            self.tx_seq = next_seq(self.tx_seq)
+            try:
+                self.ser.write(frame)
+            except Exception as exc:          # noqa: BLE001 - pyserial raises several types
+                self._log('write', 'error', f'write to {self.port_name} failed: {exc}')
+                self._drop_link_locked('write failed')
+                return False
+        return True
+
+    # -- link -------------------------------------------------------------------
+    def _open(self) -> bool:
+        """Open the port, ask for HELLO and check it; True on success."""
+        import serial  # noqa: PLC0415 - pyserial, only the driver needs it
+
+        try:
+            ser = serial.Serial(self.port_name, self.baud, timeout=0.02, write_timeout=0.05)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            self._log('open', 'warn', f'cannot open {self.port_name}: {exc}; retrying every '
+                      f'{self.reconnect_period} s', every=5.0)
+            return False
+        parser = FrameParser()
+        deadline = time.monotonic() + self.hello_timeout
+        try:
+            ser.reset_input_buffer()
+            ser.write(encode_info_request(0))   # pyserial drops pending input on open: ask again
+            while time.monotonic() < deadline:
+                for frame in parser.feed(ser.read(ser.in_waiting or 1)):
+                    if frame.type == TYPE_HELLO:
+                        check_hello(self.spec, decode_hello(frame), self.period_us)
+                        with self.lock:
+                            self.ser, self.parser, self.offset = ser, parser, None
+                            self.seqs.reset()
+                            self.last_rx = time.monotonic()
+                        self.links += 1
+                        self.get_logger().info(f'link up on {self.port_name} (connection {self.links})')
+                        return True
+        except ArcServoError as exc:
+            self.get_logger().error(f'drive on {self.port_name} does not match this node: {exc}')
+        except (serial.SerialException, OSError) as exc:
+            self._log('open', 'warn', f'{self.port_name}: {exc}', every=5.0)
+        else:
+            self._log('hello', 'warn', f'no HELLO from {self.port_name} within {self.hello_timeout} s')
+        ser.close()
+        return False
+
+    def _drop_link_locked(self, why: str) -> None:
+        """Close the port (lock held); the reader re-opens it."""
+        if self.ser is not None:
+            try:
+                self.ser.close()
+            except Exception:                 # noqa: BLE001
+                pass
+            self.ser = None
+            self.link_losses += 1
+            self.get_logger().error(f'link to {self.port_name} lost ({why}); reconnecting')
+
+    def _reader_loop(self) -> None:
+        """Thread: keep the link up, parse frames, publish states."""
+        while self._running:
+            if self.ser is None:
+                if not self._open():
+                    time.sleep(self.reconnect_period)
+                continue
+            try:
+                data = self.ser.read(self.ser.in_waiting or 1)
+            except Exception as exc:          # noqa: BLE001 - SerialException, OSError, TypeError on close
+                with self.lock:
+                    if self.ser is not None:
+                        self._drop_link_locked(f'read failed: {exc}')
+                continue
+            now = time.monotonic()
+            if data:
+                for frame in self.parser.feed(data):
+                    if frame.type == TYPE_STATE:
+                        self.last_rx = now
+                        self._on_frame(frame)
+            if now - self.last_rx > self.link_timeout:
+                with self.lock:
+                    self._drop_link_locked(f'no STATE for {now - self.last_rx:.3f} s')
+
+    def _on_frame(self, frame: Any) -> None:
+        """One STATE frame: map its time, publish /servo/state and the cycle's timing."""
+        try:
+            st = decode_state(self.spec, frame)
+        except ArcServoError as exc:
+            self._log('decode', 'error', f'bad STATE frame: {exc}')
+            return
+        if not self.seqs.update(st.seq):
+            return                            # duplicate or out of order
+        host = self.gate.now() if self.gate.started else math.nan
+        t_dev = st.t_us * 1e-6
+        if st.has(FLAG_RESET) and self.last_t_us >= 0 and st.t_us < self.last_t_us:
+            self.resets += 1
+            self.get_logger().warn('drive restarted (clock went back); re-synchronising')
+            self.offset = None
+        if st.has(FLAG_RANGE):
+            self.range_flags += 1
+            self._log('range', 'error', f'drive reports a value beyond the i32 range ({self.range_flags} frames)')
+        if not self.gate.started or self.finished_run:
+            self.last_t_us = st.t_us
+            return
+        if self.offset is None or st.t_us < self.last_t_us:
+            self.offset = host - t_dev
+        else:
+            self.offset = min(self.offset, host - t_dev)
+        t = t_dev + self.offset
+        if t < 0.0:
+            self.last_t_us = st.t_us
+            return
+        if t >= self.duration - 0.5 * self.period:
+            self.finish()
+            return
+        dt = t_dev - self.t_prev_dev if self.t_prev_dev == self.t_prev_dev else 0.0
+        self.t_prev_dev = t_dev
+        with self.lock:
+            self.sent_states[t] = st.t_us
+            while len(self.sent_states) > 256:
+                self.sent_states.popitem(last=False)
+            self.last_t_us = st.t_us
+            prev_state = self.last_state_t
+            self.last_state_t = t
+        # on time: the command answering the previous state was sent before this state came
+        on_time = 1.0 if self.answered_t == prev_state else 0.0
+        if self.k > 0 and not on_time:
+            self.late_total += 1
+        self.state_msg.data = [t, *st.x]
+        self.pub_state.publish(self.state_msg)
+        safe = self.guard.active or st.has(FLAG_WATCHDOG)
+        self.timing_msg.data = [t, dt, on_time, on_time, self.latency, t - self.answered_t, float(self.late_total),
+                                float(self.cmd_valid.invalid), float(safe), float(self.guard.trips),
+                                float(self.guard.limited)]
+        self.pub_timing.publish(self.timing_msg)
+        if self.k % 100 == 0:
+            self.pub_progress.publish(Float64(data=t))
+        self.k += 1
+
+    # -- ROS side ---------------------------------------------------------------
+    def on_start(self) -> None:
+        """t = 0: arm the watchdog timer."""
+        self.get_logger().info(f'start: realtime, drive on {self.port_name}, {self.duration} s')
+        self.guard.last_valid = max(self.gate.now(), 0.0)
+        self.watchdog_timer = self.create_timer(self.period, self.on_watchdog)
+
+    def on_command(self, msg: Float64MultiArray) -> None:
+        """Validate, limit and forward a command to the drive."""
+        data = self.cmd_valid(msg)
+        if data is None or self.finished_run or not self.gate.started:
+            return
+        _, u, t_state = data
+        now = self.gate.now()
+        u = self.guard.command(u, now)
+        if self._send(u, t_state):
+            if t_state > self.answered_t or self.answered_t != self.answered_t:
+                self.answered_t = t_state
+                self.latency = now - t_state
+
+    def on_watchdog(self) -> None:
+        """No valid command for safety.watchdog seconds: send the safe command."""
+        if self.finished_run:
+            return
+        now = self.gate.now()
+        u, safe = self.guard.output(now)
+        if safe:
+            self._send(u, self.last_state_t)
+        if safe != self.safe:
+            self.safe = safe
+            if safe:
+                self.get_logger().warn(f'watchdog: no valid command for {self.guard.config.watchdog} s at '
+                                       f't = {now:.3f} s, sending safe u = {u} (trip {self.guard.trips})')
+            else:
+                self.get_logger().info(f'watchdog: valid commands again at t = {now:.3f} s')
+
+    def finish(self) -> None:
+        """End of the run: safe command, announce done."""
+        if self.finished_run:
+            return
+        self.finished_run = True
+        self._send(self.guard.config.safe_u, self.last_state_t)
+        self.pub_progress.publish(Float64(data=self.last_state_t))
+        self.pub_done.publish(Int64(data=self.k))
+        self.get_logger().info(
+            f'done after {self.k} states; {self.cmd_valid.invalid} invalid commands, {self.late_total} late, '
+            f'{self.guard.trips} watchdog trips, {self.links} connections, {self.link_losses} link losses, '
+            f'{self.seqs.lost} STATE frames lost, {self.parser.crc_errors} CRC errors')
+
+    def close(self) -> None:
+        """Shutdown: leave the drive at the safe command and close the port."""
+        self._running = False
+        self._send(self.guard.config.safe_u, self.last_state_t)
+        self.reader.join(timeout=1.0)
+        with self.lock:
+            if self.ser is not None:
+                self.ser.close()
+                self.ser = None
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script ``servo_driver``."""
+    return run_node(ServoDriver, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,84 @@
+"""Helpers of the tests that run the node graph as processes and disturb it from outside."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from arc_servo.bag import read_bag
+from arc_servo.contract import TOPIC_STATE
+from arc_servo.scenario import load_scenario
+
+ENV = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+PAPER = load_scenario('paper')
+
+
+def children(parent: int) -> list[int]:
+    """PIDs of the processes ``parent`` started."""
+    out = []
+    for pid in filter(str.isdigit, os.listdir('/proc')):
+        try:
+            if int(Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[1]) == parent:
+                out.append(int(pid))
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+def node_pids(module: str, parent: int | None = None) -> list[int]:
+    """PIDs of the processes running ``python -m module`` (children of ``parent`` if given)."""
+    out = []
+    for pid in children(parent) if parent is not None else map(int, filter(str.isdigit, os.listdir('/proc'))):
+        try:
+            argv = Path(f'/proc/{pid}/cmdline').read_bytes().split(b'\0')
+        except OSError:
+            continue
+        if b'-m' in argv and module.encode() in argv:
+            out.append(pid)
+    return out
+
+
+def start_run(bag: Path, duration: float, *extra: str) -> subprocess.Popen[str]:
+    """``arc-servo run`` (realtime unless ``extra`` says otherwise) in the background."""
+    return subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'run', '--duration', str(duration),
+                             '--bag', str(bag), '--quiet', '--no-figures', *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+
+
+def wait_for_data(bag: Path, proc: subprocess.Popen[str], min_bytes: int = 200_000) -> None:
+    """Until the loop has recorded for a while (t > 0): the bag's MCAP file grows."""
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        files = list(bag.glob('*.mcap')) if bag.is_dir() else []
+        if files and files[0].stat().st_size > min_bytes:
+            return
+        time.sleep(0.05)
+    raise AssertionError('the run never started recording')
+
+
+def stop_all(procs: list[subprocess.Popen[str]]) -> None:
+    """SIGINT what still runs (a failed assertion), then SIGKILL what does not stop."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            try:
+                p.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.communicate()
+
+
+def tracking_error(bag: Path, after: float, before: float = np.inf) -> tuple[float, float]:
+    """max and RMS of |x1 − y_d| (paper trajectory) over after ≤ t < before."""
+    st = read_bag(bag)[TOPIC_STATE].sorted_by('t')
+    t = st['t']
+    sel = (t >= after) & (t < before)
+    e = st['x1'][sel] - np.array([PAPER.trajectory.derivatives(tt, 0)[0] for tt in t[sel]])
+    return float(np.max(np.abs(e))), float(np.sqrt(np.mean(e * e)))

@@ -1,0 +1,141 @@
+"""The hardware swap: servo_driver over a serial line to the virtual servo device.
+
+``arc-servo device`` (the plant of src/ behind a pseudo-terminal, speaking
+arc_servo.protocol) plays the real drive; ``arc-servo run --plant driver --port LINK``
+runs the unchanged controller and trajectory against it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+pytest.importorskip('arc_servo_ros')
+
+from arc_servo.bag import CONFIG_KEY, read_bag, read_with_mcap  # noqa: E402
+from arc_servo.contract import (TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_PLANT_TIMING,  # noqa: E402
+                                TOPIC_STATE, TOPIC_TRUTH)
+from arc_servo.shm import clean_shm  # noqa: E402
+from graph_procs import ENV, children, start_run, stop_all, tracking_error, wait_for_data  # noqa: E402
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+
+
+def _device(link: Path, *extra: str) -> subprocess.Popen[str]:
+    p = subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'device', '--link', str(link), *extra],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+    deadline = time.monotonic() + 20
+    while not link.exists():
+        assert p.poll() is None and time.monotonic() < deadline, p.communicate()
+        time.sleep(0.05)
+    return p
+
+
+def _stop(p: subprocess.Popen[str]) -> str:
+    if p.poll() is None:
+        p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=20)
+    return out
+
+
+def _device_and_run(tmp: Path, procs: list, duration: float) -> tuple[Path, subprocess.Popen[str], Path,
+                                                                         subprocess.Popen[str]]:
+    """Start the virtual drive on a link in ``tmp``, then ``arc-servo run --plant driver`` on it."""
+    link, bag = tmp / 'tty', tmp / 'bag'
+    dev = _device(link)
+    procs.append(dev)
+    run = start_run(bag, duration, '--plant', 'driver', '--port', str(link))
+    procs.append(run)
+    return link, dev, bag, run
+
+
+@pytest.fixture
+def procs():
+    started: list[subprocess.Popen[str]] = []
+    yield started
+    stop_all(started)
+    assert clean_shm().removed == 0
+
+
+def test_driver_run_against_virtual_device(tmp_path: Path, procs: list) -> None:
+    """Same controller, trajectory and recorder; the bag has the contract's topics but no truth."""
+    link, dev, bag, run = _device_and_run(tmp_path, procs, 5.0)
+    out, err = run.communicate(timeout=120)
+    assert run.returncode == 0, err + out
+    data = read_bag(bag)
+    for topic in (TOPIC_STATE, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_PLANT_TIMING):
+        assert len(data[topic]) > 0.8 * 5000, topic
+    assert TOPIC_TRUTH not in data.topics or len(data[TOPIC_TRUTH]) == 0
+    assert json.loads(data.custom_data[CONFIG_KEY])['plant']['order'] == 2
+    assert json.loads(data.custom_data['arc_servo.graph'])['plant'] == 'driver'
+    counts = read_with_mcap(bag)
+    assert all(counts.get(t, 0) == len(s) for t, s in data.topics.items())
+    # tracking through the serial link (one period of loop delay plus the pty): measured
+    # max 1.3e-3 after the transient, against 3.8e-4 for plant_sim
+    e_max, _ = tracking_error(bag, 2.0)
+    assert e_max < 5e-3, e_max
+    m = json.loads((bag / 'metrics.json').read_text())
+    assert m['loop']['invalid_commands'] == 0
+    summary = _stop(dev)
+    assert ' 0 crc errors' in summary, summary
+
+
+def test_driver_reconnects_after_the_device_restarts(tmp_path: Path, procs: list) -> None:
+    """The drive goes away for ~1 s and comes back on the same link: the driver re-opens it,
+    re-synchronises its time base, and the loop tracks again."""
+    link, dev, bag, run = _device_and_run(tmp_path, procs, 12.0)
+    wait_for_data(bag, run)
+    time.sleep(1.0)
+    dev.kill()                               # the drive dies without a word
+    dev.communicate()
+    time.sleep(1.0)
+    dev2 = _device(link)
+    procs.append(dev2)
+    out, err = run.communicate(timeout=120)
+    assert run.returncode == 0, err + out
+    log = (bag / 'logs' / 'servo_driver.log').read_text()
+    assert 'link to' in log and 'lost' in log
+    assert '(connection 2)' in log
+    st = read_bag(bag)[TOPIC_STATE].sorted_by('t')['t']
+    gap = np.max(np.diff(st))
+    assert gap > 0.5                          # no states while the drive was away
+    assert np.all(np.diff(st) > 0)            # time base re-synchronised, never back
+    e_max, _ = tracking_error(bag, 10.0)      # the new drive started from x0: back on track
+    assert e_max < 5e-3, e_max
+
+
+def test_device_watchdog_when_the_host_dies(tmp_path: Path, procs: list) -> None:
+    """SIGKILL the whole host side: the drive's own watchdog applies the safe input."""
+    link, dev, bag, run = _device_and_run(tmp_path, procs, 30.0)
+    wait_for_data(bag, run)
+    nodes = children(run.pid)
+    assert len(nodes) >= 4
+    run.kill()                                # the launcher; its nodes get SIGTERM (PDEATHSIG)
+    run.communicate()
+    deadline = time.monotonic() + 20
+    while any(Path(f'/proc/{pid}').exists() for pid in nodes):
+        assert time.monotonic() < deadline, 'node processes outlived the launcher'
+        time.sleep(0.1)
+    time.sleep(0.2)
+    summary = _stop(dev)
+    trips = int(summary.split(' watchdog trips')[0].rsplit(' ', 1)[1])
+    assert trips >= 1, summary
+
+
+def test_driver_refuses_lockstep_and_needs_a_port(tmp_path: Path) -> None:
+    for args, needle in ((['--mode', 'lockstep', '--port', '/dev/null'], 'realtime mode only'),
+                         ([], 'needs --port')):
+        p = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--plant', 'driver', '--duration', '1',
+                            '--bag', str(tmp_path / 'b'), '--quiet', *args],
+                           capture_output=True, text=True, env=ENV, timeout=60)
+        assert p.returncode == 1 and needle in p.stderr, p.stderr
