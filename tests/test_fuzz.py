@@ -40,7 +40,7 @@ from arc_servo_ros.trajectory import TrajectoryNode  # noqa: E402
 
 pytestmark = pytest.mark.ros
 
-KINDS = ('short', 'long', 'no_dim', 'label', 'size', 'nonfinite', 'absurd', 'backwards')
+KINDS = ('short', 'long', 'no_dim', 'label', 'size', 'stride', 'offset', 'nonfinite', 'absurd', 'backwards')
 FUZZED = (TOPIC_COMMAND, TOPIC_STATE, TOPIC_DESIRED)
 # Wider than the nodes' own queues (depth 10), so the fuzzer itself never drops a message.
 QOS_FUZZ = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
@@ -62,6 +62,8 @@ def contract_valid(msg: Float64MultiArray, fields: Sequence[str], last_t: float)
     if not dims or len(data) != len(fields) or dims[0].size != len(fields):
         return False
     if [x.strip() for x in dims[0].label.split(SEPARATOR)] != list(fields):
+        return False
+    if msg.layout.data_offset != 0 or dims[0].stride not in (0, len(fields)):
         return False
     return all(abs(v) <= ABSURD for v in data) and data[0] >= last_t   # abs(nan) <= x is False
 
@@ -138,6 +140,7 @@ class Fuzzer:
         if kind is None:
             kind = r.choice(KINDS if math.isfinite(last) else KINDS[:-1])
         label, size, data = SEPARATOR.join(fields), n, self._values(topic, n)
+        stride, offset = size, 0
         if kind == 'short':
             data = data[:r.randrange(n)]
         elif kind == 'long':
@@ -147,6 +150,10 @@ class Fuzzer:
             label = self._label(fields)
         elif kind == 'size':
             size = r.choice([0, n - 1, n + 1, 2 * n, 2**32 - 1])
+        elif kind == 'stride':
+            stride = r.choice([1, n - 1, n + 1, 2 * n, 2**32 - 1])
+        elif kind == 'offset':
+            offset = r.choice([1, n - 1, n, 2**32 - 1])
         elif kind == 'nonfinite':
             for i in r.sample(range(n), r.randrange(1, n + 1)):
                 data[i] = r.choice([math.nan, math.inf, -math.inf])
@@ -158,7 +165,9 @@ class Fuzzer:
             data[0] = r.choice([-r.uniform(1e-3, 1e3), last - 1.0 - r.uniform(0.0, 1.0)])
         msg = Float64MultiArray()
         if kind != 'no_dim':
-            msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=size)]
+            msg.layout.dim = [MultiArrayDimension(label=label, size=size,
+                                                  stride=stride if kind == 'stride' else size)]
+        msg.layout.data_offset = offset
         msg.data = data
         assert not contract_valid(msg, fields, last), (kind, label, size, data)
         return msg, kind

@@ -364,6 +364,9 @@ def _add_params(p: argparse.ArgumentParser) -> None:
     p.add_argument('--duration', type=float, default=None, metavar='S')
     p.add_argument('--bag', type=Path, default=Path('bags/manual'), metavar='DIR', help='bag folder for the recorder')
     p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE')
+    p.add_argument('--plant', choices=('sim', 'driver'), default='sim',
+                   help='plant-side node: plant_sim, or servo_driver (with --port)')
+    p.add_argument('--port', default=None, metavar='DEV', help='serial device of the drive (--plant driver)')
     p.add_argument('--out', type=Path, required=True, metavar='FILE', help='params file to write')
 
 
@@ -380,8 +383,9 @@ def run_params(args: argparse.Namespace) -> int:
     if args.duration is not None:
         overrides = _merge(overrides, {'run': {'duration': args.duration}})
     sc = apply_overrides(load_scenario(args.scenario), overrides)
-    write_params_file(node_parameters(sc, args.mode, sc.run.duration, args.bag, 'manual'), args.out)
-    print(f'wrote {args.out} (nodes: plant_sim, arc_controller, trajectory, recorder)')
+    params = node_parameters(sc, args.mode, sc.run.duration, args.bag, 'manual', plant=args.plant, port=args.port)
+    write_params_file(params, args.out)
+    print(f'wrote {args.out} (nodes: {", ".join(params)})')
     return 0
 
 
@@ -677,10 +681,12 @@ def _add_device(p: argparse.ArgumentParser) -> None:
     p.add_argument('--link', default=DEFAULT_LINK, metavar='PATH',
                    help=f'symlink to the pseudo-terminal, the "serial port" (default {DEFAULT_LINK})')
     p.add_argument('--u-limit', type=float, default=None, metavar='U',
-                   help='largest |u| applied; beyond it u is clamped and LIMITED set (default: none)')
-    p.add_argument('--watchdog', type=float, default=0.02, metavar='S',
-                   help='apply --safe-u after S seconds without a valid command (default 0.02)')
-    p.add_argument('--safe-u', type=float, default=0.0, metavar='U', help='input applied by the watchdog')
+                   help='largest |u| applied; beyond it u is clamped and LIMITED set '
+                        '(default: the scenario\'s safety.u_limit)')
+    p.add_argument('--watchdog', type=float, default=None, metavar='S',
+                   help='apply --safe-u after S seconds without a valid command (default: safety.watchdog, 0.02)')
+    p.add_argument('--safe-u', type=float, default=None, metavar='U',
+                   help='input applied by the watchdog (default: safety.safe_u, 0)')
     p.add_argument('--duration', type=float, default=None, metavar='S',
                    help='seconds to run (default: until SIGINT/SIGTERM)')
     p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
@@ -705,8 +711,11 @@ def run_device(args: argparse.Namespace) -> int:
     from .scenario import load_scenario  # noqa: PLC0415
 
     scenario = apply_overrides(load_scenario(args.scenario), parse_set(args.overrides))
-    config = DeviceConfig(link=args.link, u_limit=args.u_limit, watchdog=args.watchdog,
-                          safe_u=args.safe_u, duration=args.duration)
+    sf = scenario.safety
+    pick = (lambda v, default: default if v is None else v)  # noqa: E731
+    config = DeviceConfig(link=args.link, u_limit=pick(args.u_limit, sf.u_limit),
+                          watchdog=pick(args.watchdog, sf.watchdog), safe_u=pick(args.safe_u, sf.safe_u),
+                          duration=args.duration)
     servo = VirtualServo(scenario, config)
     old = {sig: signal.signal(sig, lambda *_: servo.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:

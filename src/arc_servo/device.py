@@ -36,6 +36,7 @@ from .errors import DeviceError, ProtocolError
 from .plant import Plant
 from .protocol import (FLAG_LIMITED, FLAG_RESET, FLAG_WATCHDOG, TYPE_COMMAND, TYPE_INFO_REQUEST, FrameParser,
                        ProtocolSpec, decode_command, encode_hello, encode_state, next_seq)
+from .safety import ActuatorGuard, SafetyConfig
 from .sensor import Sensor
 
 DEFAULT_LINK = '/tmp/arc_servo_tty'
@@ -191,6 +192,9 @@ class VirtualServo:
         self._last_state_us = -1
         self._hello_pending = False
         self.held = _Held(u=self.config.safe_u)
+        self.guard = ActuatorGuard(SafetyConfig(
+            u_limit=math.inf if self.config.u_limit is None else self.config.u_limit,
+            watchdog=self.config.watchdog, safe_u=self.config.safe_u))
         self.ready = threading.Event()
         """Set once the link exists (for a host started in another thread)."""
 
@@ -339,18 +343,21 @@ class VirtualServo:
             if latched.t_state_us != self._last_state_us:
                 st.late_commands += 1
             h.cmd_u, h.cmd_t, h.commanded = latched.u, t, True
+            self.guard.command(latched.u, t)
 
     def _output(self, t: float) -> None:
-        """Choose the applied u: newest command or safe_u (watchdog), clamped at u_limit."""
-        cfg, h, st = self.config, self.held, self.stats
-        fresh = h.cmd_u is not None and t - h.cmd_t <= cfg.watchdog
-        if not fresh and not h.watchdog and h.commanded:
-            st.watchdog_trips += 1
-        h.watchdog = not fresh
-        u = h.cmd_u if fresh else cfg.safe_u
-        h.limited = cfg.u_limit is not None and abs(u) > cfg.u_limit
+        """Choose the applied u: newest command or safe_u (watchdog), clamped at u_limit.
+
+        The same safety layer as plant_sim and servo_driver (:class:`ActuatorGuard`).
+        """
+        h, st, guard = self.held, self.stats, self.guard
+        was_safe = guard.active
+        u, safe = guard.output(t)
+        if safe and not was_safe and h.commanded:
+            st.watchdog_trips += 1            # (not the state before the first command)
+        h.watchdog = safe
+        h.limited = not safe and h.cmd_u is not None and abs(h.cmd_u) > guard.config.u_limit
         if h.limited:
-            u = math.copysign(cfg.u_limit, u)
             st.limited_cycles += 1
         if u != self.plant.u:
             self.plant.apply(u)

@@ -202,6 +202,10 @@ class Validator:
                 return f'layout label {dims[0].label!r}, expected {self.labels!r}'
         if dims[0].size != self.size:
             return f'layout size {dims[0].size}, expected {self.size}'
+        if msg.layout.data_offset != 0:      # the fields would start elsewhere: misread
+            return f'layout data_offset {msg.layout.data_offset}, expected 0'
+        if dims[0].stride not in (0, self.size):   # 0: publishers that leave it unset
+            return f'layout stride {dims[0].stride}, expected {self.size}'
         return None
 
     def __call__(self, msg: Float64MultiArray) -> Sequence[float] | None:
