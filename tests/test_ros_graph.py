@@ -201,3 +201,41 @@ def test_controller_survives_extreme_state(ros: None) -> None:
     ctrl.compute((0.001, 0.1, 1.0))
     assert ctrl.computed == 1
     ctrl.destroy_node()
+
+
+def test_controller_flags_stale_inputs_and_does_not_adapt(ros: None) -> None:
+    """Realtime: a state older than stale_timeout, or a reference extrapolated further, is
+    flagged in the diagnostics and leaves ϑ̂ where it was; fresh inputs adapt again."""
+    from arc_servo.contract import STALE_DESIRED, STALE_STATE
+
+    ctrl = ArcControllerNode(parameter_overrides=_overrides({'start_immediately': True, 'mode': 'realtime',
+                                                             'stale_timeout': 0.005}))
+    traj = load_scenario('paper').trajectory
+    try:
+        for k in range(400):                       # a reference preview that covers the test
+            ctrl.refs.add(k * 1e-3, traj.derivatives(k * 1e-3, 2))
+        time.sleep(0.05)                           # now t ≈ 0.05 s
+        stale = lambda: ctrl.diag_msg.data[-1]     # noqa: E731
+        ctrl.compute((0.0, 0.1, 1.0))              # first sample: nothing to adapt yet
+        ctrl.compute((0.001, 0.1, 1.0))            # 50 ms old: stale
+        assert stale() == STALE_STATE and ctrl.stale_state == 2
+        before = tuple(ctrl.ctrl.theta)
+        ctrl.compute((0.002, 0.1, 1.0))
+        assert tuple(ctrl.ctrl.theta) == before    # no adaptation on stale data
+        t = ctrl.gate.now()                        # fresh: not integrated over the stale interval,
+        ctrl.compute((t, 0.1, 1.0))
+        assert stale() == 0 and tuple(ctrl.ctrl.theta) == before
+        time.sleep(0.002)                          # the next fresh sample adapts
+        t = ctrl.gate.now()
+        ctrl.compute((t, 0.1, 1.0))
+        assert stale() == 0 and tuple(ctrl.ctrl.theta) != before
+        ctrl.refs = type(ctrl.refs)(ctrl.n)        # the trajectory node died: newest sample old
+        ctrl.refs.add(t - 0.1, traj.derivatives(t - 0.1, 2))
+        before = tuple(ctrl.ctrl.theta)
+        ctrl.compute((ctrl.gate.now(), 0.1, 1.0))
+        assert stale() == STALE_DESIRED and ctrl.stale_desired == 1
+        assert tuple(ctrl.ctrl.theta) == before
+        lo, hi = ctrl.ctrl._lo, ctrl.ctrl._hi      # and ϑ̂ in Ω all along
+        assert all(a <= v <= b for v, a, b in zip(ctrl.ctrl.theta, lo, hi))
+    finally:
+        ctrl.destroy_node()

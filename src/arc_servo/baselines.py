@@ -209,7 +209,7 @@ class PIDController:
         u_un = u_pd + self.u_i
         u = -p.u_max if u_un < -p.u_max else (p.u_max if u_un > p.u_max else u_un)
         s, _ = _phi0(self.Lam, n, x, xd)
-        self._prev = (t, e, u_un, u)
+        self._prev = (t, e, u_un, u) if adapt else None
         return ControlOutput(u, s, self.u_i, u_pd, u - (self.u_i + u_pd), self._nan, NAN, math.inf,
                              self._nan)
 
@@ -384,7 +384,7 @@ class InverseController:
         u_s1 = -inv.k * s / mu
         u = u_a + u_s1
         # regressor of the rate (ã: Y s; μ̃: u s; β̃_r: −χ_r s; β̃_l: −χ_l s)
-        self._prev = (t, s, (*Y, u, -chi_r, -chi_l))
+        self._prev = (t, s, (*Y, u, -chi_r, -chi_l)) if adapt else None
         phi = (phi0, *Y, 1.0)
         return ControlOutput(u, s, u_a, u_s1, 0.0, self.theta, NAN, math.inf, phi)
 

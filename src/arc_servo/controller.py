@@ -174,7 +174,8 @@ class ARCController:
             x: State [x, ẋ, …, x⁽ⁿ⁻¹⁾] (n components).
             xd: Reference [y_d, ẏ_d, …, y_d⁽ⁿ⁾] at t (n + 1 components).
             adapt: False on stale inputs: the estimates stay where they are (still in Ω)
-                instead of integrating Γφs over an interval they do not describe.
+                instead of integrating Γφs over an interval they do not describe, and
+                this sample does not start the next interval either.
 
         Returns:
             The command and its diagnostics.
@@ -204,7 +205,9 @@ class ARCController:
         u_s1 = -cfg.k_s1 * s
         u_s2, eps_eff = self.robust(s, phi, theta, ops)
         envelope = self._envelope(t, s, eps_eff)
-        self._prev = (t, s, phi)
+        # A stale sample is not integrated now, nor (as the left end of the next
+        # interval) at the next sample: adaptation restarts from the next fresh one.
+        self._prev = (t, s, phi) if adapt else None
         return ControlOutput(u_a + u_s1 + u_s2, s, u_a, u_s1, u_s2, theta, envelope, eps_eff, phi)
 
     def _envelope(self, t: float, s: Any, eps_eff: Any) -> Any:
