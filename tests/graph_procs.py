@@ -75,10 +75,11 @@ def stop_all(procs: list[subprocess.Popen[str]]) -> None:
                 p.communicate()
 
 
-def tracking_error(bag: Path, after: float, before: float = np.inf) -> tuple[float, float]:
-    """max and RMS of |x1 − y_d| (paper trajectory) over after ≤ t < before."""
+def tracking_error(bag: Path, after: float, before: float = np.inf, q: float | None = None) -> tuple[float, float]:
+    """max (or the q-quantile) and RMS of |x1 − y_d| (paper trajectory) over after ≤ t < before."""
     st = read_bag(bag)[TOPIC_STATE].sorted_by('t')
     t = st['t']
     sel = (t >= after) & (t < before)
     e = st['x1'][sel] - np.array([PAPER.trajectory.derivatives(tt, 0)[0] for tt in t[sel]])
-    return float(np.max(np.abs(e))), float(np.sqrt(np.mean(e * e)))
+    a = np.abs(e)
+    return float(np.max(a) if q is None else np.quantile(a, q)), float(np.sqrt(np.mean(e * e)))

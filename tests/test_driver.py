@@ -128,6 +128,8 @@ def test_device_watchdog_when_the_host_dies(tmp_path: Path, procs: list) -> None
         time.sleep(0.1)
     time.sleep(0.2)
     summary = _stop(dev)
+    # The run (30 s) was killed after ~2 s: the trip is the drive's own watchdog reacting
+    # to the silence of the dead host, long before any end of the run.
     trips = int(summary.split(' watchdog trips')[0].rsplit(' ', 1)[1])
     assert trips >= 1, summary
 
@@ -139,3 +141,130 @@ def test_driver_refuses_lockstep_and_needs_a_port(tmp_path: Path) -> None:
                             '--bag', str(tmp_path / 'b'), '--quiet', *args],
                            capture_output=True, text=True, env=ENV, timeout=60)
         assert p.returncode == 1 and needle in p.stderr, p.stderr
+
+
+class _FakeDrive:
+    """The test plays the drive on a pseudo-terminal: it answers INFO_REQUEST, sends STATE
+    frames by hand and collects the driver's COMMAND frames."""
+
+    def __init__(self) -> None:
+        import tty
+
+        from arc_servo.protocol import FrameParser, ProtocolSpec
+
+        self.master, slave = os.openpty()
+        tty.setraw(slave)
+        os.set_blocking(self.master, False)
+        self.slave, self.path = slave, os.ttyname(slave)
+        self.spec = ProtocolSpec.default(2)
+        self.parser = FrameParser()
+        self.commands: list = []
+
+    def pump(self) -> None:
+        """Read what the driver wrote: answer INFO_REQUEST with HELLO, keep COMMANDs."""
+        from arc_servo.protocol import TYPE_COMMAND, TYPE_INFO_REQUEST, decode_command, encode_hello
+
+        try:
+            data = os.read(self.master, 65536)
+        except BlockingIOError:
+            return
+        for f in self.parser.feed(data):
+            if f.type == TYPE_INFO_REQUEST:
+                os.write(self.master, encode_hello(self.spec, 0, 1000))
+            elif f.type == TYPE_COMMAND:
+                self.commands.append(decode_command(self.spec, f))
+
+    def state(self, seq: int, t_us: int, flags: int = 0) -> None:
+        from arc_servo.protocol import encode_state
+
+        os.write(self.master, encode_state(self.spec, seq, t_us, flags, (0.1, 0.0), 0.0))
+
+    def close(self) -> None:
+        os.close(self.master)
+        os.close(self.slave)
+
+
+@pytest.fixture
+def rclpy_ctx(monkeypatch: pytest.MonkeyPatch):
+    rclpy = pytest.importorskip('rclpy')
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    rclpy.init()
+    yield rclpy
+    rclpy.shutdown()
+
+
+def test_driver_resync_after_drive_reboot_and_host_safety(rclpy_ctx) -> None:
+    """In one process, against a scripted drive: (1) the drive reboots behind the open link
+    (SEQ and clock start over, RESET set): the driver re-synchronises and keeps publishing,
+    with t never going back; (2) commands are limited to safety.u_limit and a command for a
+    state the drive never sent is not forwarded; (3) without commands the driver sends
+    safe_u after the watchdog time and reports it in /servo/plant/timing."""
+    from std_msgs.msg import Float64MultiArray
+
+    from arc_servo.protocol import FLAG_RESET
+    from arc_servo_ros.common import QOS_CONTROL, make_executor, multiarray
+    from arc_servo_ros.servo_driver import ServoDriver
+    from rclpy.parameter import Parameter
+
+    drive = _FakeDrive()
+    node = ServoDriver(parameter_overrides=[Parameter('port', value=drive.path),
+                                            Parameter('start_immediately', value=True),
+                                            Parameter('duration', value=30.0),
+                                            Parameter('link_timeout', value=5.0)])   # pauses here are not losses
+    probe = rclpy_ctx.create_node('probe')
+    states, timing = [], []
+    probe.create_subscription(Float64MultiArray, TOPIC_STATE, lambda m: states.append(tuple(m.data)), QOS_CONTROL)
+    probe.create_subscription(Float64MultiArray, TOPIC_PLANT_TIMING, lambda m: timing.append(tuple(m.data)),
+                              QOS_CONTROL)
+    pub = probe.create_publisher(Float64MultiArray, TOPIC_COMMAND, QOS_CONTROL)
+    ex = make_executor()
+    ex.add_node(node)
+    ex.add_node(probe)
+
+    def run(frames: list[tuple[int, int, int]]) -> None:
+        for seq, t_us, flags in frames:
+            drive.pump()
+            drive.state(seq, t_us, flags)
+            end = time.monotonic() + 0.001
+            while time.monotonic() < end:
+                ex.spin_once(timeout_sec=0.0005)
+        end = time.monotonic() + 0.2
+        while time.monotonic() < end:
+            drive.pump()
+            ex.spin_once(timeout_sec=0.01)
+
+    try:
+        deadline = time.monotonic() + 10
+        while node.links == 0 or pub.get_subscription_count() < 1 or probe.count_publishers(TOPIC_STATE) < 1:
+            assert time.monotonic() < deadline, 'driver never linked'
+            drive.pump()
+            ex.spin_once(timeout_sec=0.01)
+        run([(30000 + i, 5_000_000 + 1000 * i, 0) for i in range(300)])    # up for 5 s already
+        before = len(states)
+        assert before > 200
+        run([(1 + i, 1000 * i, FLAG_RESET) for i in range(300)])            # rebooted: all over again
+        after = states[before:]
+        assert node.resets == 1 and node.links == 1
+        assert len(after) > 200                                              # not dropped as old SEQ
+        ts = [s[0] for s in states]
+        assert all(b > a for a, b in zip(ts, ts[1:]))                        # t never went back
+        # (2) limit and unknown states
+        cmd = multiarray(('t', 'u', 't_state'))
+        n0 = len(drive.commands)
+        cmd.data = [states[-1][0], 5000.0, states[-1][0]]
+        pub.publish(cmd)
+        cmd.data = [states[-1][0] + 1e-4, 1.0, 123.456]                      # a state never sent
+        pub.publish(cmd)
+        run([(301 + i, 301_000 + 1000 * i, 0) for i in range(5)])
+        fwd = [c for c in drive.commands[n0:] if c.u != 0.0]
+        assert [c.u for c in fwd] == [node.guard.config.u_limit]
+        assert node.guard.limited == 1 and node.unknown_state == 1
+        # (3) no more commands: the driver sends safe_u and says so
+        run([(306 + i, 306_000 + 1000 * i, 0) for i in range(60)])
+        assert drive.commands[-1].u == node.guard.config.safe_u
+        assert node.guard.trips >= 1 and timing[-1][8] == 1.0               # 'safe'
+    finally:
+        node.close()
+        node.destroy_node()
+        probe.destroy_node()
+        drive.close()

@@ -264,7 +264,7 @@ def test_lockstep_fuzzed_equals_offline(ros: None, tmp_path: Path) -> None:
     # Whole rows, every field, to the last bit (stale = 0: lockstep inputs are never stale).
     assert np.array_equal(dg.data, np.column_stack([ref.t, ref.s, ref.u_a, ref.u_s1, ref.u_s2, ref.theta,
                                                     ref.envelope, np.zeros_like(ref.t)]))
-    assert np.array_equal(tr.data, np.column_stack([ref.t, ref.u, ref.w, ref.d_b, ref.Delta]))
+    assert np.array_equal(tr.data, np.column_stack([ref.t, ref.u_applied, ref.w, ref.d_b, ref.Delta]))
     assert len(ref.t) == 1500
 
 

@@ -216,8 +216,8 @@ def test_controller_flags_stale_inputs_and_does_not_adapt(ros: None) -> None:
             ctrl.refs.add(k * 1e-3, traj.derivatives(k * 1e-3, 2))
         time.sleep(0.05)                           # now t ≈ 0.05 s
         stale = lambda: ctrl.diag_msg.data[-1]     # noqa: E731
-        ctrl.compute((0.0, 0.1, 1.0))              # first sample: nothing to adapt yet
-        ctrl.compute((0.001, 0.1, 1.0))            # 50 ms old: stale
+        ctrl.compute((0.0, 0.1, 1.0))              # 50 ms old: stale
+        ctrl.compute((0.001, 0.1, 1.0))            # stale too
         assert stale() == STALE_STATE and ctrl.stale_state == 2
         before = tuple(ctrl.ctrl.theta)
         ctrl.compute((0.002, 0.1, 1.0))
@@ -231,10 +231,14 @@ def test_controller_flags_stale_inputs_and_does_not_adapt(ros: None) -> None:
         assert stale() == 0 and tuple(ctrl.ctrl.theta) != before
         ctrl.refs = type(ctrl.refs)(ctrl.n)        # the trajectory node died: newest sample old
         ctrl.refs.add(t - 0.1, traj.derivatives(t - 0.1, 2))
-        before = tuple(ctrl.ctrl.theta)
-        ctrl.compute((ctrl.gate.now(), 0.1, 1.0))
+        ctrl.compute((ctrl.gate.now(), 0.1, 1.0))  # (integrates the interval after the fresh one)
         assert stale() == STALE_DESIRED and ctrl.stale_desired == 1
-        assert tuple(ctrl.ctrl.theta) == before
+        before = tuple(ctrl.ctrl.theta)
+        t = ctrl.gate.now()                        # the reference is back: this fresh sample does
+        for k in range(-5, 300):                   # not integrate the stale one's Γφs
+            ctrl.refs.add(t + k * 1e-3, traj.derivatives(t + k * 1e-3, 2))
+        ctrl.compute((t, 0.1, 1.0))
+        assert stale() == 0 and tuple(ctrl.ctrl.theta) == before
         lo, hi = ctrl.ctrl._lo, ctrl.ctrl._hi      # and ϑ̂ in Ω all along
         assert all(a <= v <= b for v, a, b in zip(ctrl.ctrl.theta, lo, hi))
     finally:

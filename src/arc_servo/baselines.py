@@ -355,7 +355,7 @@ class InverseController:
         """Command for the state sample taken at t (x: n values, xd: n + 1 values; adapt=False:
         stale inputs, the estimates hold)."""
         inv, p, n = self.inv, self.p, self.n
-        if self._prev is not None and adapt:
+        if self._prev is not None:            # a fresh sample (stale ones are not kept)
             t0, s0, reg0 = self._prev
             dt = t - t0
             if dt > self.config.max_adapt_dt:

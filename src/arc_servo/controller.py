@@ -166,6 +166,24 @@ class ARCController:
         self._eps_prev: Any = None
         self.adapt_dt_clamped = 0
 
+    def set_estimates(self, theta: Sequence[float]) -> tuple[float, ...]:
+        """Take over estimates from elsewhere (a restarted controller resuming), projected into Ω.
+
+        Args:
+            theta: p + 2 values.
+
+        Returns:
+            The estimates now held (clipped to Ω, so P1 holds whatever was given).
+
+        Raises:
+            ModelError: Wrong length or a non-finite value.
+        """
+        if len(theta) != len(self._lo) or not all(math.isfinite(v) for v in theta):
+            raise ModelError(f'need {len(self._lo)} finite estimates, got {list(theta)!r}')
+        self.theta = tuple(min(max(float(v), lo), hi) for v, lo, hi in zip(theta, self._lo, self._hi))
+        self._prev = None
+        return self.theta
+
     def step(self, t: float, x: Sequence[Any], xd: Sequence[Any], adapt: bool = True) -> ControlOutput:
         """Compute the command for the state sample taken at time t.
 
@@ -173,15 +191,16 @@ class ARCController:
             t: Time of the state sample (s).
             x: State [x, ẋ, …, x⁽ⁿ⁻¹⁾] (n components).
             xd: Reference [y_d, ẏ_d, …, y_d⁽ⁿ⁾] at t (n + 1 components).
-            adapt: False on stale inputs: the estimates stay where they are (still in Ω)
-                instead of integrating Γφs over an interval they do not describe, and
-                this sample does not start the next interval either.
+            adapt: False on stale inputs: this sample's φ and s are not integrated (the
+                next interval, which (14) would take them for, starts at the next fresh
+                sample instead); the interval before it, from the previous fresh sample,
+                still is. The estimates stay in Ω either way.
 
         Returns:
             The command and its diagnostics.
         """
         cfg, n, ops = self.config, self.n, self.ops
-        if self._prev is not None and adapt:
+        if self._prev is not None:            # a fresh sample (stale ones are not kept)
             t0, s0, phi0 = self._prev
             dt = t - t0
             if dt > cfg.max_adapt_dt:
@@ -205,8 +224,8 @@ class ARCController:
         u_s1 = -cfg.k_s1 * s
         u_s2, eps_eff = self.robust(s, phi, theta, ops)
         envelope = self._envelope(t, s, eps_eff)
-        # A stale sample is not integrated now, nor (as the left end of the next
-        # interval) at the next sample: adaptation restarts from the next fresh one.
+        # Forward Euler integrates a sample's Γφs over the interval after it: a stale
+        # sample is not kept for that, adaptation restarts from the next fresh one.
         self._prev = (t, s, phi) if adapt else None
         return ControlOutput(u_a + u_s1 + u_s2, s, u_a, u_s1, u_s2, theta, envelope, eps_eff, phi)
 

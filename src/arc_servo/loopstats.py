@@ -33,6 +33,12 @@ def _q(a: np.ndarray, q: float) -> float | None:
     return float(np.quantile(a, q)) if len(a) else None
 
 
+def _total(counter: np.ndarray) -> int:
+    """Total of a running counter that restarts from 0 when its node is respawned."""
+    steps = np.diff(counter, prepend=0.0)
+    return int(np.sum(np.where(steps >= 0, steps, counter)))      # a drop: a new count from 0
+
+
 def loop_stats(bag: BagData, period: float) -> dict[str, Any]:
     """Loop statistics of a recorded run.
 
@@ -76,11 +82,11 @@ def loop_stats(bag: BagData, period: float) -> dict[str, Any]:
         'stalls': {'count': int(np.sum(dt > STALL_THRESHOLD)),
                    'longest': float(dt.max()) if len(dt) else None,
                    'threshold': STALL_THRESHOLD},
-        'invalid_commands': int(tm['invalid_total'][-1]),
+        'invalid_commands': _total(tm['invalid_total']),
     })
     if 'safe' in tm.fields:                    # bags from before the safety layer lack these
         safe = tm['safe'] > 0.5
-        out['watchdog'] = {'trips': int(tm['watchdog_trips'][-1]), 'safe_cycles': int(np.sum(safe)),
+        out['watchdog'] = {'trips': _total(tm['watchdog_trips']), 'safe_cycles': int(np.sum(safe)),
                            'safe_time': float(np.sum(tm['dt'][safe])),
-                           'limited_commands': int(tm['limited_total'][-1])}
+                           'limited_commands': _total(tm['limited_total'])}
     return out

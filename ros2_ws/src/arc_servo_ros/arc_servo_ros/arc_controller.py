@@ -25,14 +25,23 @@ logged with throttling, and the law runs with ``adapt=False``: the command is st
 computed, but the estimates are not integrated over data that no longer describes the
 loop. They stay in Ω in any case (the projection, P1). Without a state at all the node
 sends nothing, and the plant side's watchdog goes safe.
+
+Resume: with ``resume_file`` set (the launcher sets it per run), the node checkpoints ϑ̂
+to that file every 0.1 s (atomically: write, then rename), and an instance that finds the
+file at start-up (a respawn after a crash) takes the estimates over, projected into Ω,
+instead of starting again from ϑ̂(0), far from the adapted values (``arc`` law only). A
+file, not a latched topic: transient-local history dies with the publisher that crashed.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import time
 from bisect import bisect_left
 from collections import deque
+from pathlib import Path
 from typing import Any, Sequence
 
 from rclpy.node import Node
@@ -128,6 +137,8 @@ class ArcControllerNode(Node):
         values = declare(self, common_params() + [
             Param('trigger', 'state', 'state: compute on each state arrival; timer: on a timer',
                   choices=('state', 'timer')),
+            Param('resume_file', '', 'checkpoint of the estimates, written every 0.1 s and read at '
+                  'start-up: a respawned instance resumes from it ("": none)'),
             Param('stale_timeout', 0.005, 'realtime: a state older than this, or a reference '
                   'extrapolated further than this, is stale: flagged, and no adaptation (s)', 1e-4, 10.0),
         ] + section_params('plant', only=('order', 'regressors')) + section_params('bounds')
@@ -135,6 +146,9 @@ class ArcControllerNode(Node):
         self.mode = values['mode']
         self.trigger = values['trigger']
         self.stale_timeout = values['stale_timeout']
+        self.resume_file = Path(values['resume_file']) if values['resume_file'] else None
+        self.resumed_from: float | None = None
+        self.last_est_t = -math.inf
         self.stale_state = 0
         self.stale_desired = 0
         self._last_stale_log = -math.inf
@@ -171,6 +185,9 @@ class ArcControllerNode(Node):
         self.diag_msg = multiarray(diagnostics_fields(self.p))
         self.pub_cmd = self.create_publisher(Float64MultiArray, TOPIC_COMMAND, QOS_PUBLISH)
         self.pub_diag = self.create_publisher(Float64MultiArray, TOPIC_DIAGNOSTICS, QOS_PUBLISH)
+        self.has_estimates = hasattr(self.ctrl, 'set_estimates')   # the arc law (the PID has none)
+        if self.resume_file is not None and self.has_estimates and self.resume_file.exists():
+            self._resume()
         self.create_subscription(Float64MultiArray, TOPIC_STATE, self.on_state, QOS_CONTROL)
         self.create_subscription(Float64MultiArray, TOPIC_DESIRED, self.on_desired, QOS_REFERENCE)
         self.gate = StartGate(self, self.on_start, values['start_immediately'])
@@ -181,6 +198,30 @@ class ArcControllerNode(Node):
                                f't = {self.gate.now():.3f} s')
         if self.trigger == 'timer':
             self.create_timer(self.ctrl.config.period, self.on_timer)
+
+    def _resume(self) -> None:
+        """Take over the estimates an earlier instance checkpointed (a bad file: start from ϑ̂(0))."""
+        try:
+            saved = json.loads(self.resume_file.read_text())
+            if saved.get('law') != self.controller_type:
+                raise ValueError(f"checkpoint of the {saved.get('law')!r} law")
+            theta = self.ctrl.set_estimates([float(v) for v in saved['theta']])
+            self.resumed_from = float(saved['t'])
+        except (OSError, ValueError, KeyError, TypeError, ModelError) as exc:
+            self.get_logger().error(f'cannot resume from {self.resume_file}: {exc}; starting from theta0')
+            return
+        self.get_logger().warning(f'resumed the estimates an earlier instance had at t = {self.resumed_from:.3f} s: '
+                               f'{[round(v, 4) for v in theta]}')
+
+    def _checkpoint(self, t: float) -> None:
+        """Write ϑ̂ to the resume file (atomically, so a crash mid-write leaves the old one)."""
+        tmp = self.resume_file.with_suffix('.tmp')
+        try:
+            tmp.write_text(json.dumps({'t': t, 'law': self.controller_type, 'theta': list(self.ctrl.theta)}))
+            os.replace(tmp, self.resume_file)
+        except OSError as exc:
+            self.resume_file = None
+            self.get_logger().error(f'cannot write the estimates checkpoint ({exc}); checkpoints off')
 
     def on_desired(self, msg: Float64MultiArray) -> None:
         """Buffer a reference sample; in lockstep it may release a waiting state."""
@@ -258,6 +299,9 @@ class ArcControllerNode(Node):
         self.diag_msg.data = [t_s, out.s, out.u_a, out.u_s1, out.u_s2, *out.theta, out.envelope, float(stale)]
         self.pub_diag.publish(self.diag_msg)
         self.computed += 1
+        if self.resume_file is not None and self.has_estimates and t_s - self.last_est_t >= 0.1:
+            self.last_est_t = t_s
+            self._checkpoint(t_s)
 
 
 def main(args: list[str] | None = None) -> int:

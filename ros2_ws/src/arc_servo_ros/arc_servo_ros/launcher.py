@@ -40,6 +40,8 @@ from .common import TOPIC_DONE, TOPIC_PROGRESS, TOPIC_RECORDER_PROGRESS, TOPIC_S
 
 LOOP_NODES = ('plant_sim', 'arc_controller', 'trajectory')
 PLANTS = {'sim': 'arc_servo_ros.plant_sim', 'driver': 'arc_servo_ros.servo_driver'}
+MAX_RESTARTS = 5
+"""Respawns allowed per node and run (a node that keeps dying ends the run)."""
 """``--plant`` choice -> module of the plant-side node (its node name is the module's)."""
 
 
@@ -217,13 +219,17 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     bad = sorted(set(respawn) - set(names))
     if bad:
         raise LaunchError(f'--respawn: unknown node {bad[0]!r}; nodes: {", ".join(names)}')
+    if 'recorder' in respawn:
+        raise LaunchError('--respawn recorder: a new recorder cannot continue the bag; repair it '
+                          'with `arc-servo bag repair` after the run')
+    if respawn and mode != 'realtime':
+        raise LaunchError('--respawn works in realtime mode only (in lockstep a restarted node '
+                          'cannot rejoin the simulated clock)')
     if bag.exists():
         raise LaunchError(f'{bag} exists already; choose another --bag')
     bag.parent.mkdir(parents=True, exist_ok=True)
     domain = fresh_domain_id()
     env = graph_env(domain)
-    work = Path(tempfile.mkdtemp(prefix='arc_servo_run_'))
-    params_file = work / 'params.yaml'
     params = node_parameters(sc, mode, duration, bag, 'node_graph',
                              {'plant': plant, 'domain_id': domain, 'rt_priority': rt_priority,
                               'node_params': node_params or {}, **({'port': port} if port else {})},
@@ -232,6 +238,14 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         if node not in params:
             raise LaunchError(f'--param: unknown node {node!r}; nodes: {", ".join(params)}')
         params[node].update(extra)
+    work = Path(tempfile.mkdtemp(prefix='arc_servo_run_'))
+    params_file = work / 'params.yaml'
+    # A respawned controller resumes from its predecessor's checkpoint (this run's only),
+    # kept in memory (tmpfs): on a disk, the rename that makes each write atomic can block
+    # the controller for 100+ ms in ext4's writeback (seen here as watchdog trips).
+    shm = Path('/dev/shm')
+    ckpt = Path(tempfile.mkdtemp(prefix='arc_servo_ckpt_', dir=shm if shm.is_dir() else None))
+    params['arc_controller'].setdefault('resume_file', str(ckpt / 'arc_controller_estimates.json'))
     write_params_file(params, params_file)
     modules = {pnode: PLANTS[plant], 'arc_controller': 'arc_servo_ros.arc_controller',
                'trajectory': 'arc_servo_ros.trajectory', 'recorder': 'arc_servo_ros.recorder'}
@@ -262,7 +276,9 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
                 rc = p.popen.poll()
                 if rc is None:
                     continue
-                if p.name in respawn:
+                # a crash (signal, or an unexpected code) is respawned; a node that stopped
+                # for a reason (2: bad parameters, 3: the loop diverged) is not
+                if p.name in respawn and rc not in (0, 2, 3) and result.restarts.get(p.name, 0) < MAX_RESTARTS:
                     result.restarts[p.name] = result.restarts.get(p.name, 0) + 1
                     _say(progress, f'\n[run] {p.name} died (exit code {rc}); respawning '
                                    f'(restart {result.restarts[p.name]})')
@@ -291,6 +307,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
                 if p.log.exists():
                     (logs / p.log.name).write_bytes(p.log.read_bytes())
         shutil.rmtree(work, ignore_errors=True)
+        shutil.rmtree(ckpt, ignore_errors=True)
     bad = {k: v for k, v in result.exit_codes.items() if v != 0}
     if bad:
         detail = '\n'.join(f'--- {k} (exit {v}):\n{tails[k]}' for k, v in bad.items())
@@ -312,6 +329,9 @@ def _rt_levels(prio: int, plant: str = 'plant_sim') -> dict[str, int]:
             'recorder': max(prio - 2, 1)}
 
 
+_PRCTL = ctypes.CDLL(None, use_errno=True).prctl   # resolved here: no dlopen after fork
+
+
 def _fifo(level: int | None) -> Any:
     """A ``preexec_fn`` for a node process.
 
@@ -320,9 +340,12 @@ def _fifo(level: int | None) -> Any:
     level, it also puts the child under SCHED_FIFO before it execs, so that every thread
     it ever starts (DDS, executor) inherits the policy.
     """
+    parent = os.getpid()
+
     def preexec() -> None:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGTERM, 0, 0, 0)          # PR_SET_PDEATHSIG
+        _PRCTL(1, signal.SIGTERM, 0, 0, 0)               # PR_SET_PDEATHSIG
+        if os.getppid() != parent:                        # the launcher died before that call
+            os._exit(1)
         if level is not None:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(level))
     return preexec
@@ -380,7 +403,7 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
             rclpy.spin_once(node, timeout_sec=0.05)
             now = time.monotonic()
             if now - t_start > limit:
-                print(f'run did not finish within {limit:.0f} s (plant_sim never reported done)', flush=True)
+                print(f'run did not finish within {limit:.0f} s (the plant-side node never reported done)', flush=True)
                 return 5
             if progress and now - last_print >= 1.0:
                 last_print = now

@@ -117,7 +117,7 @@ class PlantSim(Node):
             # Started (or restarted) after t = 0: the plant starts from x0 now, in the run's
             # time base, instead of integrating the time it did not exist.
             self.plant.t = now
-            self.get_logger().warn(f'joined the run at t = {now:.3f} s')
+            self.get_logger().warning(f'joined the run at t = {now:.3f} s')
         self.guard.last_valid = now        # the controller gets one watchdog time for its first command
         if self.mode == 'lockstep':
             # Step 0 only once its readers are matched: the gate opened when the launcher
@@ -257,7 +257,7 @@ class PlantSim(Node):
             if safe != self.safe:
                 self.safe = safe
                 if safe:
-                    self.get_logger().warn(f'watchdog: no valid command for {self.guard.config.watchdog} s at '
+                    self.get_logger().warning(f'watchdog: no valid command for {self.guard.config.watchdog} s at '
                                            f't = {t:.3f} s, applying safe u = {u_out} (trip {self.guard.trips})')
                 else:
                     self.get_logger().info(f'watchdog: valid commands again at t = {t:.3f} s')

@@ -46,6 +46,9 @@ from .common import (QOS_CONTROL, QOS_LATCHED, QOS_PUBLISH, TOPIC_DONE, TOPIC_PR
                      StartGate, Validator, declare, multiarray, nest, run_node)
 from .params import common_params, scenario_error, section_params
 
+OFFSET_CREEP = 5e-4
+"""How fast (s per s of drive time) the clock offset may rise: 10× a crystal's 50 ppm."""
+
 
 class ServoDriver(Node):
     """Serial servo-drive node (see the module docstring).
@@ -118,6 +121,8 @@ class ServoDriver(Node):
         self.link_losses = 0
         self.resets = 0
         self.range_flags = 0
+        self.unknown_state = 0
+        self._link_error: str | None = None    # set by a failed write; the reader drops the link
         self._last_log: dict[str, float] = {}
 
         self.cmd_valid = Validator(self, TOPIC_COMMAND, command_fields())
@@ -142,19 +147,29 @@ class ServoDriver(Node):
             self._last_log[key] = now
             getattr(self.get_logger(), level)(text)
 
-    def _send(self, u: float, t_state: float) -> bool:
-        """Write one COMMAND frame answering the state published at t_state."""
+    def _send(self, u: float, t_state: float | None) -> bool:
+        """Write one COMMAND frame answering the state published at t_state.
+
+        ``t_state`` None: the node's own (safe) command, stamped with the newest state. A
+        command for a state this node does not know (older than the last 256, or from a
+        stray publisher) is not sent: stamped as current it would pass for on time.
+        """
         with self.lock:
-            if self.ser is None:
+            if self.ser is None or self._link_error:
                 return False
-            t_us = self.sent_states.get(t_state, self.last_t_us)
+            t_us = self.last_t_us if t_state is None else self.sent_states.get(t_state)
+            if t_us is None:
+                self.unknown_state += 1
+                self._log('unknown', 'warning', f'command for a state not sent by this drive (t_state = '
+                          f'{t_state}); not forwarded ({self.unknown_state} so far)')
+                return False
             frame = encode_command(self.spec, self.tx_seq, max(t_us, 0), u)
             self.tx_seq = next_seq(self.tx_seq)
             try:
                 self.ser.write(frame)
             except Exception as exc:          # noqa: BLE001 - pyserial raises several types
-                self._log('write', 'error', f'write to {self.port_name} failed: {exc}')
-                self._drop_link_locked('write failed')
+                # only the reader thread closes the port (it may be blocked in read())
+                self._link_error = f'write failed: {exc}'
                 return False
         return True
 
@@ -166,7 +181,7 @@ class ServoDriver(Node):
         try:
             ser = serial.Serial(self.port_name, self.baud, timeout=0.02, write_timeout=0.05)
         except (serial.SerialException, OSError, ValueError) as exc:
-            self._log('open', 'warn', f'cannot open {self.port_name}: {exc}; retrying every '
+            self._log('open', 'warning', f'cannot open {self.port_name}: {exc}; retrying every '
                       f'{self.reconnect_period} s', every=5.0)
             return False
         parser = FrameParser()
@@ -174,13 +189,13 @@ class ServoDriver(Node):
         try:
             ser.reset_input_buffer()
             ser.write(encode_info_request(0))   # pyserial drops pending input on open: ask again
-            while time.monotonic() < deadline:
+            while time.monotonic() < deadline and self._running:
                 for frame in parser.feed(ser.read(ser.in_waiting or 1)):
-                    if frame.type == TYPE_HELLO:
+                    if frame.type == TYPE_HELLO and self._running:
                         check_hello(self.spec, decode_hello(frame), self.period_us)
                         with self.lock:
-                            self.ser, self.parser, self.offset = ser, parser, None
-                            self.seqs.reset()
+                            self.ser, self.parser, self._link_error = ser, parser, None
+                            self._new_epoch()
                             self.last_rx = time.monotonic()
                         self.links += 1
                         self.get_logger().info(f'link up on {self.port_name} (connection {self.links})')
@@ -188,11 +203,19 @@ class ServoDriver(Node):
         except ArcServoError as exc:
             self.get_logger().error(f'drive on {self.port_name} does not match this node: {exc}')
         except (serial.SerialException, OSError) as exc:
-            self._log('open', 'warn', f'{self.port_name}: {exc}', every=5.0)
+            self._log('open', 'warning', f'{self.port_name}: {exc}', every=5.0)
         else:
-            self._log('hello', 'warn', f'no HELLO from {self.port_name} within {self.hello_timeout} s')
+            self._log('hello', 'warning', f'no HELLO from {self.port_name} within {self.hello_timeout} s')
         ser.close()
         return False
+
+    def _new_epoch(self) -> None:
+        """A new link or a restarted drive: its clock and SEQ start over (lock held)."""
+        self.seqs.reset()
+        self.offset = None
+        self.sent_states.clear()
+        self.t_prev_dev = math.nan
+        self.last_t_us = -1
 
     def _drop_link_locked(self, why: str) -> None:
         """Close the port (lock held); the reader re-opens it."""
@@ -212,6 +235,10 @@ class ServoDriver(Node):
                 if not self._open():
                     time.sleep(self.reconnect_period)
                 continue
+            if self._link_error:
+                with self.lock:
+                    self._drop_link_locked(self._link_error)
+                continue
             try:
                 data = self.ser.read(self.ser.in_waiting or 1)
             except Exception as exc:          # noqa: BLE001 - SerialException, OSError, TypeError on close
@@ -225,6 +252,8 @@ class ServoDriver(Node):
                     if frame.type == TYPE_STATE:
                         self.last_rx = now
                         self._on_frame(frame)
+                    elif frame.type == TYPE_HELLO:      # unasked: the drive (re)booted
+                        self._drive_reset('HELLO while linked')
             if now - self.last_rx > self.link_timeout:
                 with self.lock:
                     self._drop_link_locked(f'no STATE for {now - self.last_rx:.3f} s')
@@ -236,27 +265,30 @@ class ServoDriver(Node):
         except ArcServoError as exc:
             self._log('decode', 'error', f'bad STATE frame: {exc}')
             return
+        if 0 <= st.t_us < self.last_t_us and (st.has(FLAG_RESET) or self.last_t_us - st.t_us > 100_000):
+            self._drive_reset('its clock went back')
         if not self.seqs.update(st.seq):
             return                            # duplicate or out of order
         host = self.gate.now() if self.gate.started else math.nan
         t_dev = st.t_us * 1e-6
-        if st.has(FLAG_RESET) and self.last_t_us >= 0 and st.t_us < self.last_t_us:
-            self.resets += 1
-            self.get_logger().warn('drive restarted (clock went back); re-synchronising')
-            self.offset = None
         if st.has(FLAG_RANGE):
             self.range_flags += 1
             self._log('range', 'error', f'drive reports a value beyond the i32 range ({self.range_flags} frames)')
         if not self.gate.started or self.finished_run:
             self.last_t_us = st.t_us
             return
-        if self.offset is None or st.t_us < self.last_t_us:
+        if self.offset is None:
             self.offset = host - t_dev
         else:
-            self.offset = min(self.offset, host - t_dev)
+            # The least-delayed frame gives the offset; it may creep up by OFFSET_CREEP
+            # (s/s) so that a drive clock slower than the host's is followed.
+            dt_dev = t_dev - self.t_prev_dev if self.t_prev_dev == self.t_prev_dev else 0.0
+            self.offset = min(self.offset + OFFSET_CREEP * max(dt_dev, 0.0), host - t_dev)
         t = t_dev + self.offset
-        if t < 0.0:
+        if t < 0.0 or t <= self.last_state_t:
+            # before t = 0, or a lower offset estimate would move t back: skip the frame
             self.last_t_us = st.t_us
+            self.t_prev_dev = t_dev
             return
         if t >= self.duration - 0.5 * self.period:
             self.finish()
@@ -286,6 +318,13 @@ class ServoDriver(Node):
         self.k += 1
 
     # -- ROS side ---------------------------------------------------------------
+    def _drive_reset(self, why: str) -> None:
+        """The drive restarted behind an open link: start a new epoch of its clock and SEQ."""
+        with self.lock:
+            self._new_epoch()
+        self.resets += 1
+        self.get_logger().warning(f'drive restarted ({why}); re-synchronising (reset {self.resets})')
+
     def on_start(self) -> None:
         """t = 0: arm the watchdog timer."""
         self.get_logger().info(f'start: realtime, drive on {self.port_name}, {self.duration} s')
@@ -310,13 +349,16 @@ class ServoDriver(Node):
         if self.finished_run:
             return
         now = self.gate.now()
+        if now >= self.duration + 0.5:            # the drive fell silent at the end: end anyway
+            self.finish()
+            return
         u, safe = self.guard.output(now)
         if safe:
-            self._send(u, self.last_state_t)
+            self._send(u, None)
         if safe != self.safe:
             self.safe = safe
             if safe:
-                self.get_logger().warn(f'watchdog: no valid command for {self.guard.config.watchdog} s at '
+                self.get_logger().warning(f'watchdog: no valid command for {self.guard.config.watchdog} s at '
                                        f't = {now:.3f} s, sending safe u = {u} (trip {self.guard.trips})')
             else:
                 self.get_logger().info(f'watchdog: valid commands again at t = {now:.3f} s')
@@ -326,7 +368,7 @@ class ServoDriver(Node):
         if self.finished_run:
             return
         self.finished_run = True
-        self._send(self.guard.config.safe_u, self.last_state_t)
+        self._send(self.guard.config.safe_u, None)
         self.pub_progress.publish(Float64(data=self.last_state_t))
         self.pub_done.publish(Int64(data=self.k))
         self.get_logger().info(
@@ -337,8 +379,8 @@ class ServoDriver(Node):
     def close(self) -> None:
         """Shutdown: leave the drive at the safe command and close the port."""
         self._running = False
-        self._send(self.guard.config.safe_u, self.last_state_t)
-        self.reader.join(timeout=1.0)
+        self._send(self.guard.config.safe_u, None)
+        self.reader.join(timeout=self.hello_timeout + self.reconnect_period + 1.0)
         with self.lock:
             if self.ser is not None:
                 self.ser.close()
