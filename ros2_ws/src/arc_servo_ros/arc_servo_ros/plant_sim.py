@@ -252,6 +252,10 @@ class PlantSim(Node):
             self.applied_t_state, self.applied_latency = t_state, t_arr + self.command_delay - t_state
         # Watchdog: no valid command for safety.watchdog seconds -> safe_u.
         u_out, safe = self.guard.output(t, self.u_cmd)
+        if self.safe and not safe and latched is None:
+            # commands are back but none latched yet (an injected delay): the held u_cmd is
+            # from before the outage, so stay at the safe command until a new one acts
+            u_out, safe = self.guard.config.safe_u, True
         if latched is not None or safe != self.safe:
             pl.apply(u_out)
             if safe != self.safe:
