@@ -210,8 +210,8 @@ class ArcControllerNode(Node):
         except (OSError, ValueError, KeyError, TypeError, ModelError) as exc:
             self.get_logger().error(f'cannot resume from {self.resume_file}: {exc}; starting from theta0')
             return
-        self.get_logger().warning(f'resumed the estimates an earlier instance had at t = {self.resumed_from:.3f} s: '
-                               f'{[round(v, 4) for v in theta]}')
+        self.get_logger().warning(f'resumed the estimates an earlier instance had at '
+                                  f't = {self.resumed_from:.3f} s: {[round(v, 4) for v in theta]}')
 
     def _checkpoint(self, t: float) -> None:
         """Write ϑ̂ to the resume file (atomically, so a crash mid-write leaves the old one)."""

@@ -40,9 +40,9 @@ from .common import TOPIC_DONE, TOPIC_PROGRESS, TOPIC_RECORDER_PROGRESS, TOPIC_S
 
 LOOP_NODES = ('plant_sim', 'arc_controller', 'trajectory')
 PLANTS = {'sim': 'arc_servo_ros.plant_sim', 'driver': 'arc_servo_ros.servo_driver'}
+"""``--plant`` choice -> module of the plant-side node (its node name is the module's)."""
 MAX_RESTARTS = 5
 """Respawns allowed per node and run (a node that keeps dying ends the run)."""
-"""``--plant`` choice -> module of the plant-side node (its node name is the module's)."""
 
 
 def plant_node(plant: str) -> str:
@@ -548,7 +548,7 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
                 cmd = [sys.executable, '-m', f'arc_servo_ros.{name}', '--ros-args', '--params-file',
                        str(params_file), '-r', f'__node:={name}', *extra]
                 procs[name] = Proc(name, subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
-                                                          start_new_session=True), log)
+                                                          start_new_session=True, preexec_fn=_fifo(None)), log)
         endpoints = {TOPIC_START: (1, len(names))}
         if controller and not remaps:
             endpoints.update({TOPIC_STATE: (1, 1), TOPIC_DESIRED: (1, 1), TOPIC_COMMAND: (1, 1)})

@@ -261,8 +261,9 @@ class PlantSim(Node):
             if safe != self.safe:
                 self.safe = safe
                 if safe:
-                    self.get_logger().warning(f'watchdog: no valid command for {self.guard.config.watchdog} s at '
-                                           f't = {t:.3f} s, applying safe u = {u_out} (trip {self.guard.trips})')
+                    self.get_logger().warning(f'watchdog: no valid command for {self.guard.config.watchdog} s '
+                                              f'at t = {t:.3f} s, applying safe u = {u_out} '
+                                              f'(trip {self.guard.trips})')
                 else:
                     self.get_logger().info(f'watchdog: valid commands again at t = {t:.3f} s')
         if self.k > 0 and not on_time:

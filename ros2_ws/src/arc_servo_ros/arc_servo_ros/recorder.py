@@ -15,9 +15,11 @@ Gaps in the publishers' sequence numbers are counted as lost messages, and the t
 into custom_data (``arc_servo.recorder_lost``) when the bag closes. After each take the
 recorder publishes on /servo/recorder/progress the t up to which it holds every
 ``progress_topics`` stream (the smallest newest t among them; delivery is in order per
-topic, not across topics). In lockstep mode plant_sim does not run more than ``recorder_lag`` seconds of simulated
-time ahead of it, so a loop faster than the recorder cannot overflow its queues. Inside a
-shared executor (tests), the subscriptions' callbacks write the messages instead.
+topic, not across topics). In lockstep mode plant_sim does not run more than
+``recorder_lag`` seconds of simulated time ahead of it, so a loop faster than the recorder
+cannot overflow its queues; at the end of every run the launcher waits until this
+progress reaches the plant's last step before it stops the writers. Inside a shared
+executor (tests), the subscriptions' callbacks write the messages instead.
 """
 
 from __future__ import annotations
@@ -89,6 +91,7 @@ class Recorder(Node):
             raise ParameterError(f"parameter 'progress_topics': {missing} not in 'topics'")
         self.counts = {t: 0 for t in values['topics']}
         self.newest = {t: -1.0 for t in values['progress_topics']}
+        self._labels: dict[str, Any] = {}      # the first usable layout of each progress topic
         self.lost = {t: 0 for t in values['topics']}
         self._seq: dict[tuple[str, bytes], tuple[int, int]] = {}   # (highest seq, received)
         self.last_rx = time.monotonic()
@@ -122,7 +125,8 @@ class Recorder(Node):
         """The newest message of a progress topic arrived: publish the progress if it moved.
 
         Every message is recorded as received, malformed ones too; but only a usable t (the
-        message decodes, one value per field, t finite and within ABSURD) counts, and the
+        message decodes, one value per field, the topic's first layout, t finite and within
+        ABSURD) counts, and the
         progress of a topic never goes back: a malformed message neither crashes the node
         nor moves (or, in lockstep, stalls) the progress.
         """
@@ -131,6 +135,8 @@ class Recorder(Node):
         except (BagError, ContractError):
             return
         if not len(data) or len(data) != len(labels) or not -ABSURD <= data[0] <= ABSURD:
+            return
+        if self._labels.setdefault(topic, labels) != labels:   # not the layout this topic has
             return
         self.newest[topic] = max(self.newest[topic], float(data[0]))
         t = min(self.newest.values())

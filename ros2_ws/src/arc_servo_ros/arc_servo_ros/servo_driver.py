@@ -359,7 +359,7 @@ class ServoDriver(Node):
             self.safe = safe
             if safe:
                 self.get_logger().warning(f'watchdog: no valid command for {self.guard.config.watchdog} s at '
-                                       f't = {now:.3f} s, sending safe u = {u} (trip {self.guard.trips})')
+                                          f't = {now:.3f} s, sending safe u = {u} (trip {self.guard.trips})')
             else:
                 self.get_logger().info(f'watchdog: valid commands again at t = {now:.3f} s')
 
