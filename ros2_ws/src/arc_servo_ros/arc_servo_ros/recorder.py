@@ -97,6 +97,7 @@ class Recorder(Node):
         self.last_rx = time.monotonic()
         self.closed = False
         self.flush_period = values['flush_period']
+        self.flush_max = 0.0
         self.poll_period = values['poll_period']
         self.subs = []
         for topic in values['topics']:
@@ -190,8 +191,8 @@ class Recorder(Node):
             self.poll()
             now = time.monotonic()
             if now >= next_flush:
-                self.writer.flush()
-                next_flush = now + self.flush_period
+                self._flush()
+                next_flush = time.monotonic() + self.flush_period
             time.sleep(self.poll_period)
         idle_since = time.monotonic()
         while time.monotonic() - idle_since < 0.3:
@@ -201,7 +202,12 @@ class Recorder(Node):
 
     def _flush(self) -> None:
         # A plain method: the executor inspects a timer callback's signature.
+        t0 = time.monotonic()
         self.writer.flush()
+        took = time.monotonic() - t0
+        self.flush_max = max(self.flush_max, took)
+        if took > 0.1:     # the disk held the recorder (and, in lockstep, the loop) up
+            self.get_logger().warning(f'flushing the bag took {took * 1e3:.0f} ms')
 
     def drain(self, executor: Any, idle: float = 0.3, limit: float = 5.0) -> None:
         """Keep receiving until nothing arrived for ``idle`` seconds (at most ``limit``)."""
@@ -217,7 +223,8 @@ class Recorder(Node):
             self.writer.close()
             total = sum(self.counts.values())
             self.get_logger().info(f'bag closed: {total} messages ({self.counts}); '
-                                   f'lost (sequence gaps): {sum(self.lost.values())} {self.lost}')
+                                   f'lost (sequence gaps): {sum(self.lost.values())} {self.lost}; '
+                                   f'longest flush {self.flush_max * 1e3:.1f} ms')
 
 
 def main(args: list[str] | None = None) -> int:
