@@ -151,6 +151,16 @@ def test_invalid_parameter_stops_node(ros: None, node: Any, name: str, value: An
         node(parameter_overrides=[Parameter(name, value=value)])
 
 
+@pytest.mark.parametrize(('node', 'name', 'needle'), [
+    (ArcControllerNode, 'trigerr', "did you mean 'trigger'"),
+    (PlantSim, 'run.duration', "'run.duration': not a parameter of plant_sim"),
+])
+def test_unknown_parameter_stops_node(ros: None, node: Any, name: str, needle: str) -> None:
+    """A misspelt parameter is refused at start-up, not silently dropped."""
+    with pytest.raises(ParameterError, match=needle):
+        node(parameter_overrides=[Parameter(name, value=1.0)])
+
+
 def test_controller_drops_malformed_input(ros: None) -> None:
     """Wrong length, NaN, inf, time going back: dropped and counted, never reach the law."""
     ctrl = ArcControllerNode(parameter_overrides=_overrides({'start_immediately': True}))

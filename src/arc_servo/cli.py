@@ -175,6 +175,9 @@ def summary_lines(m: Mapping[str, Any]) -> list[str]:
                  f"<= (19) with eps={m['paper19_epsilon']:g}: {_fmt(m['paper19_frac_inside'], '.3f')}")
     lines.append(f"  in backlash gap: {_fmt(m['gap_fraction'], '.3f')}   "
                  f"wall {_fmt(m['wall_time'], '.3f')} s   real-time factor {_fmt(m['real_time_factor'], '.1f')}")
+    if m.get('u_limited_fraction'):
+        lines.append(f"  WARNING: {m['u_limited_fraction']:.3f} of the commands exceeded the actuator limit "
+                     '(safety.u_limit) and were clamped')
     return lines
 
 
@@ -238,6 +241,17 @@ def run_simulate(args: argparse.Namespace) -> int:
 # run (the node graph)
 
 
+def _domain_id(text: str) -> int:
+    """argparse type of ``--domain-id``: 0–101 (the range Fast DDS supports on Linux)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'not an integer: {text!r}') from None
+    if not 0 <= v <= 101:
+        raise argparse.ArgumentTypeError(f'{v} is outside 0-101')
+    return v
+
+
 def _add_run(p: argparse.ArgumentParser) -> None:
     p.add_argument('--mode', choices=('realtime', 'lockstep'), default='realtime',
                    help='realtime: wall-clock 1 kHz timers; lockstep: simulated time, deterministic')
@@ -258,6 +272,8 @@ def _add_run(p: argparse.ArgumentParser) -> None:
                         'arc_controller.trigger=timer or trajectory.preview=0.05 (repeatable)')
     p.add_argument('--rt-priority', type=int, default=0, metavar='N',
                    help='run plant and controller under SCHED_FIFO priority N (1-99; needs root)')
+    p.add_argument('--domain-id', type=_domain_id, default=None, metavar='N',
+                   help='ROS_DOMAIN_ID of the graph (default: a fresh one), e.g. to attach your own nodes')
     p.add_argument('--no-figures', action='store_true', help='skip the figures')
     p.add_argument('--quiet', action='store_true', help='no progress output')
 
@@ -288,13 +304,20 @@ def run_graph(args: argparse.Namespace) -> int:
         result = launch(scenario, mode=args.mode, duration=duration, bag=bag, plant=args.plant,
                         progress=not args.quiet, rt_priority=args.rt_priority,
                         node_params=parse_node_params(args.node_params), port=args.port,
-                        respawn=args.respawn)
+                        respawn=args.respawn, domain=args.domain_id)
     except LaunchError as exc:
         print(f'{PROG} run: {exc}', file=sys.stderr)
         return 1
     finally:
         clean_shm()
     data = read_bag(result.bag)
+    from .contract import TOPIC_STATE  # noqa: PLC0415
+
+    if TOPIC_STATE not in data.topics or len(data[TOPIC_STATE]) == 0:
+        print(f'{PROG} run: no /servo/state was recorded: the plant side ({args.plant}) never produced a '
+              f'state{" (is the drive on " + str(args.port) + "?)" if args.plant == "driver" else ""}; '
+              f'see {result.bag / "logs"}', file=sys.stderr)
+        return 1
     metrics = metrics_from_bag(data)
     metrics['wall_time'] = result.wall_time
     metrics['real_time_factor'] = duration / result.wall_time if result.wall_time > 0 else None
@@ -383,6 +406,9 @@ def run_params(args: argparse.Namespace) -> int:
     if args.duration is not None:
         overrides = _merge(overrides, {'run': {'duration': args.duration}})
     sc = apply_overrides(load_scenario(args.scenario), overrides)
+    if args.plant == 'driver' and not args.port:
+        print(f'{PROG} params: --plant driver needs --port (the drive\'s serial device)', file=sys.stderr)
+        return 2
     params = node_parameters(sc, args.mode, sc.run.duration, args.bag, 'manual', plant=args.plant, port=args.port)
     write_params_file(params, args.out)
     print(f'wrote {args.out} (nodes: {", ".join(params)})')
@@ -476,8 +502,12 @@ def _add_replay(p: argparse.ArgumentParser) -> None:
     p.add_argument('--no-controller', action='store_true', help='play only; do not start arc_controller')
     p.add_argument('--check', action='store_true',
                    help='compare the new commands with the recorded ones (exit 1 above --tolerance)')
-    p.add_argument('--tolerance', type=float, default=1e-9, help='largest accepted |u_new - u_recorded|')
-    p.add_argument('--quiet', action='store_true')
+    p.add_argument('--tolerance', type=float, default=1e-9,
+                   help='largest accepted |u_new - u_recorded| (default 1e-9)')
+    p.add_argument('--domain-id', type=_domain_id, default=None, metavar='N',
+                   help='ROS_DOMAIN_ID to play on (default: a fresh one); with --no-controller, start your '
+                        'controller on it (localhost discovery)')
+    p.add_argument('--quiet', action='store_true', help='no progress output')
 
 
 def run_replay(args: argparse.Namespace) -> int:
@@ -492,7 +522,7 @@ def run_replay(args: argparse.Namespace) -> int:
     try:
         report = replay(args.bag, mode=args.mode, rate=args.rate, loop=args.loop, start_offset=args.start,
                         clock=args.clock, check=args.check, remaps=args.remap,
-                        controller=not args.no_controller, progress=not args.quiet)
+                        controller=not args.no_controller, progress=not args.quiet, domain=args.domain_id)
     except LaunchError as exc:
         print(f'{PROG} replay: {exc}', file=sys.stderr)
         return 1
@@ -657,6 +687,9 @@ def run_compare(args: argparse.Namespace) -> int:
     from .scenario import load_scenario  # noqa: PLC0415
 
     base = apply_overrides(load_scenario(args.scenario), parse_set(args.overrides))
+    if args.duration <= base.run.transient:
+        print(f'{PROG} compare: warning: --duration {args.duration:g} s <= run.transient = {base.run.transient:g} s: '
+              'the metrics window is empty (lower it with --set run.transient=...)', file=sys.stderr)
     say = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     result = st.run_study(base, args.duration, args.out, lockstep=not args.no_lockstep, force=args.force,
                           progress=say)
@@ -822,6 +855,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else 2
     try:
         return int(args._handler(args))
+    except KeyboardInterrupt:      # Ctrl-C: the launcher has stopped its nodes on the way out
+        print(f'{PROG}: interrupted', file=sys.stderr)
+        return 130
     except ArcServoError as exc:
         msg = ' '.join(str(exc).split())
         print(f'{PROG}: error: {msg}', file=sys.stderr)

@@ -38,7 +38,7 @@ METRIC_KEYS = (
     'e_max_abs', 'e_rms', 'u_max_abs', 'u_max_abs_window', 'du_rms_window', 's_max_abs_window',
     'envelope_frac_inside', 'envelope_frac_inside_window',
     'paper19_epsilon', 'paper19_frac_inside', 'paper19_frac_inside_window',
-    'gap_fraction', 'theta_final', 'theta_true', 'wall_time', 'real_time_factor',
+    'gap_fraction', 'u_limited_fraction', 'theta_final', 'theta_true', 'wall_time', 'real_time_factor',
 )
 """Keys of the dict :func:`compute_metrics` returns (documented in its docstring)."""
 
@@ -202,6 +202,9 @@ def compute_metrics(run: RunSeries) -> dict[str, Any]:
       configured ε (the paper's 0.01), s(0) of the first sample and both ends of the mb box.
     - ``gap_fraction``: fraction of samples with w strictly inside the backlash gap (needs
       the plant truth; ``None`` without it).
+    - ``u_limited_fraction``: fraction of commands beyond the actuator limit
+      ``safety.u_limit`` (clamped by the plant side; ``None`` if the configuration has no
+      ``safety`` section).
     - ``theta_final``: last ϑ̂; ``theta_true``: true ϑ when known, else ``None``.
     - ``wall_time``, ``real_time_factor`` (duration / wall time): ``None`` when unknown.
 
@@ -258,6 +261,8 @@ def compute_metrics(run: RunSeries) -> dict[str, Any]:
         'paper19_frac_inside': None if inside19 is None else _frac(inside19),
         'paper19_frac_inside_window': None if inside19 is None else _frac(inside19[win]),
         'gap_fraction': gap,
+        'u_limited_fraction': (_frac(np.abs(u) > float(cfg['safety']['u_limit'])) if 'safety' in cfg and K
+                               else None),
         'theta_final': [_num(v) for v in run.theta[-1]] if K else None,
         'theta_true': None if run.theta_true is None else [float(v) for v in run.theta_true],
         'wall_time': None if wall is None else float(wall),
@@ -282,7 +287,7 @@ def series_from_result(res: SimResult) -> RunSeries:
     cfg = res.scenario.to_dict()
     th_true = res.extra.get('theta_true')
     return RunSeries(cfg, res.t, res.x[:, 0], res.xd[:, 0], res.u, res.s, res.envelope, res.theta,
-                     x=res.x, u_applied=res.u, w=res.w,
+                     x=res.x, u_applied=res.u_applied, w=res.w,
                      theta_true=theta_true_from_config(cfg) if th_true is None else th_true,
                      wall_time=res.wall_time)
 

@@ -86,6 +86,9 @@ def _nums(sec: Mapping[str, Any], key: str, field: str, length: int | None,
 def _section(raw: Mapping[str, Any], key: str, allowed: set[str], prefix: str = '') -> Mapping[str, Any]:
     name = f'{prefix}.{key}' if prefix else key
     sec = raw.get(key)
+    if sec is None:
+        raise ScenarioError(name, 'required section is missing (`arc-servo scenario show paper` prints a '
+                            'complete scenario to start from)')
     if not isinstance(sec, Mapping):
         raise ScenarioError(name, f'expected a mapping, got {type(sec).__name__}')
     extra = set(sec) - allowed

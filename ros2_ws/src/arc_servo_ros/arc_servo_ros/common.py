@@ -5,6 +5,7 @@ Nothing here does control math; the nodes call the ``arc_servo`` library for tha
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
 import signal
@@ -112,7 +113,8 @@ def declare(node: Node, params: Iterable[Param]) -> dict[str, Any]:
         name -> value (arrays as lists).
 
     Raises:
-        ParameterError: A value outside its range, of the wrong type, or not in ``choices``.
+        ParameterError: A value outside its range, of the wrong type, or not in ``choices``;
+            or an override (params file, -p) of a name the node does not declare.
     """
     out: dict[str, Any] = {}
     for p in params:
@@ -128,6 +130,14 @@ def declare(node: Node, params: Iterable[Param]) -> dict[str, Any]:
         if isinstance(value, float) and not math.isfinite(value):
             raise ParameterError(f'parameter {p.name!r}: must be finite, got {value}')
         out[p.name] = value
+    # A misspelt name in a params file or -p would otherwise be dropped without a word
+    # and the node run with the default: refuse it, as an invalid value is refused.
+    unknown = sorted(n for n in getattr(node, '_parameter_overrides', {}) if not node.has_parameter(n))
+    if unknown:
+        near = difflib.get_close_matches(unknown[0], list(out), n=1)
+        raise ParameterError(f'parameter {unknown[0]!r}: not a parameter of {node.get_name()}'
+                             + (f' (did you mean {near[0]!r}?)' if near else '')
+                             + f'; unknown: {", ".join(unknown)}')
     return out
 
 

@@ -93,11 +93,13 @@ def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source:
                      'source': source, 'use_sim_time': False},
     }
     if plant == 'driver':
+        from .servo_driver import LINK_DEFAULTS  # noqa: PLC0415 - only for a drive
+
         # A drive has no ground truth: no truth topic, and the recorder's progress
         # (flow control, end of run) does not wait for one.
         del out['plant_sim']
         out = {'servo_driver': {**common, 'plant.order': d['plant']['order'], **flatten(d['safety'], 'safety'),
-                                'port': str(port or '')}, **out}
+                                'port': str(port or ''), **LINK_DEFAULTS}, **out}
         out['recorder']['progress_topics'] = [TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS]
     return out
 
@@ -175,7 +177,7 @@ class RunResult:
 def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 'sim',
            progress: bool = True, timeout: float = 30.0, rt_priority: int = 0,
            node_params: dict[str, dict[str, Any]] | None = None, port: str | None = None,
-           respawn: Sequence[str] = ()) -> RunResult:
+           respawn: Sequence[str] = (), domain: int | None = None) -> RunResult:
     """Run the node graph once and record it.
 
     The ROS side of the launcher (waiting for the graph, the start stamp, progress, the end
@@ -199,6 +201,8 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         respawn: Nodes restarted when they die (as launch_ros' ``respawn=True``); each
             restart is counted in ``RunResult.restarts`` and logged. Other nodes that die
             end the run with an error.
+        domain: ROS_DOMAIN_ID of the graph (default: a fresh one, different from the
+            caller's), e.g. to attach your own nodes.
 
     Returns:
         Where the bag is, with exit codes.
@@ -228,7 +232,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     if bag.exists():
         raise LaunchError(f'{bag} exists already; choose another --bag')
     bag.parent.mkdir(parents=True, exist_ok=True)
-    domain = fresh_domain_id()
+    domain = fresh_domain_id() if domain is None else domain
     env = graph_env(domain)
     params = node_parameters(sc, mode, duration, bag, 'node_graph',
                              {'plant': plant, 'domain_id': domain, 'rt_priority': rt_priority,
@@ -495,7 +499,8 @@ def _start_monitor(mode: str, duration: float, timeout: float, progress: bool, e
 
 def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start_offset: float = 0.0,
            clock: bool = False, check: bool = False, remaps: list[str] | None = None,
-           controller: bool = True, progress: bool = True, timeout: float = 30.0) -> dict[str, Any]:
+           controller: bool = True, progress: bool = True, timeout: float = 30.0,
+           domain: int | None = None) -> dict[str, Any]:
     """Re-run a fresh arc_controller against a bag's recorded state and reference.
 
     Args:
@@ -507,9 +512,11 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
         clock: Publish /clock.
         check: Compare the new commands with the recorded ones.
         remaps: ROS remapping rules for the player (``/servo/state:=/other``).
-        controller: Start arc_controller (False: bring your own).
+        controller: Start arc_controller (False: bring your own, on ``domain``; the player
+            waits for a subscriber of its (remapped) state topic).
         progress: Print progress.
         timeout: Seconds allowed for discovery.
+        domain: ROS_DOMAIN_ID to play on (default: a fresh one).
 
     Returns:
         The player's report (states sent, commands, ``max_abs_u_diff`` …).
@@ -525,8 +532,12 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
         raise LaunchError(f'{bag}: no configuration in custom_data, cannot configure the controller')
     sc = load_scenario(data.config)
     st = data[TOPIC_STATE]['t']
+    if not len(st):
+        raise LaunchError(f'{bag}: no /servo/state in the bag, nothing to replay')
+    if start_offset >= st.max():
+        raise LaunchError(f'--start {start_offset:g} s: the recording ends at t = {st.max():.3f} s')
     duration = float(st.max() - max(st.min(), start_offset))
-    domain = fresh_domain_id()
+    domain = fresh_domain_id() if domain is None else domain
     env = graph_env(domain)
     work = Path(tempfile.mkdtemp(prefix='arc_servo_replay_'))
     report = work / 'report.json'
@@ -552,6 +563,12 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
         endpoints = {TOPIC_START: (1, len(names))}
         if controller and not remaps:
             endpoints.update({TOPIC_STATE: (1, 1), TOPIC_DESIRED: (1, 1), TOPIC_COMMAND: (1, 1)})
+        if not controller:
+            state_topic = next((r.split(':=', 1)[1] for r in remaps or [] if r.startswith(TOPIC_STATE + ':=')),
+                               TOPIC_STATE)
+            endpoints[state_topic] = (1, 1)          # somebody must listen before t = 0
+            _say(progress, f'[replay] ROS_DOMAIN_ID={domain}: waiting up to {timeout:g} s for your '
+                           f'controller to subscribe to {state_topic}')
         mon = _start_monitor(mode, duration / rate if mode == 'realtime' else duration, timeout, progress,
                              env, endpoints)
         while mon.poll() is None:

@@ -46,6 +46,9 @@ from .common import (QOS_CONTROL, QOS_LATCHED, QOS_PUBLISH, TOPIC_DONE, TOPIC_PR
                      StartGate, Validator, declare, multiarray, nest, run_node)
 from .params import common_params, scenario_error, section_params
 
+LINK_DEFAULTS = {'baud': 1000000, 'link_timeout': 0.1, 'reconnect_period': 0.5, 'hello_timeout': 1.0,
+                 'protocol.x_scale': [0.0], 'protocol.u_scale': 0.0}
+"""Defaults of the link parameters (also written into params files by the launcher)."""
 OFFSET_CREEP = 5e-4
 """How fast (s per s of drive time) the clock offset may rise: 10× a crystal's 50 ppm."""
 
@@ -65,13 +68,17 @@ class ServoDriver(Node):
         values = declare(self, common_params() + section_params('plant', only=('order',))
                          + section_params('safety') + [
             Param('port', '/tmp/arc_servo_tty', 'serial device of the drive (or the virtual drive\'s link)'),
-            Param('baud', 1000000, 'baud rate (ignored by pseudo-terminals and USB CDC)', 1200, 100000000),
-            Param('link_timeout', 0.1, 'seconds without a STATE frame before the link counts as lost', 0.005, 60.0),
-            Param('reconnect_period', 0.5, 'seconds between attempts to re-open a lost link', 0.01, 60.0),
-            Param('hello_timeout', 1.0, 'seconds to wait for the drive\'s HELLO after opening', 0.01, 60.0),
-            Param('protocol.x_scale', [0.0], 'state units per count, one per component ([0.0]: '
+            Param('baud', LINK_DEFAULTS['baud'], 'baud rate (ignored by pseudo-terminals and USB CDC)',
+                  1200, 100000000),
+            Param('link_timeout', LINK_DEFAULTS['link_timeout'], 'seconds without a STATE frame before the link '
+                  'counts as lost', 0.005, 60.0),
+            Param('reconnect_period', LINK_DEFAULTS['reconnect_period'], 'seconds between attempts to re-open '
+                  'a lost link', 0.01, 60.0),
+            Param('hello_timeout', LINK_DEFAULTS['hello_timeout'], 'seconds to wait for the drive\'s HELLO after '
+                  'opening', 0.01, 60.0),
+            Param('protocol.x_scale', LINK_DEFAULTS['protocol.x_scale'], 'state units per count, one per component ([0.0]: '
                   'ProtocolSpec.default)'),
-            Param('protocol.u_scale', 0.0, 'command units per count (0: ProtocolSpec.default)', 0.0, 1e9),
+            Param('protocol.u_scale', LINK_DEFAULTS['protocol.u_scale'], 'command units per count (0: ProtocolSpec.default)', 0.0, 1e9),
         ])
         self.mode = values['mode']
         if self.mode != 'realtime':
