@@ -3,16 +3,22 @@
 Fast DDS keeps its shared-memory transport in files under /dev/shm. A process killed
 with SIGKILL cannot remove its own, and they pile up. :func:`clean_shm` removes those that
 no live process still has open or mapped, so it is safe while other ROS processes run.
+It also removes the estimate checkpoints of launchers that died (``arc_servo_ckpt_<pid>_*``
+folders, see ``arc_servo_ros.launcher``), which a killed launcher cannot remove itself.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 _PATTERN = re.compile(r'^(fastrtps_|fastdds_|fast_datasharing|sem\.fastrtps_|sem\.fastdds_)')
+_CKPT = re.compile(r'^arc_servo_ckpt_(\d+)_')
+CKPT_PREFIX = 'arc_servo_ckpt_'
+"""Prefix of a launcher's checkpoint folder; the launcher's pid and ``_`` follow."""
 
 
 @dataclass(frozen=True)
@@ -23,11 +29,13 @@ class ShmReport:
         found: Fast DDS files present before.
         removed: Files removed (no live user).
         in_use: Files left because a live process uses them.
+        checkpoints_removed: Checkpoint folders of dead launchers removed.
     """
 
     found: int
     removed: int
     in_use: int
+    checkpoints_removed: int = 0
 
 
 def fastdds_files(root: Path = Path('/dev/shm')) -> list[Path]:
@@ -65,9 +73,10 @@ def clean_shm(root: Path = Path('/dev/shm')) -> ShmReport:
     Returns:
         What was found and removed.
     """
+    ckpts = _remove_dead_checkpoints(root)
     files = fastdds_files(root)
     if not files:
-        return ShmReport(0, 0, 0)
+        return ShmReport(0, 0, 0, ckpts)
     used = _files_in_use()
     removed = 0
     for f in files:
@@ -78,7 +87,19 @@ def clean_shm(root: Path = Path('/dev/shm')) -> ShmReport:
             removed += 1
         except OSError:
             pass
-    return ShmReport(len(files), removed, len(files) - removed)
+    return ShmReport(len(files), removed, len(files) - removed, ckpts)
+
+
+def _remove_dead_checkpoints(root: Path) -> int:
+    if not root.is_dir():
+        return 0
+    n = 0
+    for p in root.iterdir():
+        m = _CKPT.match(p.name)
+        if m and p.is_dir() and not Path(f'/proc/{m.group(1)}').exists():
+            shutil.rmtree(p, ignore_errors=True)
+            n += 1
+    return n
 
 
 def main() -> int:

@@ -35,6 +35,7 @@ import yaml
 from arc_servo.contract import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_PLANT_TIMING,
                                 TOPIC_STATE, TOPIC_TRUTH)
 from arc_servo.scenario import Scenario
+from arc_servo.shm import CKPT_PREFIX
 
 from .common import TOPIC_DONE, TOPIC_PROGRESS, TOPIC_RECORDER_PROGRESS, TOPIC_START, flatten
 
@@ -248,7 +249,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     # kept in memory (tmpfs): on a disk, the rename that makes each write atomic can block
     # the controller for 100+ ms in ext4's writeback (seen here as watchdog trips).
     shm = Path('/dev/shm')
-    ckpt = Path(tempfile.mkdtemp(prefix='arc_servo_ckpt_', dir=shm if shm.is_dir() else None))
+    ckpt = Path(tempfile.mkdtemp(prefix=f'{CKPT_PREFIX}{os.getpid()}_', dir=shm if shm.is_dir() else None))
     params['arc_controller'].setdefault('resume_file', str(ckpt / 'arc_controller_estimates.json'))
     write_params_file(params, params_file)
     modules = {pnode: PLANTS[plant], 'arc_controller': 'arc_servo_ros.arc_controller',
