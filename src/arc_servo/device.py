@@ -145,8 +145,7 @@ class _Held:
     """The drive's output state between cycles."""
 
     u: float                      # what is applied
-    cmd_u: float | None = None    # newest valid command (before clamping)
-    cmd_t: float = -math.inf      # device time it was latched
+    cmd_u: float | None = None    # newest valid command (before clamping; its time: guard.last_valid)
     commanded: bool = False       # a valid command was ever latched
     watchdog: bool = True
     limited: bool = False
@@ -342,7 +341,7 @@ class VirtualServo:
         if latched is not None:
             if latched.t_state_us != self._last_state_us:
                 st.late_commands += 1
-            h.cmd_u, h.cmd_t, h.commanded = latched.u, t, True
+            h.cmd_u, h.commanded = latched.u, True
             self.guard.command(latched.u, t)
 
     def _output(self, t: float) -> None:

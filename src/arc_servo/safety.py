@@ -87,9 +87,9 @@ def parse_safety(sec: Mapping[str, Any] | None) -> SafetyConfig:
 class ActuatorGuard:
     """Actuator limit plus watchdog between the command topic and the actuator.
 
-    Usage in a realtime plant-side node: :meth:`command` for every *valid* command that
-    arrives (it returns the limited value), then :meth:`output` once per drive cycle for
-    the value to apply.
+    Usage in a realtime plant-side node: :meth:`command` for every *valid* command when it
+    reaches the actuator (it returns the limited value), then :meth:`output` once per drive
+    cycle for the value to apply.
 
     Args:
         config: The settings.
@@ -133,17 +133,16 @@ class ActuatorGuard:
         self.u = u
         return u
 
-    def output(self, t: float, u: float | None = None) -> tuple[float, bool]:
+    def output(self, t: float) -> tuple[float, bool]:
         """What the actuator applies at t.
 
         Args:
             t: Now (same time base as :meth:`command`).
-            u: The command the node would apply (default: the last one given to
-                :meth:`command`).
 
         Returns:
-            ``(u_apply, safe)``: the limited command, or ``safe_u`` with ``safe`` True when
-            no valid command arrived for longer than ``watchdog``.
+            ``(u_apply, safe)``: the last command given to :meth:`command` (limited), or
+            ``safe_u`` with ``safe`` True when no valid command arrived for longer than
+            ``watchdog``.
         """
         if t - self.last_valid > self.config.watchdog:
             if not self.active:
@@ -151,4 +150,4 @@ class ActuatorGuard:
                 self.trips += 1
             return self.config.safe_u, True
         self.active = False
-        return (self.u if u is None else u), False
+        return self.u, False

@@ -151,7 +151,6 @@ class ArcControllerNode(Node):
         self.last_est_t = -math.inf
         self.stale_state = 0
         self.stale_desired = 0
-        self._last_stale_log = -math.inf
         try:
             spec = parse_plant_spec(nest(values, 'plant'), with_disturbance=False)
             bounds = parse_bounds(nest(values, 'bounds'), spec.p)
@@ -273,14 +272,12 @@ class ArcControllerNode(Node):
                 stale |= STALE_STATE
                 self.stale_state += 1
         if stale:
-            now = time.monotonic()
-            if now - self._last_stale_log > 1.0:
-                self._last_stale_log = now
-                what = ' and '.join(w for bit, w in ((STALE_STATE, 'state'), (STALE_DESIRED, 'reference'))
-                                    if stale & bit)
-                self.get_logger().warning(
-                    f'stale {what} at t={t_s:.4f}: no adaptation on it '
-                    f'({self.stale_state} stale states, {self.stale_desired} stale references so far)')
+            what = ' and '.join(w for bit, w in ((STALE_STATE, 'state'), (STALE_DESIRED, 'reference'))
+                                if stale & bit)
+            self.get_logger().warning(
+                f'stale {what} at t={t_s:.4f}: no adaptation on it '
+                f'({self.stale_state} stale states, {self.stale_desired} stale references so far)',
+                throttle_duration_sec=1.0)
         try:
             out = self.ctrl.step(t_s, state[1:], xd, adapt=not stale)
         except (OverflowError, FloatingPointError, ZeroDivisionError, ValueError) as exc:

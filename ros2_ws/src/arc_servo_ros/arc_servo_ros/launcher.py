@@ -39,7 +39,6 @@ from arc_servo.shm import CKPT_PREFIX
 
 from .common import TOPIC_DONE, TOPIC_PROGRESS, TOPIC_RECORDER_PROGRESS, TOPIC_START, flatten
 
-LOOP_NODES = ('plant_sim', 'arc_controller', 'trajectory')
 PLANTS = {'sim': 'arc_servo_ros.plant_sim', 'driver': 'arc_servo_ros.servo_driver'}
 """``--plant`` choice -> module of the plant-side node (its node name is the module's)."""
 MAX_RESTARTS = 5
@@ -267,7 +266,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
                        '-r', f'__node:={name}']
                 try:
                     popen = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
-                                             start_new_session=True, preexec_fn=_fifo(levels.get(name)))
+                                             start_new_session=True, preexec_fn=_preexec(levels.get(name)))
                 except subprocess.SubprocessError as exc:
                     raise LaunchError(f'cannot start {name} under SCHED_FIFO priority {levels.get(name)} '
                                       f'({exc}; needs root or CAP_SYS_NICE): run without --rt-priority') from None
@@ -337,7 +336,7 @@ def _rt_levels(prio: int, plant: str = 'plant_sim') -> dict[str, int]:
 _PRCTL = ctypes.CDLL(None, use_errno=True).prctl   # resolved here: no dlopen after fork
 
 
-def _fifo(level: int | None) -> Any:
+def _preexec(level: int | None) -> Any:
     """A ``preexec_fn`` for a node process.
 
     It asks the kernel to send the node SIGTERM when the launcher dies
@@ -495,7 +494,7 @@ def _start_monitor(mode: str, duration: float, timeout: float, progress: bool, e
             '1' if progress else '0']
     if endpoints is not None:
         args.append(json.dumps(endpoints))
-    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, start_new_session=True, preexec_fn=_fifo(None))
+    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, start_new_session=True, preexec_fn=_preexec(None))
 
 
 def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start_offset: float = 0.0,
@@ -560,7 +559,7 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
                 cmd = [sys.executable, '-m', f'arc_servo_ros.{name}', '--ros-args', '--params-file',
                        str(params_file), '-r', f'__node:={name}', *extra]
                 procs[name] = Proc(name, subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
-                                                          start_new_session=True, preexec_fn=_fifo(None)), log)
+                                                          start_new_session=True, preexec_fn=_preexec(None)), log)
         endpoints = {TOPIC_START: (1, len(names))}
         if controller and not remaps:
             endpoints.update({TOPIC_STATE: (1, 1), TOPIC_DESIRED: (1, 1), TOPIC_COMMAND: (1, 1)})

@@ -74,7 +74,6 @@ class PlantSim(Node):
         except ScenarioError as exc:
             raise scenario_error(exc) from None
         self.plant = Plant.from_params(spec, params, period=self.period, substeps=substeps)
-        self.u_cmd = self.plant.u          # the latched (limited) command, before the watchdog
         self.safe = False
         self.n = spec.order
         self.steps = int(round(self.duration / self.period))
@@ -224,7 +223,7 @@ class PlantSim(Node):
                 self.finish()
         else:
             now = self.gate.now()
-            self.pending.append((self.guard.command(u, now), t_state, now))
+            self.pending.append((u, t_state, now))
 
     # -- realtime ---------------------------------------------------------------
     def on_tick(self) -> None:
@@ -248,14 +247,12 @@ class PlantSim(Node):
             fresh = 1.0
             u, t_state, t_arr = latched
             on_time = 1.0 if t_state == self.last_state_t else 0.0
-            self.u_cmd = u
+            # the command reaches the drive now (after the injected link delay): it feeds the
+            # watchdog and is limited from here
+            self.guard.command(u, t_arr + self.command_delay)
             self.applied_t_state, self.applied_latency = t_state, t_arr + self.command_delay - t_state
         # Watchdog: no valid command for safety.watchdog seconds -> safe_u.
-        u_out, safe = self.guard.output(t, self.u_cmd)
-        if self.safe and not safe and latched is None:
-            # commands are back but none latched yet (an injected delay): the held u_cmd is
-            # from before the outage, so stay at the safe command until a new one acts
-            u_out, safe = self.guard.config.safe_u, True
+        u_out, safe = self.guard.output(t)
         if latched is not None or safe != self.safe:
             pl.apply(u_out)
             if safe != self.safe:

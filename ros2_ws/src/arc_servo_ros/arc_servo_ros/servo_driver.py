@@ -130,7 +130,6 @@ class ServoDriver(Node):
         self.range_flags = 0
         self.unknown_state = 0
         self._link_error: str | None = None    # set by a failed write; the reader drops the link
-        self._last_log: dict[str, float] = {}
 
         self.cmd_valid = Validator(self, TOPIC_COMMAND, command_fields())
         self.state_msg = multiarray(state_fields(self.n))
@@ -147,13 +146,6 @@ class ServoDriver(Node):
         self.reader.start()
 
     # -- helpers ----------------------------------------------------------------
-    def _log(self, key: str, level: str, text: str, every: float = 1.0) -> None:
-        """Throttled logging (per key)."""
-        now = time.monotonic()
-        if now - self._last_log.get(key, -math.inf) >= every:
-            self._last_log[key] = now
-            getattr(self.get_logger(), level)(text)
-
     def _send(self, u: float, t_state: float | None) -> bool:
         """Write one COMMAND frame answering the state published at t_state.
 
@@ -167,8 +159,8 @@ class ServoDriver(Node):
             t_us = self.last_t_us if t_state is None else self.sent_states.get(t_state)
             if t_us is None:
                 self.unknown_state += 1
-                self._log('unknown', 'warning', f'command for a state not sent by this drive (t_state = '
-                          f'{t_state}); not forwarded ({self.unknown_state} so far)')
+                self.get_logger().warning(f'command for a state not sent by this drive (t_state = {t_state}); '
+                                          f'not forwarded ({self.unknown_state} so far)', throttle_duration_sec=1.0)
                 return False
             frame = encode_command(self.spec, self.tx_seq, max(t_us, 0), u)
             self.tx_seq = next_seq(self.tx_seq)
@@ -188,8 +180,8 @@ class ServoDriver(Node):
         try:
             ser = serial.Serial(self.port_name, self.baud, timeout=0.02, write_timeout=0.05)
         except (serial.SerialException, OSError, ValueError) as exc:
-            self._log('open', 'warning', f'cannot open {self.port_name}: {exc}; retrying every '
-                      f'{self.reconnect_period} s', every=5.0)
+            self.get_logger().warning(f'cannot open {self.port_name}: {exc}; retrying every '
+                                      f'{self.reconnect_period} s', throttle_duration_sec=5.0)
             return False
         parser = FrameParser()
         deadline = time.monotonic() + self.hello_timeout
@@ -210,9 +202,10 @@ class ServoDriver(Node):
         except ArcServoError as exc:
             self.get_logger().error(f'drive on {self.port_name} does not match this node: {exc}')
         except (serial.SerialException, OSError) as exc:
-            self._log('open', 'warning', f'{self.port_name}: {exc}', every=5.0)
+            self.get_logger().warning(f'{self.port_name}: {exc}', throttle_duration_sec=5.0)
         else:
-            self._log('hello', 'warning', f'no HELLO from {self.port_name} within {self.hello_timeout} s')
+            self.get_logger().warning(f'no HELLO from {self.port_name} within {self.hello_timeout} s',
+                                      throttle_duration_sec=1.0)
         ser.close()
         return False
 
@@ -270,7 +263,7 @@ class ServoDriver(Node):
         try:
             st = decode_state(self.spec, frame)
         except ArcServoError as exc:
-            self._log('decode', 'error', f'bad STATE frame: {exc}')
+            self.get_logger().error(f'bad STATE frame: {exc}', throttle_duration_sec=1.0)
             return
         if 0 <= st.t_us < self.last_t_us and (st.has(FLAG_RESET) or self.last_t_us - st.t_us > 100_000):
             self._drive_reset('its clock went back')
@@ -280,28 +273,27 @@ class ServoDriver(Node):
         t_dev = st.t_us * 1e-6
         if st.has(FLAG_RANGE):
             self.range_flags += 1
-            self._log('range', 'error', f'drive reports a value beyond the i32 range ({self.range_flags} frames)')
+            self.get_logger().error(f'drive reports a value beyond the i32 range ({self.range_flags} frames)',
+                                    throttle_duration_sec=1.0)
         if not self.gate.started or self.finished_run:
             self.last_t_us = st.t_us
             return
+        dt = t_dev - self.t_prev_dev if self.t_prev_dev == self.t_prev_dev else 0.0   # (NaN: first frame)
+        self.t_prev_dev = t_dev
         if self.offset is None:
             self.offset = host - t_dev
         else:
             # The least-delayed frame gives the offset; it may creep up by OFFSET_CREEP
             # (s/s) so that a drive clock slower than the host's is followed.
-            dt_dev = t_dev - self.t_prev_dev if self.t_prev_dev == self.t_prev_dev else 0.0
-            self.offset = min(self.offset + OFFSET_CREEP * max(dt_dev, 0.0), host - t_dev)
+            self.offset = min(self.offset + OFFSET_CREEP * max(dt, 0.0), host - t_dev)
         t = t_dev + self.offset
         if t < 0.0 or t <= self.last_state_t:
             # before t = 0, or a lower offset estimate would move t back: skip the frame
             self.last_t_us = st.t_us
-            self.t_prev_dev = t_dev
             return
         if t >= self.duration - 0.5 * self.period:
             self.finish()
             return
-        dt = t_dev - self.t_prev_dev if self.t_prev_dev == self.t_prev_dev else 0.0
-        self.t_prev_dev = t_dev
         with self.lock:
             self.sent_states[t] = st.t_us
             while len(self.sent_states) > 256:
