@@ -239,8 +239,8 @@ def test_controller_flags_stale_inputs_and_does_not_adapt(ros: None) -> None:
         t = ctrl.gate.now()
         ctrl.compute((t, 0.1, 1.0))
         assert stale() == 0 and tuple(ctrl.ctrl.theta) != before
-        ctrl.refs = type(ctrl.refs)(ctrl.n)        # the trajectory node died: newest sample old
-        ctrl.refs.add(t - 0.1, traj.derivatives(t - 0.1, 2))
+        ctrl.refs = type(ctrl.refs)(ctrl.n)        # the trajectory node lags: newest sample 20 ms old
+        ctrl.refs.add(t - 0.02, traj.derivatives(t - 0.02, 2))
         ctrl.compute((ctrl.gate.now(), 0.1, 1.0))  # (integrates the interval after the fresh one)
         assert stale() == STALE_DESIRED and ctrl.stale_desired == 1
         before = tuple(ctrl.ctrl.theta)
@@ -249,6 +249,12 @@ def test_controller_flags_stale_inputs_and_does_not_adapt(ros: None) -> None:
             ctrl.refs.add(t + k * 1e-3, traj.derivatives(t + k * 1e-3, 2))
         ctrl.compute((t, 0.1, 1.0))
         assert stale() == 0 and tuple(ctrl.ctrl.theta) == before
+        ctrl.refs = type(ctrl.refs)(ctrl.n)        # the trajectory node died: beyond max_extrapolation
+        now = ctrl.gate.now()
+        ctrl.refs.add(now - 0.2, traj.derivatives(now - 0.2, 2))
+        sent = ctrl.computed
+        ctrl.compute((now, 0.1, 1.0))
+        assert ctrl.computed == sent and ctrl.reference_lost == 1      # no command at all
         lo, hi = ctrl.ctrl._lo, ctrl.ctrl._hi      # and ϑ̂ in Ω all along
         assert all(a <= v <= b for v, a, b in zip(ctrl.ctrl.theta, lo, hi))
     finally:

@@ -23,7 +23,8 @@ than ``stale_timeout`` past the newest sample (the trajectory node died or lags)
 flagged in the diagnostics' ``stale`` field (bits STALE_STATE, STALE_DESIRED), counted,
 logged with throttling, and the law runs with ``adapt=False``: the command is still
 computed, but the estimates are not integrated over data that no longer describes the
-loop. They stay in Ω in any case (the projection, P1). Without a state at all the node
+loop. They stay in Ω in any case (the projection, P1). Without a state at all, or with
+a reference that would have to be extrapolated more than ``max_extrapolation``, the node
 sends nothing, and the plant side's watchdog goes safe.
 
 Resume: with ``resume_file`` set (the launcher sets it per run), the node checkpoints ϑ̂
@@ -139,6 +140,9 @@ class ArcControllerNode(Node):
                   choices=('state', 'timer')),
             Param('resume_file', '', 'checkpoint of the estimates, written every 0.1 s and read at '
                   'start-up: a respawned instance resumes from it ("": none)'),
+            Param('max_extrapolation', 0.05, 'realtime: a reference older than this is not extrapolated '
+                  'further: no command (the plant side goes safe) instead of one for a made-up y_d (s)',
+                  1e-3, 10.0),
             Param('stale_timeout', 0.005, 'realtime: a state older than this, or a reference '
                   'extrapolated further than this, is stale: flagged, and no adaptation (s)', 1e-4, 10.0),
         ] + section_params('plant', only=('order', 'regressors')) + section_params('bounds')
@@ -146,6 +150,8 @@ class ArcControllerNode(Node):
         self.mode = values['mode']
         self.trigger = values['trigger']
         self.stale_timeout = values['stale_timeout']
+        self.max_extrapolation = values['max_extrapolation']
+        self.reference_lost = 0
         self.resume_file = Path(values['resume_file']) if values['resume_file'] else None
         self.resumed_from: float | None = None
         self.last_est_t = -math.inf
@@ -263,7 +269,15 @@ class ArcControllerNode(Node):
             if self.mode == 'lockstep' and self.desired_late == 1:
                 self.get_logger().warning(f'reference for t={t_s} not received; extrapolated '
                                           '(the run is no longer equal to the offline simulator)')
-            if self.mode == 'realtime' and t_s - self.refs.newest() > self.stale_timeout:
+            ahead = t_s - self.refs.newest()
+            if self.mode == 'realtime' and ahead > self.max_extrapolation:
+                # A Taylor step this long makes y_d up (seen: a starved controller 0.3 s
+                # behind its reference queue drove the loop into oscillation): send nothing.
+                self.reference_lost += 1
+                self.get_logger().error(f'no reference within {ahead:.3f} s of t={t_s:.4f}: no command '
+                                        f'({self.reference_lost} so far)', throttle_duration_sec=1.0)
+                return
+            if self.mode == 'realtime' and ahead > self.stale_timeout:
                 stale |= STALE_DESIRED
                 self.stale_desired += 1
         if self.mode == 'realtime':
