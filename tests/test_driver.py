@@ -251,10 +251,15 @@ def test_driver_resync_after_drive_reboot_and_host_safety(rclpy_ctx) -> None:
         # (2) limit and unknown states
         cmd = multiarray(('t', 'u', 't_state'))
         n0 = len(drive.commands)
-        cmd.data = [states[-1][0], 5000.0, states[-1][0]]
-        pub.publish(cmd)
-        cmd.data = [states[-1][0] + 1e-4, 1.0, 123.456]                      # a state never sent
-        pub.publish(cmd)
+        # one at a time: the driver's command reader keeps only the newest (QOS_LATEST)
+        for data, done in (([states[-1][0], 5000.0, states[-1][0]], lambda: node.guard.limited),
+                           ([states[-1][0] + 1e-4, 1.0, 123.456], lambda: node.unknown_state)):   # never sent
+            cmd.data = data
+            pub.publish(cmd)
+            deadline = time.monotonic() + 5
+            while not done() and time.monotonic() < deadline:
+                drive.pump()
+                ex.spin_once(timeout_sec=0.01)
         run([(301 + i, 301_000 + 1000 * i, 0) for i in range(5)])
         fwd = [c for c in drive.commands[n0:] if c.u != 0.0]
         assert [c.u for c in fwd] == [node.guard.config.u_limit]

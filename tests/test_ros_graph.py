@@ -23,7 +23,8 @@ from arc_servo.scenario import load_scenario  # noqa: E402
 from arc_servo.simulate import simulate  # noqa: E402
 
 from arc_servo_ros.arc_controller import ArcControllerNode  # noqa: E402
-from arc_servo_ros.common import QOS_REFERENCE, ParameterError, make_executor, start_publisher, wall_ns  # noqa: E402
+from arc_servo_ros.common import (QOS_PUBLISH, QOS_REFERENCE, ParameterError, make_executor,  # noqa: E402
+                                  start_publisher, wall_ns)
 from arc_servo_ros.launcher import node_parameters  # noqa: E402
 from arc_servo_ros.plant_sim import PlantSim  # noqa: E402
 from arc_servo_ros.recorder import Recorder  # noqa: E402
@@ -188,18 +189,72 @@ def test_controller_drops_malformed_input(ros: None) -> None:
     bad = [msg('t,x1,x2', [0.0, 0.1]), msg('t,x1,x2', [0.0, math.nan, 1.0]),
            msg('t,x1,x2', [0.0, math.inf, 1.0]), msg('t,x2,x1', [0.0, 0.1, 1.0]),
            msg('t,x1,x2', [0.0, 1e300, 1.0])]
-    for m in bad:
+
+    def handled() -> int:
+        return ctrl.v_state.invalid + ctrl.computed
+
+    # one at a time: the realtime state reader keeps only the newest sample (QOS_LATEST)
+    for m in [*bad, msg('t,x1,x2', [0.001, 0.1, 1.0]), msg('t,x1,x2', [0.0005, 0.1, 1.0])]:   # last: time back
+        before = handled()
         pub_s.publish(m)
-    pub_s.publish(msg('t,x1,x2', [0.001, 0.1, 1.0]))
-    pub_s.publish(msg('t,x1,x2', [0.0005, 0.1, 1.0]))        # time going back
-    deadline = time.monotonic() + 5
-    while ctrl.v_state.invalid < 6 and time.monotonic() < deadline:
-        ex.spin_once(timeout_sec=0.01)
+        deadline = time.monotonic() + 5
+        while handled() == before and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.01)
     assert ctrl.v_state.invalid == 6
     assert ctrl.computed == 1
     assert all(math.isfinite(v) for v in ctrl.ctrl.theta)
     ctrl.destroy_node()
     pub_node.destroy_node()
+
+
+def test_realtime_controller_skips_to_the_newest_state(ros: None) -> None:
+    """A controller that falls behind computes on the newest state, not on a queue of old
+    ones (each would add a period of loop delay; with depth 10 a starved controller stayed
+    10 ms behind and the loop oscillated). Lockstep still gets every state."""
+    traj = load_scenario('paper').trajectory
+    for mode, expected in (('realtime', 1), ('lockstep', 8)):
+        ctrl = ArcControllerNode(parameter_overrides=_overrides({'start_immediately': True, 'mode': mode}))
+        pub_node = rclpy.create_node('plant_side')
+        pub_s = pub_node.create_publisher(Float64MultiArray, TOPIC_STATE, QOS_PUBLISH)
+        ex = make_executor()
+        ex.add_node(ctrl)
+        ex.add_node(pub_node)
+        try:
+            deadline = time.monotonic() + 5
+            while pub_s.get_subscription_count() < 1 and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.01)
+            t0 = ctrl.gate.now()
+            for k in range(-5, 400):
+                ctrl.refs.add(t0 + k * 1e-3, traj.derivatives(t0 + k * 1e-3, 2))
+            for k in range(8):                     # a burst while the controller does not run
+                m = Float64MultiArray()
+                m.layout.dim = [MultiArrayDimension(label='t,x1,x2', size=3, stride=3)]
+                m.data = [t0 + k * 1e-4, 0.0, 4.4]
+                pub_s.publish(m)
+            time.sleep(0.2)                        # all delivered to the reader's history
+            deadline = time.monotonic() + 0.5
+            while time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.01)
+            assert ctrl.computed == expected, mode
+            assert ctrl.cmd_msg.data[2] == t0 + 7e-4          # the newest state's stamp
+        finally:
+            ctrl.destroy_node()
+            pub_node.destroy_node()
+
+
+def test_controller_sends_nothing_before_it_knows_t0(ros: None) -> None:
+    """A late joiner (respawn) that sees states before the latched start stamp computes
+    nothing: its clock would stamp the command with wall time (seen as t = 1.8e9 in a bag)."""
+    ctrl = ArcControllerNode(parameter_overrides=_overrides({'mode': 'realtime'}))
+    try:
+        ctrl.refs.add(0.0, (0.0, 4.4, 0.0))
+        ctrl.compute((0.0, 0.1, 1.0))
+        assert ctrl.computed == 0 and ctrl.before_start == 1
+        ctrl.gate._on_msg(Int64(data=ctrl.get_clock().now().nanoseconds))    # the start stamp arrives
+        ctrl.compute((0.0, 0.1, 1.0))
+        assert ctrl.computed == 1 and abs(ctrl.cmd_msg.data[0]) < 1.0
+    finally:
+        ctrl.destroy_node()
 
 
 def test_controller_survives_extreme_state(ros: None) -> None:

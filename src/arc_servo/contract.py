@@ -55,10 +55,14 @@ A hardware driver publishes ``/servo/state`` and subscribes to
 Rules a subscriber enforces (and a publisher must meet): the label and size as above,
 every value finite and at most :data:`ABSURD` in magnitude, t never decreasing.
 
-QoS: reliable. Writers of recorded topics keep 5000 samples, so a recorder that is a few
-seconds behind can still be repaired. ``/servo/desired`` is transient-local (depth 1000):
-the reference is published ahead of time, and a controller that matches late or restarts
-must still get it; its publisher must therefore offer transient-local durability.
+QoS: publishers offer reliable. Writers of recorded topics keep 5000 samples, so a recorder
+that is a few seconds behind can still be repaired. ``/servo/desired`` is transient-local
+(depth 1000): the reference is published ahead of time, and the recorder (and a lockstep
+controller) that matches late must still get it; its publisher must therefore offer
+transient-local durability. In realtime the loop's own readers (state and reference at the
+controller, command at the plant side) are best effort, state and command keep-last 1: a
+reliable reader holds every sample behind a lost one until it is repaired, and a servo
+loop wants the newest sample, not a repaired old one.
 
 """
 

@@ -12,6 +12,11 @@ Trigger: by default the law runs on each state's arrival (``trigger: state``), s
 command leaves within the computation time instead of waiting up to a period for a
 free-running timer; ``trigger: timer`` runs it on a timer for comparison.
 
+QoS (realtime): the state reader keeps only the newest sample and, like the reference
+reader, is best effort: a controller that falls behind computes on the present state, and
+a lost sample costs one cycle instead of holding back every later one until a reliable
+repair (see common.QOS_LATEST). Nothing is computed before the start stamp (t = 0) is known.
+
 Reference: /servo/desired samples are buffered by their own time stamps and the sample at
 the state's t is used (linear interpolation between the two neighbours when t falls
 between grid points). If the newest sample is older than t, it is extrapolated with its
@@ -55,8 +60,8 @@ from arc_servo.errors import ModelError, ScenarioError
 from arc_servo.scenario import (parse_bounds, parse_controller, parse_controller_type, parse_inverse, parse_pid,
                                 parse_plant_spec)
 
-from .common import (QOS_CONTROL, QOS_PUBLISH, QOS_REFERENCE, Param, StartGate, Validator, declare, multiarray,
-                     nest, run_node)
+from .common import (QOS_CONTROL, QOS_LATEST, QOS_PUBLISH, QOS_REFERENCE, QOS_REFERENCE_LIVE, Param, StartGate,
+                     Validator, declare, multiarray, nest, run_node)
 from .params import common_params, scenario_error, section_params
 
 
@@ -181,6 +186,7 @@ class ArcControllerNode(Node):
         self.latest_state: tuple[float, ...] | None = None
         self.desired_late = 0
         self.no_reference = 0
+        self.before_start = 0
         self.failed = 0
         self._last_fail_log = 0.0
         self.computed = 0
@@ -193,8 +199,10 @@ class ArcControllerNode(Node):
         self.has_estimates = hasattr(self.ctrl, 'set_estimates')   # the arc law (the PID has none)
         if self.resume_file is not None and self.has_estimates and self.resume_file.exists():
             self._resume()
-        self.create_subscription(Float64MultiArray, TOPIC_STATE, self.on_state, QOS_CONTROL)
-        self.create_subscription(Float64MultiArray, TOPIC_DESIRED, self.on_desired, QOS_REFERENCE)
+        self.create_subscription(Float64MultiArray, TOPIC_STATE, self.on_state,
+                                 QOS_LATEST if self.mode == 'realtime' else QOS_CONTROL)
+        self.create_subscription(Float64MultiArray, TOPIC_DESIRED, self.on_desired,
+                                 QOS_REFERENCE_LIVE if self.mode == 'realtime' else QOS_REFERENCE)
         self.gate = StartGate(self, self.on_start, values['start_immediately'])
 
     def on_start(self) -> None:
@@ -258,6 +266,12 @@ class ArcControllerNode(Node):
 
     def compute(self, state: tuple[float, ...]) -> None:
         """Run the ARC law for one state sample and publish command and diagnostics."""
+        if not self.gate.started:
+            # A late joiner (a respawn) can see states before the latched start stamp: until
+            # t = 0 is known its clock is not the loop's, so it would stamp commands with
+            # wall time and judge every state's age wrong.
+            self.before_start += 1
+            return
         t_s = state[0]
         xd, extrapolated = self.refs.at(t_s, self.tol)
         if xd is None:

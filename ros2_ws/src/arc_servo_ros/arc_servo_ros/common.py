@@ -29,6 +29,24 @@ TOPIC_RECORDER_PROGRESS = '/servo/recorder/progress'
 # Control topics, reader side: reliable, shallow (a stale sample is useless to a servo loop).
 QOS_CONTROL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
+# Realtime loop readers (state at the controller, command at the plant side, reference at
+# the controller): best effort. A reliable reader delivers in order, so one sample lost in
+# the transport holds back every later one until the writer's next heartbeat repairs it:
+# under CPU load that cost the controller 0.66 s of reference, 0.9 s in the recorder's log,
+# and the watchdog went safe. A servo loop wants the newest sample, not a repaired old one;
+# a lost one is a missed cycle (the plant holds the previous command, and the metrics count
+# it). Their writers stay reliable, so the recorder (reliable readers) still loses nothing.
+# State and command keep only the newest sample: a loop that falls behind must skip to
+# the present, not work through a queue (with depth 10 a CPU-starved controller that barely
+# kept up stayed 10 samples, 10 ms, behind for 0.6 s, ten times the loop delay its gain is
+# designed for, docs/robust_term.md section 3, and the loop oscillated with |s| up to 15).
+# Lockstep keeps the reliable profiles: there every sample is the current one.
+QOS_LATEST = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
+                        history=HistoryPolicy.KEEP_LAST)
+# The reference reader keeps the whole preview window (volatile: a best-effort reader gets
+# no history, so a controller that joins late waits up to `preview` for its first sample).
+QOS_REFERENCE_LIVE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT,
+                                history=HistoryPolicy.KEEP_LAST)
 # Writer side of every recorded topic: a reliable writer re-sends only what its own history
 # still holds, so it must cover a recorder that is up to ~5 s behind (the readers' depth
 # does not help if the writer has already overwritten the sample).

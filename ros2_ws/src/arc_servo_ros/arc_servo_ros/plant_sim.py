@@ -30,8 +30,8 @@ from arc_servo.safety import ActuatorGuard, parse_safety
 from arc_servo.scenario import PLANT_KEYS, parse_plant_spec, parse_plant_truth
 from arc_servo.sensor import Sensor, parse_sensor
 
-from .common import (QOS_CONTROL, QOS_LATCHED, QOS_PUBLISH, TOPIC_DONE, TOPIC_PROGRESS, TOPIC_RECORDER_PROGRESS,
-                     Param, StartGate, Validator, declare, multiarray, nest, run_node)
+from .common import (QOS_CONTROL, QOS_LATCHED, QOS_LATEST, QOS_PUBLISH, TOPIC_DONE, TOPIC_PROGRESS,
+                     TOPIC_RECORDER_PROGRESS, Param, StartGate, Validator, declare, multiarray, nest, run_node)
 from .params import common_params, scenario_error, section_params
 
 
@@ -101,7 +101,8 @@ class PlantSim(Node):
         self.pub_progress = self.create_publisher(Float64, TOPIC_PROGRESS, QOS_CONTROL)
         self.pub_clock = (self.create_publisher(Clock, TOPIC_CLOCK, QOS_PUBLISH)
                           if self.mode == 'lockstep' else None)
-        self.create_subscription(Float64MultiArray, TOPIC_COMMAND, self.on_command, QOS_CONTROL)
+        self.create_subscription(Float64MultiArray, TOPIC_COMMAND, self.on_command,
+                                 QOS_LATEST if self.mode == 'realtime' else QOS_CONTROL)
         if self.mode == 'lockstep' and self.recorder_lag > 0:
             self.create_subscription(Float64, TOPIC_RECORDER_PROGRESS, self.on_recorder, QOS_CONTROL)
         self.timer = None

@@ -42,8 +42,8 @@ from arc_servo.protocol import (FLAG_RANGE, FLAG_RESET, FLAG_WATCHDOG, TYPE_HELL
                                 encode_info_request, next_seq)
 from arc_servo.safety import ActuatorGuard, parse_safety
 
-from .common import (QOS_CONTROL, QOS_LATCHED, QOS_PUBLISH, TOPIC_DONE, TOPIC_PROGRESS, Param, ParameterError,
-                     StartGate, Validator, declare, multiarray, nest, run_node)
+from .common import (QOS_CONTROL, QOS_LATCHED, QOS_LATEST, QOS_PUBLISH, TOPIC_DONE, TOPIC_PROGRESS, Param,
+                     ParameterError, StartGate, Validator, declare, multiarray, nest, run_node)
 from .params import common_params, scenario_error, section_params
 
 LINK_DEFAULTS = {'baud': 1000000, 'link_timeout': 0.1, 'reconnect_period': 0.5, 'hello_timeout': 1.0,
@@ -138,7 +138,7 @@ class ServoDriver(Node):
         self.pub_timing = self.create_publisher(Float64MultiArray, TOPIC_PLANT_TIMING, QOS_PUBLISH)
         self.pub_done = self.create_publisher(Int64, TOPIC_DONE, QOS_LATCHED)
         self.pub_progress = self.create_publisher(Float64, TOPIC_PROGRESS, QOS_CONTROL)
-        self.create_subscription(Float64MultiArray, TOPIC_COMMAND, self.on_command, QOS_CONTROL)
+        self.create_subscription(Float64MultiArray, TOPIC_COMMAND, self.on_command, QOS_LATEST)
         self.gate = StartGate(self, self.on_start, values['start_immediately'])
         self.watchdog_timer = None
         self._running = True
