@@ -2,7 +2,8 @@
 
 ``ping``: a 1 kHz wall-clock timer publishes (t_send) on /bench/ping and counts whether the
 echo of the previous ping came back before this tick; ``pong`` echoes every message.
-Both use the same executor and QoS as the arc_servo nodes (EventsExecutor with spin_once).
+Both use the same executor and QoS as the arc_servo nodes (EventsExecutor with spin_once;
+reliable writers, best-effort keep-last-1 readers as the realtime loop's).
 The round trip ping → pong → ping is what plant_sim measures as state → command latency
 (state out, command back), so the two are compared directly.
 """
@@ -16,7 +17,7 @@ import time
 import rclpy
 from std_msgs.msg import Float64MultiArray
 
-from arc_servo_ros.common import QOS_CONTROL, make_executor
+from arc_servo_ros.common import QOS_CONTROL, QOS_LATEST, make_executor
 
 
 def main() -> int:
@@ -27,7 +28,7 @@ def main() -> int:
     ex.add_node(node)
     if role == 'pong':
         pub = node.create_publisher(Float64MultiArray, '/bench/pong', QOS_CONTROL)
-        node.create_subscription(Float64MultiArray, '/bench/ping', pub.publish, QOS_CONTROL)
+        node.create_subscription(Float64MultiArray, '/bench/ping', pub.publish, QOS_LATEST)
         end = time.monotonic() + duration + 15
         while time.monotonic() < end:
             ex.spin_once(timeout_sec=0.05)
@@ -40,7 +41,7 @@ def main() -> int:
         st['back'] = m.data[0]
         st['lat'].append(time.monotonic() - m.data[0])
 
-    node.create_subscription(Float64MultiArray, '/bench/pong', on_pong, QOS_CONTROL)
+    node.create_subscription(Float64MultiArray, '/bench/pong', on_pong, QOS_LATEST)
     deadline = time.monotonic() + 15
     while pub.get_subscription_count() < 1 or node.count_publishers('/bench/pong') < 1:
         ex.spin_once(timeout_sec=0.05)

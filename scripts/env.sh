@@ -37,6 +37,12 @@ esac
 # .pth re-execs python with the wheel library dirs, so nothing to add here.
 
 export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
+# 50 ms heartbeats instead of Fast DDS's 3 s (see the file); the launcher does the same.
+_arc_xml="$_arc_root/ros2_ws/install/arc_servo_ros/share/arc_servo_ros/config/fastdds.xml"
+if [ -z "${FASTDDS_DEFAULT_PROFILES_FILE:-}" ] && [ -f "$_arc_xml" ]; then
+  export FASTDDS_DEFAULT_PROFILES_FILE="$_arc_xml"
+fi
+unset _arc_xml
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 unset ROS_LOCALHOST_ONLY   # deprecated; conflicts with the variable above
 if [ -z "${ROS_DOMAIN_ID:-}" ]; then

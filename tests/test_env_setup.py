@@ -62,3 +62,27 @@ def test_rclpy_init_in_sourced_env():
     )
     assert res.returncode == 0, res.stderr
     assert "rclpy-ok" in res.stdout
+
+
+@pytest.mark.ros
+def test_fastdds_profile_installed_and_exported():
+    """The Fast DDS profile (50 ms heartbeats instead of 3 s: a lost sample held a lockstep
+    run still for 2 s) is installed, parsed as Fast DDS XML, and exported by env.sh and the
+    launcher, unless the user set one."""
+    import xml.etree.ElementTree as ET
+
+    xml = ROOT / "ros2_ws" / "install" / "arc_servo_ros" / "share" / "arc_servo_ros" / "config" / "fastdds.xml"
+    ns = {"d": "http://www.eprosima.com"}
+    writer = ET.parse(xml).getroot().find("d:profiles/d:data_writer", ns)
+    assert writer is not None and writer.get("is_default_profile") == "true"
+    hb = writer.find("d:times/d:heartbeat_period", ns)
+    assert (int(hb.find("d:sec", ns).text), int(hb.find("d:nanosec", ns).text)) == (0, 50_000_000)
+    assert Path(_sourced_env()["FASTDDS_DEFAULT_PROFILES_FILE"]).resolve() == xml.resolve()
+    assert _sourced_env(FASTDDS_DEFAULT_PROFILES_FILE="/mine.xml")["FASTDDS_DEFAULT_PROFILES_FILE"] == "/mine.xml"
+    env = _sourced_env()
+    out = subprocess.run(
+        [str(VENV / "bin" / "python"), "-c",
+         "from arc_servo_ros.launcher import graph_env; print(graph_env(7)['FASTDDS_DEFAULT_PROFILES_FILE'])"],
+        env={k: v for k, v in env.items() if k != "FASTDDS_DEFAULT_PROFILES_FILE"},
+        capture_output=True, text=True, timeout=60, check=True).stdout.strip()
+    assert Path(out).resolve() == xml.resolve()

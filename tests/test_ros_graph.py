@@ -255,6 +255,50 @@ def test_controller_sends_nothing_before_it_knows_t0(ros: None) -> None:
         assert ctrl.computed == 1 and abs(ctrl.cmd_msg.data[0]) < 1.0
     finally:
         ctrl.destroy_node()
+    # Lockstep: the state's own t is the time base, and step 0 may come before the stamp;
+    # dropping it stalled a lockstep run for good (found by bench_graph).
+    ctrl = ArcControllerNode(parameter_overrides=_overrides({'mode': 'lockstep'}))
+    try:
+        ctrl.refs.add(0.0, (0.0, 4.4, 0.0))
+        ctrl.compute((0.0, 0.1, 1.0))
+        assert ctrl.computed == 1 and ctrl.before_start == 0 and ctrl.cmd_msg.data[0] == 0.0
+    finally:
+        ctrl.destroy_node()
+
+
+def test_recorder_progress_ignores_a_foreign_layout(ros: None, tmp_path: Path) -> None:
+    """The recorder's progress (the flow control of lockstep, the end-of-run hand-over) is
+    the smallest newest t over the loop topics; a message of the right length with the
+    wrong labels is recorded but moves nothing."""
+    from arc_servo.bag import encode_multiarray
+    from arc_servo.contract import (TOPIC_COMMAND, TOPIC_DIAGNOSTICS, TOPIC_TRUTH, command_fields,
+                                    diagnostics_fields, state_fields, truth_fields)
+
+    params = node_parameters(load_scenario('paper'), 'lockstep', 1.0, tmp_path / 'bag', 'test')['recorder']
+    rec = Recorder(parameter_overrides=_overrides(params))
+    fields = {TOPIC_STATE: state_fields(2), TOPIC_COMMAND: command_fields(),
+              TOPIC_DIAGNOSTICS: diagnostics_fields(2), TOPIC_TRUTH: truth_fields()}
+    assert set(rec.newest) == set(fields)
+
+    def feed(topic: str, t: float, labels: tuple[str, ...] | None = None) -> None:
+        f = labels or fields[topic]
+        rec._advance(topic, encode_multiarray(f, [t] + [0.0] * (len(f) - 1)))
+
+    try:
+        for topic in fields:
+            feed(topic, 0.1)
+        assert rec.state_t == 0.1
+        for topic in fields:
+            if topic != TOPIC_STATE:
+                feed(topic, 0.5)
+        feed(TOPIC_STATE, 0.5, ('t', 'x2', 'x1'))        # right length, labels swapped
+        feed(TOPIC_STATE, 0.7, ('t', 'u', 't_state'))    # another topic's layout
+        assert rec.state_t == 0.1
+        feed(TOPIC_STATE, 0.5)
+        assert rec.state_t == 0.5
+    finally:
+        rec.close()
+        rec.destroy_node()
 
 
 def test_controller_survives_extreme_state(ros: None) -> None:

@@ -11,7 +11,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/config", glob("config/*.yaml")),
+        ("share/" + package_name + "/config", glob("config/*.yaml") + glob("config/*.xml")),
         # The scenario files live with the library (one copy); installed here too, so
         # `ros2 pkg prefix`-style users find them under share/.
         ("share/" + package_name + "/scenarios", glob("../../../src/arc_servo/scenarios/*.yaml")),

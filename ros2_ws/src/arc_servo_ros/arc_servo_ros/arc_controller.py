@@ -15,7 +15,8 @@ free-running timer; ``trigger: timer`` runs it on a timer for comparison.
 QoS (realtime): the state reader keeps only the newest sample and, like the reference
 reader, is best effort: a controller that falls behind computes on the present state, and
 a lost sample costs one cycle instead of holding back every later one until a reliable
-repair (see common.QOS_LATEST). Nothing is computed before the start stamp (t = 0) is known.
+repair (see common.QOS_LATEST). Nothing is computed before the start stamp (t = 0) is known
+(realtime; in lockstep the state's own t is the time base).
 
 Reference: /servo/desired samples are buffered by their own time stamps and the sample at
 the state's t is used (linear interpolation between the two neighbours when t falls
@@ -266,10 +267,11 @@ class ArcControllerNode(Node):
 
     def compute(self, state: tuple[float, ...]) -> None:
         """Run the ARC law for one state sample and publish command and diagnostics."""
-        if not self.gate.started:
+        if self.mode == 'realtime' and not self.gate.started:
             # A late joiner (a respawn) can see states before the latched start stamp: until
             # t = 0 is known its clock is not the loop's, so it would stamp commands with
-            # wall time and judge every state's age wrong.
+            # wall time and judge every state's age wrong. (Lockstep never reads the clock
+            # here, and its step 0 may arrive before the stamp: dropping it stalled the run.)
             self.before_start += 1
             return
         t_s = state[0]

@@ -43,6 +43,9 @@ PLANTS = {'sim': 'arc_servo_ros.plant_sim', 'driver': 'arc_servo_ros.servo_drive
 """``--plant`` choice -> module of the plant-side node (its node name is the module's)."""
 MAX_RESTARTS = 5
 """Respawns allowed per node and run (a node that keeps dying ends the run)."""
+# Lockstep: wall seconds without a progress message (every 100 steps) before the run is
+# declared stalled instead of waiting out the whole time limit.
+LOCKSTEP_STALL = 30.0
 
 
 def plant_node(plant: str) -> str:
@@ -126,13 +129,26 @@ def fresh_domain_id() -> int:
             return d
 
 
+def fastdds_profile() -> Path | None:
+    """The project's Fast DDS profile (share/arc_servo_ros/config/fastdds.xml), if installed."""
+    for prefix in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
+        path = Path(prefix) / 'share' / 'arc_servo_ros' / 'config' / 'fastdds.xml'
+        if prefix and path.is_file():
+            return path
+    return None
+
+
 def graph_env(domain: int) -> dict[str, str]:
-    """Environment of every process of the graph: own domain, loopback-only discovery."""
+    """Environment of every process of the graph: own domain, loopback-only discovery, and
+    the project's Fast DDS profile (50 ms heartbeats) unless the caller set one."""
     env = dict(os.environ)
     env['ROS_DOMAIN_ID'] = str(domain)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     env.pop('ROS_LOCALHOST_ONLY', None)
     env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    profile = fastdds_profile()
+    if profile is not None:
+        env.setdefault('FASTDDS_DEFAULT_PROFILES_FILE', str(profile))
     env['PYTHONUNBUFFERED'] = '1'
     return env
 
@@ -403,11 +419,19 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
         t_start = time.monotonic()
         limit = duration + 15.0 if mode == 'realtime' else 30.0 + 50.0 * duration
         last_print = 0.0
+        moved_t, moved_at = state['t'], t_start
         while not state['done']:
             rclpy.spin_once(node, timeout_sec=0.05)
             now = time.monotonic()
             if now - t_start > limit:
                 print(f'run did not finish within {limit:.0f} s (the plant-side node never reported done)', flush=True)
+                return 5
+            if state['t'] != moved_t:
+                moved_t, moved_at = state['t'], now
+            elif mode == 'lockstep' and now - moved_at > LOCKSTEP_STALL:
+                # simulated time waits for every command: one that never comes stops the run
+                print(f'lockstep run stalled at t = {moved_t:.3f} s: no progress for {LOCKSTEP_STALL:.0f} s '
+                      '(a step whose command never came; see the nodes\' logs)', flush=True)
                 return 5
             if progress and now - last_print >= 1.0:
                 last_print = now

@@ -1,0 +1,25 @@
+<?xml version="1.0" encoding="UTF-8" ?>
+<!--
+  Fast DDS profile of the arc_servo graph (the launcher and scripts/env.sh point
+  FASTDDS_DEFAULT_PROFILES_FILE here unless it is already set).
+
+  Reliable writers repair a lost sample only after a heartbeat, and Fast DDS's default
+  heartbeat period is 3 s. Readers deliver in order, so everything behind the lost sample
+  waits: in lockstep the recorder (which paces the plant) lost ~35 samples per topic and
+  the whole loop stood still for 2 s (a 10 s run at 1.1-1.5x instead of 2.5x). 50 ms
+  bounds that wait; the cost is a heartbeat per writer and reader every 50 ms while
+  samples are unacknowledged. ROS QoS (reliability, history, depth, durability) still
+  comes from the nodes.
+-->
+<dds xmlns="http://www.eprosima.com">
+  <profiles>
+    <data_writer profile_name="arc_servo_default_writer" is_default_profile="true">
+      <times>
+        <heartbeat_period>
+          <sec>0</sec>
+          <nanosec>50000000</nanosec>
+        </heartbeat_period>
+      </times>
+    </data_writer>
+  </profiles>
+</dds>
