@@ -15,6 +15,7 @@ CONSOLE_SCRIPTS = ("plant_sim", "arc_controller", "trajectory", "recorder")
 def _sourced_env(**overrides):
     base = dict(os.environ)
     base.pop("ROS_DOMAIN_ID", None)  # let env.sh choose one
+    base.pop("FASTDDS_DEFAULT_PROFILES_FILE", None)  # (the caller's shell has sourced env.sh already)
     base.update(overrides)
     out = subprocess.run(
         ["bash", "-c", "source scripts/env.sh && env"],

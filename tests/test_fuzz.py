@@ -42,7 +42,7 @@ pytestmark = pytest.mark.ros
 
 KINDS = ('short', 'long', 'no_dim', 'label', 'size', 'stride', 'offset', 'nonfinite', 'absurd', 'backwards')
 FUZZED = (TOPIC_COMMAND, TOPIC_STATE, TOPIC_DESIRED)
-# Wider than the nodes' own queues (depth 10), so the fuzzer itself never drops a message.
+# Wider than the nodes' own queues (depth 10 in lockstep), so the fuzzer itself never drops a message.
 QOS_FUZZ = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 
 
@@ -269,7 +269,9 @@ def test_lockstep_fuzzed_equals_offline(ros: None, tmp_path: Path) -> None:
 
 
 def test_realtime_fuzzed_still_tracks(ros: None, tmp_path: Path) -> None:
-    """Realtime under fire (~1000 malformed messages/s): no node fails, tracking as unfuzzed."""
+    """Realtime under fire (~1000 malformed messages/s): no node fails, and the loop tracks
+    within the bounds below (a fuzzed message can push a loop sample out of a keep-last-1
+    reader before it is taken: a missed cycle, nothing worse)."""
     dur = 3.0
     nodes, ex, fuzzer = _fuzzed_graph('realtime', dur, tmp_path / 'bag', seed=2)
     plant, ctrl, traj = nodes[0], nodes[1], nodes[2]

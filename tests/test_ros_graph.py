@@ -242,6 +242,35 @@ def test_realtime_controller_skips_to_the_newest_state(ros: None) -> None:
             pub_node.destroy_node()
 
 
+@pytest.mark.parametrize('mode', ['realtime', 'lockstep'])
+def test_loop_reader_qos_follows_the_mode(ros: None, mode: str) -> None:
+    """Realtime: the loop's readers are best effort, the reference reader volatile;
+    lockstep: reliable, the reference transient-local (docs/node_graph.md, QoS)."""
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    from arc_servo.contract import TOPIC_COMMAND
+
+    nodes = [ArcControllerNode(parameter_overrides=_overrides({'mode': mode})),
+             PlantSim(parameter_overrides=_overrides({'mode': mode}))]
+    try:
+        def qos(node: Any, topic: str) -> Any:
+            infos = [i for i in node.get_subscriptions_info_by_topic(topic) if i.node_name == node.get_name()]
+            assert len(infos) == 1, (node.get_name(), topic)
+            return infos[0].qos_profile
+
+        rt = mode == 'realtime'
+        want = ReliabilityPolicy.BEST_EFFORT if rt else ReliabilityPolicy.RELIABLE
+        for node, topic in ((nodes[0], TOPIC_STATE), (nodes[1], TOPIC_COMMAND)):
+            q = qos(node, topic)
+            assert q.reliability == want, topic      # (discovery does not carry the depth: the
+        q = qos(nodes[0], TOPIC_DESIRED)              # burst test below covers keep-last 1)
+        assert q.reliability == want
+        assert q.durability == (DurabilityPolicy.VOLATILE if rt else DurabilityPolicy.TRANSIENT_LOCAL)
+    finally:
+        for n in nodes:
+            n.destroy_node()
+
+
 def test_controller_sends_nothing_before_it_knows_t0(ros: None) -> None:
     """A late joiner (respawn) that sees states before the latched start stamp computes
     nothing: its clock would stamp the command with wall time (seen as t = 1.8e9 in a bag)."""

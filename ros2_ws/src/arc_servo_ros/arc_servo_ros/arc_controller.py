@@ -24,7 +24,7 @@ between grid points). If the newest sample is older than t, it is extrapolated w
 derivatives and counted as ``desired_late``.
 
 Stale inputs (realtime): a state whose stamp is older than ``stale_timeout`` when it is
-processed (it waited in a queue: a stall, a slow link), or a reference extrapolated more
+processed (the controller or the link stalled), or a reference extrapolated more
 than ``stale_timeout`` past the newest sample (the trajectory node died or lags), is
 flagged in the diagnostics' ``stale`` field (bits STALE_STATE, STALE_DESIRED), counted,
 logged with throttling, and the law runs with ``adapt=False``: the command is still
@@ -273,6 +273,8 @@ class ArcControllerNode(Node):
             # wall time and judge every state's age wrong. (Lockstep never reads the clock
             # here, and its step 0 may arrive before the stamp: dropping it stalled the run.)
             self.before_start += 1
+            self.get_logger().warning(f'state before the start stamp: no command ({self.before_start} so far)',
+                                      throttle_duration_sec=1.0)
             return
         t_s = state[0]
         xd, extrapolated = self.refs.at(t_s, self.tol)

@@ -26,7 +26,8 @@ TOPIC_DONE = '/servo/done'
 TOPIC_PROGRESS = '/servo/plant/progress'
 TOPIC_RECORDER_PROGRESS = '/servo/recorder/progress'
 
-# Control topics, reader side: reliable, shallow (a stale sample is useless to a servo loop).
+# Lockstep loop readers and the progress topics: reliable, shallow (every lockstep sample is
+# the current one; progress is a heartbeat of its own).
 QOS_CONTROL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
 # Realtime loop readers (state at the controller, command at the plant side, reference at
@@ -53,7 +54,8 @@ QOS_REFERENCE_LIVE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_E
 QOS_PUBLISH = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
 # The reference is published ahead of time (preview): the queue must hold the whole window,
-# and a reader that matches late (or restarts) still gets the window already sent.
+# and a reliable reader that matches late (the recorder, a lockstep controller) still gets
+# the window already sent (a best-effort one, QOS_REFERENCE_LIVE, does not).
 QOS_REFERENCE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                            history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Recorder side: deep enough to ride out ~5 s of a starved recorder at 1 kHz without loss.

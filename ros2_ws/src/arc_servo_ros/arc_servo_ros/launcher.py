@@ -43,9 +43,9 @@ PLANTS = {'sim': 'arc_servo_ros.plant_sim', 'driver': 'arc_servo_ros.servo_drive
 """``--plant`` choice -> module of the plant-side node (its node name is the module's)."""
 MAX_RESTARTS = 5
 """Respawns allowed per node and run (a node that keeps dying ends the run)."""
-# Lockstep: wall seconds without a progress message (every 100 steps) before the run is
-# declared stalled instead of waiting out the whole time limit.
 LOCKSTEP_STALL = 30.0
+"""Lockstep: wall seconds without a progress message (every 100 steps) before the run is
+declared stalled, instead of waiting out the whole time limit."""
 
 
 def plant_node(plant: str) -> str:
@@ -475,6 +475,9 @@ def publish_start(delay: float, linger: float) -> int:
     from .common import QOS_LATCHED
 
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    profile = fastdds_profile()
+    if profile is not None:
+        os.environ.setdefault('FASTDDS_DEFAULT_PROFILES_FILE', str(profile))
     rclpy.init(args=['--ros-args', '--disable-rosout-logs'])
     try:
         node = rclpy.create_node('arc_servo_start')
