@@ -74,11 +74,16 @@ def test_run_records_bag(tmp_path: Path, mode: str, duration: float, prio: int) 
         assert data.message_counts['/clock'] == 3000
     else:
         # The plant ticks on a wall-clock timer: on this VM some cycles are missed, and the
-        # run reports them; but at least half must run, and nearly every state must be
-        # answered (the controller keeps the 10 newest states: a longer stall of the
-        # controller drops older ones, which are useless by then).
+        # run reports them; but at least half must run. The controller answers the newest
+        # state it holds (keep-last 1): one that falls behind skips states instead of
+        # answering them late, so not every state gets a command (a loaded CI run: 76 %).
+        # What must hold: each command answers a state the plant sent, newer than the one
+        # before, and the loop stays alive.
         assert n_state > 0.5 * duration / 1e-3
-        assert len(data['/servo/command']) >= 0.9 * n_state
+        cmd = data['/servo/command'].sorted_by('t')
+        assert np.all(np.isin(cmd['t_state'], data['/servo/state']['t']))
+        assert np.all(np.diff(cmd['t_state']) > 0)
+        assert len(cmd) >= 0.5 * n_state
         st = data['/servo/state']['t']
         assert 0.0 <= st[0] < 0.1 and st[-1] > duration - 0.1
     counts = read_with_mcap(bag)

@@ -447,9 +447,17 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
             while time.monotonic() < settle:
                 rclpy.spin_once(node, timeout_sec=0.02)
             deadline = time.monotonic() + 20.0
+            moved_rec, moved_at = state['rec'], time.monotonic()
             while state['rec'] < state['t'] - 1e-9 and time.monotonic() < deadline:
                 rclpy.spin_once(node, timeout_sec=0.05)
-            if state['rec'] < state['t'] - 1e-9:
+                if state['rec'] != moved_rec:
+                    moved_rec, moved_at = state['rec'], time.monotonic()
+                elif mode == 'realtime' and time.monotonic() - moved_at > 1.0:
+                    # Realtime loop readers are best effort: the controller may never answer
+                    # the last state (lost, or skipped), so its topics need not reach the
+                    # plant's last t; a recorder at normal pace has all the rest within 1 s.
+                    break
+            if state['rec'] < state['t'] - (0.05 if mode == 'realtime' else 1e-9):
                 print(f'warning: the recorder holds data up to t = {state["rec"]:.3f} s only '
                       f'(plant reached {state["t"]:.3f} s)', file=sys.stderr, flush=True)
         print(json.dumps({'wall_time': wall}), flush=True)
