@@ -21,6 +21,7 @@ import signal
 import subprocess
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -49,8 +50,12 @@ def runs():
     stop_all(procs)
 
 
-def kill_during_run(bag: Path, duration: float, module: str, runs: list) -> tuple[int, str, str]:
-    """Run with ``--respawn`` of the node, SIGKILL it 1.5 s into the recording, wait for the end."""
+def kill_during_run(bag: Path, duration: float, module: str, runs: list) -> tuple[dict[str, Any], Any]:
+    """Run with ``--respawn`` of the node, SIGKILL it 1.5 s into the recording, wait for the end.
+
+    Returns the run's metrics and its bag, after checking that the run ended well with
+    exactly one restart, of that node.
+    """
     node = module.rsplit('.', 1)[1]
     proc = start_run(bag, duration, '--respawn', node)
     runs.append(proc)
@@ -59,7 +64,10 @@ def kill_during_run(bag: Path, duration: float, module: str, runs: list) -> tupl
     (pid,) = node_pids(module, proc.pid)
     os.kill(pid, signal.SIGKILL)
     out, err = proc.communicate(timeout=180)
-    return proc.returncode, out, err
+    assert proc.returncode == 0, err + out
+    m = json.loads((bag / 'metrics.json').read_text())
+    assert m['restarts'] == {node: 1}
+    return m, read_bag(bag)
 
 
 @pytest.fixture
@@ -73,11 +81,7 @@ def no_leaks():
 
 def test_controller_killed_plant_goes_safe_and_respawn_recovers(tmp_path: Path, no_leaks: None, runs: list) -> None:
     bag = tmp_path / 'bag'
-    rc, out, err = kill_during_run(bag, 16.0, 'arc_servo_ros.arc_controller', runs)
-    assert rc == 0, err + out
-    m = json.loads((bag / 'metrics.json').read_text())
-    assert m['restarts'] == {'arc_controller': 1}
-    data = read_bag(bag)
+    m, data = kill_during_run(bag, 16.0, 'arc_servo_ros.arc_controller', runs)
     cmd = data[TOPIC_COMMAND].sorted_by('t')['t']
     gaps = np.diff(cmd)
     i = int(np.argmax(gaps))
@@ -116,11 +120,7 @@ def test_controller_killed_plant_goes_safe_and_respawn_recovers(tmp_path: Path, 
 
 def test_plant_killed_controller_resynchronises(tmp_path: Path, no_leaks: None, runs: list) -> None:
     bag = tmp_path / 'bag'
-    rc, out, err = kill_during_run(bag, 16.0, 'arc_servo_ros.plant_sim', runs)
-    assert rc == 0, err + out
-    m = json.loads((bag / 'metrics.json').read_text())
-    assert m['restarts'] == {'plant_sim': 1}
-    data = read_bag(bag)
+    _, data = kill_during_run(bag, 16.0, 'arc_servo_ros.plant_sim', runs)
     st = data[TOPIC_STATE].sorted_by('t')['t']
     i = int(np.argmax(np.diff(st)))
     t_gone, t_new = st[i], st[i + 1]
