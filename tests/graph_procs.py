@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from arc_servo.bag import read_bag
-from arc_servo.contract import TOPIC_STATE
+from arc_servo.bag import BagData, read_bag
+from arc_servo.contract import TOPIC_COMMAND, TOPIC_STATE
 from arc_servo.scenario import load_scenario
 
 ENV = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
@@ -83,3 +83,22 @@ def tracking_error(bag: Path, after: float, before: float = np.inf, q: float | N
     e = st['x1'][sel] - np.array([PAPER.trajectory.derivatives(tt, 0)[0] for tt in t[sel]])
     a = np.abs(e)
     return float(np.max(a) if q is None else np.quantile(a, q)), float(np.sqrt(np.mean(e * e)))
+
+
+def assert_commands_answer_states(data: BagData, min_fraction: float = 0.5) -> float:
+    """The realtime loop's invariant under keep-last-1 readers; returns the answered fraction.
+
+    A realtime controller answers the newest state it holds: one that falls behind, or that
+    gets two states in one burst (a stalled process, a serial link), skips the older state
+    instead of answering it late. So not every state gets a command (a loaded CI run: 76 %
+    with plant_sim, 78 % through the serial link; a quiet machine: 94-97 %). What must hold:
+    each command answers a state the plant sent, newer than the one before, and the loop
+    stays alive. How well it tracks is each test's own tracking bound.
+    """
+    cmd = data[TOPIC_COMMAND].sorted_by('t')
+    states = data[TOPIC_STATE]['t']
+    assert np.all(np.isin(cmd['t_state'], states)), 'a command answers a state the plant never sent'
+    assert np.all(np.diff(cmd['t_state']) > 0), 'a command answers an older state than the one before'
+    fraction = len(cmd) / len(states)
+    assert fraction >= min_fraction, fraction
+    return fraction

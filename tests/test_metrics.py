@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from arc_servo.bag import read_bag
+from arc_servo.bag import TopicSeries, read_bag
+from arc_servo.loopstats import loop_stats
 from arc_servo.metrics import (
     METRIC_KEYS,
     RunSeries,
@@ -109,3 +111,15 @@ def test_paper_envelope() -> None:
     # slowest decay (mb_min) dominates when s(0)^2 > eps/k
     assert env[1] == pytest.approx(math.sqrt(0.01 / 8 + (4 - 0.01 / 8) * math.exp(-2 * 0.25 * 8)))
     assert env[2] == pytest.approx(math.sqrt(0.01 / 8))
+
+
+def test_loop_stats_counts_states_without_a_command(run_and_bag: tuple[object, Path]) -> None:
+    """Offline, every state is answered; drop every third command and those states count."""
+    _, path = run_and_bag
+    bag = read_bag(path)
+    assert loop_stats(bag, 1e-3)['skipped_states'] == 0
+    cmd = bag['/servo/command']
+    keep = np.arange(len(cmd)) % 3 != 0
+    thinned = dataclasses.replace(bag, topics={**bag.topics, '/servo/command': TopicSeries(
+        cmd.fields, cmd.log_time_ns[keep], cmd.data[keep])})
+    assert loop_stats(thinned, 1e-3)['skipped_states'] == int(np.sum(~keep)) > 0

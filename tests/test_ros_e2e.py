@@ -19,6 +19,7 @@ from arc_servo.contract import contract  # noqa: E402
 from arc_servo.figures import FIGURE_NAMES  # noqa: E402
 from arc_servo.scenario import load_scenario  # noqa: E402
 from arc_servo.shm import clean_shm  # noqa: E402
+from graph_procs import assert_commands_answer_states  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -74,16 +75,9 @@ def test_run_records_bag(tmp_path: Path, mode: str, duration: float, prio: int) 
         assert data.message_counts['/clock'] == 3000
     else:
         # The plant ticks on a wall-clock timer: on this VM some cycles are missed, and the
-        # run reports them; but at least half must run. The controller answers the newest
-        # state it holds (keep-last 1): one that falls behind skips states instead of
-        # answering them late, so not every state gets a command (a loaded CI run: 76 %).
-        # What must hold: each command answers a state the plant sent, newer than the one
-        # before, and the loop stays alive.
+        # run reports them; but at least half must run.
         assert n_state > 0.5 * duration / 1e-3
-        cmd = data['/servo/command'].sorted_by('t')
-        assert np.all(np.isin(cmd['t_state'], data['/servo/state']['t']))
-        assert np.all(np.diff(cmd['t_state']) > 0)
-        assert len(cmd) >= 0.5 * n_state
+        assert_commands_answer_states(data)
         st = data['/servo/state']['t']
         assert 0.0 <= st[0] < 0.1 and st[-1] > duration - 0.1
     counts = read_with_mcap(bag)
@@ -103,6 +97,7 @@ def test_run_records_bag(tmp_path: Path, mode: str, duration: float, prio: int) 
         loop = metrics['loop']
         assert 0.0 <= loop['on_time_fraction'] <= 1.0
         assert loop['latency']['median'] is not None and loop['latency']['median'] > 0
+        assert loop['skipped_states'] == n_state - len(data['/servo/command'])
     for name in FIGURE_NAMES:
         assert (bag / name).is_file(), name
     # No process and no shared-memory segment outlives the run.

@@ -374,6 +374,8 @@ def loop_lines(loop: dict[str, Any]) -> list[str]:
                      f'max {ms(lat["max"])}')
         st = loop['stalls']
         lines.append(f'  stalls > {st["threshold"] * 1e3:.0f} ms: {st["count"]}, longest {ms(st["longest"])}')
+        if 'skipped_states' in loop:
+            lines.append(f'  states without a command (the controller took a newer one): {loop["skipped_states"]}')
         wd = loop.get('watchdog')
         if wd is not None:
             lines.append(f'  watchdog: {wd["trips"]} trips, {wd["safe_cycles"]} cycles ({ms(wd["safe_time"])}) '

@@ -52,8 +52,9 @@ def loop_stats(bag: BagData, period: float) -> dict[str, Any]:
         ``missed_cycles`` (cycles the plant did not run on time: Σ round(dt/T) − 1),
         ``late_commands``, ``stalls`` (count and longest dt above 2 ms) and
         ``invalid_commands``, ``watchdog`` (trips, cycles and seconds in the safe state,
-        clamped commands). Missing timing topic (offline or lockstep run): only rates
-        and gaps.
+        clamped commands), and ``skipped_states`` (states no command was computed from: a
+        realtime controller that falls behind answers only the newest state it holds).
+        Missing timing topic (offline or lockstep run): only rates, gaps and skipped states.
     """
     out: dict[str, Any] = {'rates': {}, 'longest_gap': {}, 'period': period}
     for topic in (TOPIC_STATE, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_TRUTH,
@@ -64,6 +65,9 @@ def loop_stats(bag: BagData, period: float) -> dict[str, Any]:
         span = ts[-1] - ts[0]
         out['rates'][topic] = (len(ts) - 1) / span if span > 0 else None
         out['longest_gap'][topic] = float(np.max(np.diff(ts)))
+    if TOPIC_STATE in bag.topics and TOPIC_COMMAND in bag.topics:
+        answered = np.isin(bag.topics[TOPIC_STATE]['t'], bag.topics[TOPIC_COMMAND]['t_state'])
+        out['skipped_states'] = int(np.sum(~answered))
     if TOPIC_PLANT_TIMING not in bag.topics or len(bag.topics[TOPIC_PLANT_TIMING]) < 2:
         return out
     tm = bag.topics[TOPIC_PLANT_TIMING]

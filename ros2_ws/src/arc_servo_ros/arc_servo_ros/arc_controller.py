@@ -45,7 +45,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import time
 from bisect import bisect_left
 from collections import deque
 from pathlib import Path
@@ -189,7 +188,6 @@ class ArcControllerNode(Node):
         self.no_reference = 0
         self.before_start = 0
         self.failed = 0
-        self._last_fail_log = 0.0
         self.computed = 0
         self.v_state = Validator(self, TOPIC_STATE, state_fields(self.n))
         self.v_desired = Validator(self, TOPIC_DESIRED, desired_fields(self.n))
@@ -316,11 +314,9 @@ class ArcControllerNode(Node):
             # A finite but extreme state (e.g. exp(-x1) overflowing in a regressor): no
             # command rather than a crash; the plant side holds or goes safe.
             self.failed += 1
-            now = time.monotonic()
-            if now - self._last_fail_log > 1.0:
-                self._last_fail_log = now
-                self.get_logger().error(f'control law failed at t={t_s} for state {state[1:]!r}: '
-                                        f'{type(exc).__name__}: {exc} ({self.failed} so far)')
+            self.get_logger().error(f'control law failed at t={t_s} for state {state[1:]!r}: '
+                                    f'{type(exc).__name__}: {exc} ({self.failed} so far)',
+                                    throttle_duration_sec=1.0)
             return
         t_cmd = t_s if self.mode == 'lockstep' else self.gate.now()
         self.cmd_msg.data = [t_cmd, out.u, t_s]
