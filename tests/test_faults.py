@@ -161,3 +161,24 @@ def test_stalled_processes_survive_and_are_reported(tmp_path: Path, no_leaks: No
     assert np.all(np.isfinite(data[TOPIC_STATE]['x1']))
     e_max, _ = tracking_error(bag, 2.0)          # measured 1.8e-3 (2.4e-4 once past the stalls)
     assert e_max < 5e-3, e_max
+
+
+def test_lockstep_run_with_a_stopped_controller_ends_as_stalled(tmp_path: Path, no_leaks: None,
+                                                               runs: list) -> None:
+    """SIGSTOP the controller of a lockstep run: simulated time waits for its command forever,
+    so the launcher ends the run after --stall-timeout instead of its time limit (30 + 50 s
+    per simulated second), and the stopped node still shuts down cleanly."""
+    bag = tmp_path / 'bag'
+    proc = start_run(bag, 60.0, '--mode', 'lockstep', '--stall-timeout', '2')
+    runs.append(proc)
+    wait_for_data(bag, proc)
+    (pid,) = node_pids('arc_servo_ros.arc_controller', proc.pid)
+    os.kill(pid, signal.SIGSTOP)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err + out
+    assert 'lockstep run stalled at t = ' in err and 'no progress for 2 s' in err, err
+    # the launcher woke the stopped node to take its SIGINT (not SIGKILLed after 5 s)
+    log = (bag / 'logs' / 'arc_controller.log').read_text()
+    assert log.rstrip().splitlines()[-1].endswith('stopped (exit code 0)'), log[-500:]
+    st = read_bag(bag)[TOPIC_STATE]['t']                    # the bag was closed properly
+    assert 0 < st.max() < 60.0

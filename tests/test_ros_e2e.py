@@ -126,6 +126,14 @@ def test_run_refuses_existing_bag(tmp_path: Path) -> None:
     assert 'exists' in proc.stderr
 
 
+def test_run_refuses_a_non_positive_stall_timeout(tmp_path: Path) -> None:
+    bag = tmp_path / 'bag'
+    proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'lockstep', '--bag', str(bag),
+                           '--quiet', '--stall-timeout', '0'], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1
+    assert '--stall-timeout must be > 0 s' in proc.stderr and not bag.exists()
+
+
 def test_run_reports_killed_node(tmp_path: Path) -> None:
     """A node that dies mid-run makes ``arc-servo run`` exit non-zero, naming the node."""
     import signal

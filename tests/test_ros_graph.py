@@ -298,7 +298,7 @@ def test_controller_sends_nothing_before_it_knows_t0(ros: None) -> None:
 def test_recorder_progress_ignores_a_foreign_layout(ros: None, tmp_path: Path) -> None:
     """The recorder's progress (the flow control of lockstep, the end-of-run hand-over) is
     the smallest newest t over the loop topics; a message of the right length with the
-    wrong labels is recorded but moves nothing."""
+    wrong labels is recorded but moves nothing, even as a topic's first message."""
     from arc_servo.bag import encode_multiarray
     from arc_servo.contract import (TOPIC_COMMAND, TOPIC_DIAGNOSTICS, TOPIC_TRUTH, command_fields,
                                     diagnostics_fields, state_fields, truth_fields)
@@ -314,6 +314,7 @@ def test_recorder_progress_ignores_a_foreign_layout(ros: None, tmp_path: Path) -
         rec._advance(topic, encode_multiarray(f, [t] + [0.0] * (len(f) - 1)))
 
     try:
+        feed(TOPIC_STATE, 0.05, ('t', 'x2', 'x1'))       # a foreign first message does not set the layout
         for topic in fields:
             feed(topic, 0.1)
         assert rec.state_t == 0.1
@@ -325,6 +326,17 @@ def test_recorder_progress_ignores_a_foreign_layout(ros: None, tmp_path: Path) -
         assert rec.state_t == 0.1
         feed(TOPIC_STATE, 0.5)
         assert rec.state_t == 0.5
+    finally:
+        rec.close()
+        rec.destroy_node()
+    # Without a configuration (a recorder started alone) the first usable layout is the topic's.
+    params.update(bag=str(tmp_path / 'bag2'), config_json='{}')
+    rec = Recorder(parameter_overrides=_overrides(params))
+    try:
+        feed(TOPIC_STATE, 0.05, ('t', 'x2', 'x1'))
+        for topic in fields:
+            feed(topic, 0.1)
+        assert rec.state_t == 0.05                    # the state topic's layout is now ('t', 'x2', 'x1')
     finally:
         rec.close()
         rec.destroy_node()
@@ -387,3 +399,43 @@ def test_controller_flags_stale_inputs_and_does_not_adapt(ros: None) -> None:
         assert all(a <= v <= b for v, a, b in zip(ctrl.ctrl.theta, lo, hi))
     finally:
         ctrl.destroy_node()
+
+
+def test_delayed_command_is_applied_only_when_it_reaches_the_drive(ros: None) -> None:
+    """inject.command_delay (a slow link): a command acts, and feeds the watchdog, only once
+    it has aged by the delay. After a watchdog trip the plant stays at the safe input until
+    the next command has aged: the command from before the outage is never applied again."""
+    sc = load_scenario('paper')
+    delay, watchdog, safe_u = 0.005, sc.safety.watchdog, sc.safety.safe_u
+    plant = PlantSim(parameter_overrides=_overrides({'mode': 'realtime', 'start_immediately': True,
+                                                     'inject.command_delay': delay}))
+    clock = {'t': 0.0}
+    plant.gate.now = lambda: clock['t']            # drive the node's time by hand, no executor
+    plant.on_start()
+
+    def command(u: float, t_state: float) -> None:
+        m = Float64MultiArray()
+        m.layout.dim = [MultiArrayDimension(label='t,u,t_state', size=3, stride=3)]
+        m.data = [clock['t'], u, t_state]
+        plant.on_command(m)
+
+    def tick(t: float) -> float:
+        clock['t'] = t
+        plant.on_tick()
+        return plant.plant.u
+
+    try:
+        u0 = plant.plant.u
+        command(1.0, 0.0)                          # arrives at t = 0, reaches the drive at 5 ms
+        assert [tick(k * 1e-3) for k in range(1, 5)] == [u0] * 4
+        assert tick(delay) == 1.0
+        t_trip = delay + watchdog                  # no command after it: the watchdog trips
+        assert tick(t_trip - 1e-3) == 1.0 and not plant.safe
+        assert tick(t_trip + 1e-3) == safe_u and plant.safe and plant.guard.trips == 1
+        clock['t'] = t_arr = t_trip + 2e-3
+        command(2.0, t_arr)                        # a new command, not yet at the drive
+        held = [tick(t_arr + k * 1e-3) for k in range(1, 5)]
+        assert held == [safe_u] * 4 and plant.safe
+        assert tick(t_arr + delay) == 2.0 and not plant.safe
+    finally:
+        plant.destroy_node()

@@ -274,6 +274,9 @@ def _add_run(p: argparse.ArgumentParser) -> None:
                    help='run plant and controller under SCHED_FIFO priority N (1-99; needs root)')
     p.add_argument('--domain-id', type=_domain_id, default=None, metavar='N',
                    help='ROS_DOMAIN_ID of the graph (default: a fresh one), e.g. to attach your own nodes')
+    p.add_argument('--stall-timeout', type=float, default=None, metavar='S',
+                   help='lockstep: end the run as stalled after S wall seconds without progress '
+                        '(default 30)')
     p.add_argument('--no-figures', action='store_true', help='skip the figures')
     p.add_argument('--quiet', action='store_true', help='no progress output')
 
@@ -304,7 +307,8 @@ def run_graph(args: argparse.Namespace) -> int:
         result = launch(scenario, mode=args.mode, duration=duration, bag=bag, plant=args.plant,
                         progress=not args.quiet, rt_priority=args.rt_priority,
                         node_params=parse_node_params(args.node_params), port=args.port,
-                        respawn=args.respawn, domain=args.domain_id)
+                        respawn=args.respawn, domain=args.domain_id,
+                        **({} if args.stall_timeout is None else {'stall_timeout': args.stall_timeout}))
     except LaunchError as exc:
         print(f'{PROG} run: {exc}', file=sys.stderr)
         return 1

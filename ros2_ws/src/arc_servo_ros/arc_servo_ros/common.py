@@ -330,6 +330,7 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None, *, poll
             close = getattr(node, 'close', None)
             if close is not None:
                 close()
+            node.get_logger().info(f'stopped (exit code {code})')
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()

@@ -44,8 +44,8 @@ PLANTS = {'sim': 'arc_servo_ros.plant_sim', 'driver': 'arc_servo_ros.servo_drive
 MAX_RESTARTS = 5
 """Respawns allowed per node and run (a node that keeps dying ends the run)."""
 LOCKSTEP_STALL = 30.0
-"""Lockstep: wall seconds without a progress message (every 100 steps) before the run is
-declared stalled, instead of waiting out the whole time limit."""
+"""Lockstep: default wall seconds without a progress message (every 100 steps) before the
+run is declared stalled, instead of waiting out the whole time limit (``stall_timeout``)."""
 
 
 def plant_node(plant: str) -> str:
@@ -193,7 +193,8 @@ class RunResult:
 def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 'sim',
            progress: bool = True, timeout: float = 30.0, rt_priority: int = 0,
            node_params: dict[str, dict[str, Any]] | None = None, port: str | None = None,
-           respawn: Sequence[str] = (), domain: int | None = None) -> RunResult:
+           respawn: Sequence[str] = (), domain: int | None = None,
+           stall_timeout: float = LOCKSTEP_STALL) -> RunResult:
     """Run the node graph once and record it.
 
     The ROS side of the launcher (waiting for the graph, the start stamp, progress, the end
@@ -219,6 +220,8 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
             end the run with an error.
         domain: ROS_DOMAIN_ID of the graph (default: a fresh one, different from the
             caller's), e.g. to attach your own nodes.
+        stall_timeout: Lockstep: wall seconds without progress before the run is ended as
+            stalled (a step whose command never comes holds simulated time forever).
 
     Returns:
         Where the bag is, with exit codes.
@@ -245,6 +248,8 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     if respawn and mode != 'realtime':
         raise LaunchError('--respawn works in realtime mode only (in lockstep a restarted node '
                           'cannot rejoin the simulated clock)')
+    if not stall_timeout > 0:
+        raise LaunchError(f'--stall-timeout must be > 0 s, got {stall_timeout}')
     if bag.exists():
         raise LaunchError(f'{bag} exists already; choose another --bag')
     bag.parent.mkdir(parents=True, exist_ok=True)
@@ -290,7 +295,8 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
 
         for name in modules:
             start(name)
-        mon = _start_monitor(mode, duration, timeout, progress, env, expected_endpoints(mode, plant))
+        mon = _start_monitor(mode, duration, timeout, progress, env, expected_endpoints(mode, plant),
+                             stall=stall_timeout)
         while mon.poll() is None:
             for p in list(procs.values()):
                 rc = p.popen.poll()
@@ -372,7 +378,7 @@ def _preexec(level: int | None) -> Any:
 
 
 def monitor(mode: str, duration: float, timeout: float, progress: bool,
-            endpoints: dict[str, tuple[int, int]] | None = None) -> int:
+            endpoints: dict[str, tuple[int, int]] | None = None, stall: float = LOCKSTEP_STALL) -> int:
     """The launcher's ROS side, in a process of its own (``python -m arc_servo_ros.launcher monitor``).
 
     Waits until every publisher/subscriber pair of the graph is matched, publishes the
@@ -428,9 +434,9 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
                 return 5
             if state['t'] != moved_t:
                 moved_t, moved_at = state['t'], now
-            elif mode == 'lockstep' and now - moved_at > LOCKSTEP_STALL:
+            elif mode == 'lockstep' and now - moved_at > stall:
                 # simulated time waits for every command: one that never comes stops the run
-                print(f'lockstep run stalled at t = {moved_t:.3f} s: no progress for {LOCKSTEP_STALL:.0f} s '
+                print(f'lockstep run stalled at t = {moved_t:.3f} s: no progress for {stall:g} s '
                       '(a step whose command never came; see the nodes\' logs)', flush=True)
                 return 5
             if progress and now - last_print >= 1.0:
@@ -509,6 +515,9 @@ def _stop(p: Proc, wait: float) -> int | None:
     if p.popen.poll() is not None:
         return p.popen.returncode
     p.popen.send_signal(signal.SIGINT)
+    # A stopped node (SIGSTOP, a debugger) must run to handle SIGINT: killed instead, it
+    # would leave its Fast DDS segments in /dev/shm.
+    p.popen.send_signal(signal.SIGCONT)
     try:
         return p.popen.wait(wait)
     except subprocess.TimeoutExpired:
@@ -524,9 +533,10 @@ def _say(enabled: bool, text: str, end: str = '\n') -> None:
 
 
 def _start_monitor(mode: str, duration: float, timeout: float, progress: bool, env: dict[str, str],
-                   endpoints: dict[str, tuple[int, int]] | None = None) -> subprocess.Popen[bytes]:
+                   endpoints: dict[str, tuple[int, int]] | None = None,
+                   stall: float = LOCKSTEP_STALL) -> subprocess.Popen[bytes]:
     args = [sys.executable, '-m', 'arc_servo_ros.launcher', 'monitor', mode, str(duration), str(timeout),
-            '1' if progress else '0']
+            '1' if progress else '0', str(stall)]
     if endpoints is not None:
         args.append(json.dumps(endpoints))
     return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, start_new_session=True, preexec_fn=_preexec(None))
@@ -631,8 +641,9 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
         shutil.rmtree(work, ignore_errors=True)
 
 if __name__ == '__main__':
-    if len(sys.argv) in (6, 7) and sys.argv[1] == 'monitor':
-        eps = {k: tuple(v) for k, v in json.loads(sys.argv[6]).items()} if len(sys.argv) == 7 else None
-        raise SystemExit(monitor(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5] == '1', eps))
+    if len(sys.argv) in (7, 8) and sys.argv[1] == 'monitor':
+        eps = {k: tuple(v) for k, v in json.loads(sys.argv[7]).items()} if len(sys.argv) == 8 else None
+        raise SystemExit(monitor(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5] == '1', eps,
+                                 float(sys.argv[6])))
     raise SystemExit('usage: python -m arc_servo_ros.launcher monitor MODE DURATION TIMEOUT PROGRESS(0|1) '
-                     '[ENDPOINTS_JSON]')
+                     'STALL_S [ENDPOINTS_JSON]')

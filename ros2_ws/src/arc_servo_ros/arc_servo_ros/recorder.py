@@ -34,7 +34,7 @@ from std_msgs.msg import Float64, Float64MultiArray
 
 from arc_servo.bag import CONFIG_KEY, SOURCE_KEY, BagWriter, decode_multiarray
 from arc_servo.contract import (ABSURD, CLOCK_MSGTYPE, MSGTYPE, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED,
-                                TOPIC_DIAGNOSTICS, TOPIC_PLANT_TIMING, TOPIC_STATE, TOPIC_TRUTH)
+                                TOPIC_DIAGNOSTICS, TOPIC_PLANT_TIMING, TOPIC_STATE, TOPIC_TRUTH, contract)
 from arc_servo.errors import BagError, ContractError
 
 from .common import (QOS_CONTROL, QOS_RECORD, QOS_RECORD_LATCHED, TOPIC_RECORDER_PROGRESS, Param, ParameterError,
@@ -44,6 +44,15 @@ GRAPH_KEY = 'arc_servo.graph'
 LOST_KEY = 'arc_servo.recorder_lost'
 DEFAULT_TOPICS = [TOPIC_DESIRED, TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS, TOPIC_TRUTH,
                   TOPIC_PLANT_TIMING, TOPIC_CLOCK]
+
+
+def _contract_layouts(config: dict[str, Any]) -> dict[str, tuple[str, ...]]:
+    """The contract's field lists for the plant of a run configuration ({} if it names none)."""
+    try:
+        plant = config['plant']
+        return contract(int(plant['order']), len(plant['regressors']))
+    except (KeyError, TypeError, ValueError, ContractError):
+        return {}
 
 
 class Recorder(Node):
@@ -91,7 +100,10 @@ class Recorder(Node):
             raise ParameterError(f"parameter 'progress_topics': {missing} not in 'topics'")
         self.counts = {t: 0 for t in values['topics']}
         self.newest = {t: -1.0 for t in values['progress_topics']}
-        self._labels: dict[str, Any] = {}      # the first usable layout of each progress topic
+        # The layout each progress topic must have: the contract's for the run's plant, or,
+        # without a configuration to take n and p from, the topic's first usable layout.
+        layouts = _contract_layouts(json.loads(values['config_json']))
+        self._labels: dict[str, Any] = {t: f for t, f in layouts.items() if t in self.newest}
         self.lost = {t: 0 for t in values['topics']}
         self._seq: dict[tuple[str, bytes], tuple[int, int]] = {}   # (highest seq, received)
         self.last_rx = time.monotonic()
@@ -126,10 +138,9 @@ class Recorder(Node):
         """The newest message of a progress topic arrived: publish the progress if it moved.
 
         Every message is recorded as received, malformed ones too; but only a usable t (the
-        message decodes, one value per field, the topic's first layout, t finite and within
-        ABSURD) counts, and the
-        progress of a topic never goes back: a malformed message neither crashes the node
-        nor moves (or, in lockstep, stalls) the progress.
+        message decodes, one value per field, the topic's layout, t finite and within
+        ABSURD) counts, and the progress of a topic never goes back: a malformed message
+        neither crashes the node nor moves (or, in lockstep, stalls) the progress.
         """
         try:
             labels, data = decode_multiarray(raw)
