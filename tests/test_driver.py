@@ -147,7 +147,7 @@ def test_driver_refuses_lockstep_and_needs_a_port(tmp_path: Path) -> None:
         p = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--plant', 'driver', '--duration', '1',
                             '--bag', str(tmp_path / 'b'), '--quiet', *args],
                            capture_output=True, text=True, env=ENV, timeout=60)
-        assert p.returncode == 1 and needle in p.stderr, p.stderr
+        assert p.returncode == 2 and needle in p.stderr, p.stderr     # a usage error: nothing started
 
 
 class _FakeDrive:

@@ -197,7 +197,9 @@ def test_cli_info_and_repair(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert main(['bag', 'repair', str(tmp_path / 'killed'), '--out', str(tmp_path / 'fixed')]) == 0
     assert 'recovered 150 messages' in capsys.readouterr().out
     assert main(['bag', 'info', str(tmp_path / 'fixed')]) == 0
-    assert 'status:     ok' in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert 'status:     ok' in out
+    assert 'experiment: t = 0.000 .. 0.049 s (50 states)' in out     # the states' t, not log time
     assert main(['bag', 'repair', str(tmp_path / 'fixed')]) == 0
     assert 'not damaged' in capsys.readouterr().out
 

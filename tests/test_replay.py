@@ -103,3 +103,10 @@ def test_player_loop_keeps_time_increasing(sim_bag: Path) -> None:
         sink.destroy_node()
     finally:
         rclpy.shutdown()
+
+
+def test_replay_refuses_a_start_past_the_end(sim_bag: Path) -> None:
+    """A usage error (exit 2, nothing started), not a failed replay (exit 1)."""
+    proc = _replay(str(sim_bag), '--mode', 'lockstep', '--start', '5')
+    assert proc.returncode == 2, proc.stderr
+    assert '--start 5 s: the recording ends at t = 1.999 s' in proc.stderr

@@ -122,7 +122,7 @@ def test_run_refuses_existing_bag(tmp_path: Path) -> None:
     bag.mkdir()
     proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--bag', str(bag), '--quiet'],
                           capture_output=True, text=True, timeout=60)
-    assert proc.returncode != 0
+    assert proc.returncode == 2
     assert 'exists' in proc.stderr
 
 
@@ -130,7 +130,7 @@ def test_run_refuses_a_non_positive_stall_timeout(tmp_path: Path) -> None:
     bag = tmp_path / 'bag'
     proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'lockstep', '--bag', str(bag),
                            '--quiet', '--stall-timeout', '0'], capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 1
+    assert proc.returncode == 2
     assert '--stall-timeout must be > 0 s' in proc.stderr and not bag.exists()
 
 
@@ -197,3 +197,63 @@ def test_injected_stall_is_survived_and_reported(tmp_path: Path) -> None:
     # wait); afterwards the loop recovers: nothing runs away.
     assert m['e_max_abs'] is not None and m['e_max_abs'] < 0.1
     assert m['s_max_abs_window'] < 5.0
+
+
+def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    return subprocess.run([sys.executable, '-m', 'arc_servo.cli', *args], capture_output=True, text=True,
+                          env=env, timeout=timeout)
+
+
+def test_nodes_started_one_by_one_as_in_the_readme(tmp_path: Path) -> None:
+    """The README's manual procedure: a params file, the four installed console scripts,
+    ``arc-servo start``, SIGINT after plant_sim's "done" (the recorder last): a full bag."""
+    import signal
+    import time
+
+    bag, params = tmp_path / 'bag', tmp_path / 'params.yaml'
+    made = _cli('params', '--scenario', 'paper', '--mode', 'realtime', '--duration', '3', '--bag', str(bag),
+                '--out', str(params))
+    assert made.returncode == 0, made.stderr
+    lib = Path(__file__).resolve().parents[1] / 'ros2_ws' / 'install' / 'arc_servo_ros' / 'lib' / 'arc_servo_ros'
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    nodes: dict[str, subprocess.Popen[bytes]] = {}
+    logs = {name: tmp_path / f'{name}.log' for name in ('recorder', 'plant_sim', 'arc_controller', 'trajectory')}
+    try:
+        for name, log in logs.items():
+            with open(log, 'wb') as fh:
+                nodes[name] = subprocess.Popen([str(lib / name), '--ros-args', '--params-file', str(params)],
+                                               stdout=fh, stderr=subprocess.STDOUT, env=env)
+        started = _cli('start', '--expect', '3')         # the recorder needs no start stamp
+        assert started.returncode == 0, started.stderr
+        assert '3 node(s) subscribed' in started.stdout
+        deadline = time.monotonic() + 60
+        while 'done after' not in logs['plant_sim'].read_text():
+            assert time.monotonic() < deadline and all(p.poll() is None for p in nodes.values()), \
+                {n: log.read_text()[-300:] for n, log in logs.items()}
+            time.sleep(0.1)
+        for name in ('plant_sim', 'arc_controller', 'trajectory', 'recorder'):     # the recorder last
+            nodes[name].send_signal(signal.SIGINT)
+            assert nodes[name].wait(30) == 0, logs[name].read_text()[-500:]
+            assert logs[name].read_text().rstrip().endswith('stopped (exit code 0)'), name
+    finally:
+        for p in nodes.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    data = read_bag(bag)
+    n_state = len(data['/servo/state'])
+    assert n_state > 0.5 * 3000
+    assert_commands_answer_states(data)
+    expected_cfg = load_scenario('paper').to_dict()
+    expected_cfg['run']['duration'] = 3.0
+    assert json.loads(data.custom_data[CONFIG_KEY]) == expected_cfg
+    assert clean_shm().removed == 0
+
+
+def test_start_without_listeners_fails() -> None:
+    """Nobody on the domain: ``arc-servo start`` says so and exits 1 instead of printing a count."""
+    quick = _cli('start', '--wait', '0.1')
+    assert quick.returncode == 1 and 'no node got it' in quick.stderr, quick.stderr
+    waited = _cli('start', '--expect', '2', '--timeout', '1')
+    assert waited.returncode == 1 and 'only 0 of 2 node(s) listened within 1 s' in waited.stderr, waited.stderr

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 from dataclasses import dataclass
@@ -25,7 +26,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import yaml
 
-from .errors import ArcServoError, ScenarioError
+from .errors import ArcServoError, BagError, ContractError, ScenarioError
 from .robust import ROBUST_KINDS
 
 PROG = 'arc-servo'
@@ -193,7 +194,6 @@ def run_simulate(args: argparse.Namespace) -> int:
     Raises:
         ArcServoError: Invalid scenario or override, output bag exists, writing fails.
     """
-    from .errors import BagError  # noqa: PLC0415
     from .metrics import metrics_from_result  # noqa: PLC0415
     from .scenario import load_scenario  # noqa: PLC0415
     from .simbag import write_result_bag  # noqa: PLC0415
@@ -292,7 +292,7 @@ def run_graph(args: argparse.Namespace) -> int:
     from .shm import clean_shm  # noqa: PLC0415
 
     try:
-        from arc_servo_ros.launcher import LaunchError, launch  # noqa: PLC0415
+        from arc_servo_ros.launcher import LaunchError, UsageError, launch  # noqa: PLC0415
     except ImportError as exc:
         print(f'{PROG} run: the ROS workspace is not available ({exc}); '
               'run `source scripts/env.sh` (after scripts/setup.sh) first', file=sys.stderr)
@@ -309,7 +309,10 @@ def run_graph(args: argparse.Namespace) -> int:
                         node_params=parse_node_params(args.node_params), port=args.port,
                         respawn=args.respawn, domain=args.domain_id,
                         **({} if args.stall_timeout is None else {'stall_timeout': args.stall_timeout}))
-    except LaunchError as exc:
+    except UsageError as exc:          # nothing started
+        print(f'{PROG} run: {exc}', file=sys.stderr)
+        return 2
+    except LaunchError as exc:         # a node died, or the run did not finish
         print(f'{PROG} run: {exc}', file=sys.stderr)
         return 1
     finally:
@@ -425,6 +428,12 @@ def _add_start(p: argparse.ArgumentParser) -> None:
     p.add_argument('--delay', type=float, default=0.5, metavar='S', help='t = 0 this many seconds from now')
     p.add_argument('--wait', type=float, default=2.0, metavar='S',
                    help='seconds to keep the latched stamp available to late joiners')
+    p.add_argument('--expect', type=int, default=0, metavar='N',
+                   help='publish only once N nodes listen (3 in the graph: plant_sim or the driver, '
+                        'arc_controller, trajectory; the recorder needs no stamp); exit 1 if they do '
+                        'not within --timeout')
+    p.add_argument('--timeout', type=float, default=30.0, metavar='S',
+                   help='seconds to wait for --expect nodes (default 30)')
 
 
 def run_start(args: argparse.Namespace) -> int:
@@ -434,8 +443,18 @@ def run_start(args: argparse.Namespace) -> int:
     except ImportError as exc:
         print(f'{PROG} start: the ROS workspace is not available ({exc}); source scripts/env.sh', file=sys.stderr)
         return 2
-    n = publish_start(args.delay, args.wait)
-    print(f'start stamp published; {n} node(s) subscribed to /servo/start')
+    if args.expect < 0 or not args.timeout > 0 or args.delay < 0 or args.wait < 0:
+        print(f'{PROG} start: --expect, --delay and --wait must be >= 0, --timeout > 0', file=sys.stderr)
+        return 2
+    domain = os.environ.get('ROS_DOMAIN_ID', '0')
+    n = publish_start(args.delay, args.wait, args.expect, args.timeout)
+    if n < max(args.expect, 1):
+        what = (f'only {n} of {args.expect} node(s) listened within {args.timeout:g} s: nothing published'
+                if n < args.expect else 'no node got it')
+        print(f'{PROG} start: {what} (ROS_DOMAIN_ID={domain}; are the nodes running, on this domain?)',
+              file=sys.stderr)
+        return 1
+    print(f'start stamp published on ROS_DOMAIN_ID={domain}; {n} node(s) subscribed to /servo/start')
     return 0
 
 
@@ -521,7 +540,7 @@ def run_replay(args: argparse.Namespace) -> int:
     from .shm import clean_shm  # noqa: PLC0415
 
     try:
-        from arc_servo_ros.launcher import LaunchError, replay  # noqa: PLC0415
+        from arc_servo_ros.launcher import LaunchError, UsageError, replay  # noqa: PLC0415
     except ImportError as exc:
         print(f'{PROG} replay: the ROS workspace is not available ({exc}); source scripts/env.sh', file=sys.stderr)
         return 2
@@ -529,7 +548,10 @@ def run_replay(args: argparse.Namespace) -> int:
         report = replay(args.bag, mode=args.mode, rate=args.rate, loop=args.loop, start_offset=args.start,
                         clock=args.clock, check=args.check, remaps=args.remap,
                         controller=not args.no_controller, progress=not args.quiet, domain=args.domain_id)
-    except LaunchError as exc:
+    except UsageError as exc:          # nothing started
+        print(f'{PROG} replay: {exc}', file=sys.stderr)
+        return 2
+    except LaunchError as exc:         # a node died, or the run did not finish
         print(f'{PROG} replay: {exc}', file=sys.stderr)
         return 1
     finally:
@@ -572,11 +594,22 @@ def run_bag(args: argparse.Namespace) -> int:
     Raises:
         BagError: No bag folder, no MCAP file, nothing recoverable, ``--out`` exists.
     """
-    from .repair import bag_info, repair_bag  # noqa: PLC0415
+    from .bag import read_bag  # noqa: PLC0415
+    from .contract import TOPIC_STATE  # noqa: PLC0415
+    from .repair import TopicInfo, bag_info, repair_bag  # noqa: PLC0415
 
     if args.action == 'info':
         info = bag_info(args.bag)
-        print('\n'.join(info.lines()))
+        lines = info.lines()
+        if info.ok and info.topics.get(TOPIC_STATE, TopicInfo('', 0)).count:
+            # the experiment's own time base (t), which in lockstep runs faster than the wall clock
+            try:
+                t = read_bag(args.bag, topics=[TOPIC_STATE])[TOPIC_STATE]['t']
+            except (BagError, ContractError) as exc:
+                lines.insert(4, f'experiment: unknown ({TOPIC_STATE} not readable: {exc})')
+            else:
+                lines.insert(4, f'experiment: t = {t.min():.3f} .. {t.max():.3f} s ({len(t)} states)')
+        print('\n'.join(lines))
         return 0 if info.ok else 1
     print('\n'.join(repair_bag(args.bag, out=args.out).lines()))
     return 0

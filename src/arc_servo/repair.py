@@ -130,7 +130,7 @@ class BagInfo:
         if not self.ok:
             out.append(f'recoverable: {total} messages; {self.lost_bytes} bytes lost '
                        '(repair with `arc-servo bag repair DIR`)')
-        out.append(f'duration:   {self.duration:.3f} s')
+        out.append(f'duration:   {self.duration:.3f} s (log time: the wall clock while recording)')
         if self.start_ns is not None and self.end_ns is not None:
             out.append(f'start/end:  {self.start_ns / 1e9:.6f} / {self.end_ns / 1e9:.6f} s')
         out.append(f'messages:   {total}')

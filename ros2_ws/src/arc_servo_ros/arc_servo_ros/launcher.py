@@ -57,6 +57,10 @@ class LaunchError(Exception):
     """The graph could not be started or a node died; the message names the node."""
 
 
+class UsageError(LaunchError):
+    """The arguments cannot make a run (nothing was started); the message says which."""
+
+
 def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source: str,
                     extra: dict[str, Any] | None = None, plant: str = 'sim',
                     port: str | None = None) -> dict[str, dict[str, Any]]:
@@ -227,31 +231,32 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         Where the bag is, with exit codes.
 
     Raises:
+        UsageError: The arguments cannot make a run (before anything starts).
         LaunchError: A node died, discovery timed out, a node did not stop, or the
             realtime priority could not be set.
     """
     if plant not in PLANTS:
-        raise LaunchError(f'unknown plant {plant!r}; choose from {", ".join(PLANTS)}')
+        raise UsageError(f'unknown plant {plant!r}; choose from {", ".join(PLANTS)}')
     if plant == 'driver' and mode != 'realtime':
-        raise LaunchError('--plant driver runs in realtime mode only (a drive does not follow simulated time)')
+        raise UsageError('--plant driver runs in realtime mode only (a drive does not follow simulated time)')
     if plant == 'driver' and not port:
-        raise LaunchError('--plant driver needs --port (the drive\'s serial device, e.g. the link of '
+        raise UsageError('--plant driver needs --port (the drive\'s serial device, e.g. the link of '
                           '`arc-servo device`)')
     pnode = plant_node(plant)
     names = (pnode, 'arc_controller', 'trajectory', 'recorder')
     bad = sorted(set(respawn) - set(names))
     if bad:
-        raise LaunchError(f'--respawn: unknown node {bad[0]!r}; nodes: {", ".join(names)}')
+        raise UsageError(f'--respawn: unknown node {bad[0]!r}; nodes: {", ".join(names)}')
     if 'recorder' in respawn:
-        raise LaunchError('--respawn recorder: a new recorder cannot continue the bag; repair it '
+        raise UsageError('--respawn recorder: a new recorder cannot continue the bag; repair it '
                           'with `arc-servo bag repair` after the run')
     if respawn and mode != 'realtime':
-        raise LaunchError('--respawn works in realtime mode only (in lockstep a restarted node '
+        raise UsageError('--respawn works in realtime mode only (in lockstep a restarted node '
                           'cannot rejoin the simulated clock)')
     if not stall_timeout > 0:
-        raise LaunchError(f'--stall-timeout must be > 0 s, got {stall_timeout}')
+        raise UsageError(f'--stall-timeout must be > 0 s, got {stall_timeout}')
     if bag.exists():
-        raise LaunchError(f'{bag} exists already; choose another --bag')
+        raise UsageError(f'{bag} exists already; choose another --bag')
     bag.parent.mkdir(parents=True, exist_ok=True)
     domain = fresh_domain_id() if domain is None else domain
     env = graph_env(domain)
@@ -261,7 +266,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
                              plant=plant, port=port)
     for node, extra in (node_params or {}).items():
         if node not in params:
-            raise LaunchError(f'--param: unknown node {node!r}; nodes: {", ".join(params)}')
+            raise UsageError(f'--param: unknown node {node!r}; nodes: {", ".join(params)}')
         params[node].update(extra)
     work = Path(tempfile.mkdtemp(prefix='arc_servo_run_'))
     params_file = work / 'params.yaml'
@@ -473,15 +478,19 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
         rclpy.shutdown()
 
 
-def publish_start(delay: float, linger: float) -> int:
+def publish_start(delay: float, linger: float, expect: int = 0, timeout: float = 30.0) -> int:
     """Publish the latched start stamp from a short-lived node (``arc-servo start``).
 
     Args:
-        delay: t = 0 lies this many seconds after now.
+        delay: t = 0 lies this many seconds after now (counted from the publish).
         linger: Seconds to keep the node alive so late joiners get the latched stamp.
+        expect: Publish only once this many nodes subscribe to /servo/start (discovery
+            here can take 2–3 s); 0: after 1 s of discovery, whoever is there.
+        timeout: Seconds to wait for ``expect`` subscribers.
 
     Returns:
-        How many subscribers /servo/start had.
+        How many subscribers /servo/start had; fewer than ``expect`` (nothing published)
+        after ``timeout``.
     """
     import rclpy
     from std_msgs.msg import Int64
@@ -496,14 +505,16 @@ def publish_start(delay: float, linger: float) -> int:
     try:
         node = rclpy.create_node('arc_servo_start')
         pub = node.create_publisher(Int64, TOPIC_START, QOS_LATCHED)
-        end = time.monotonic() + 1.0
-        while time.monotonic() < end:      # let discovery find the nodes first
-            rclpy.spin_once(node, timeout_sec=0.05)
-        pub.publish(Int64(data=node.get_clock().now().nanoseconds + int(delay * 1e9)))
-        end = time.monotonic() + linger
-        while time.monotonic() < end:
-            rclpy.spin_once(node, timeout_sec=0.05)
+        end = time.monotonic() + (timeout if expect > 0 else 1.0)
+        while time.monotonic() < end and not 0 < expect <= pub.get_subscription_count():
+            rclpy.spin_once(node, timeout_sec=0.05)     # let discovery find the nodes first
         count = pub.get_subscription_count()
+        if count >= expect:
+            pub.publish(Int64(data=node.get_clock().now().nanoseconds + int(delay * 1e9)))
+            end = time.monotonic() + linger
+            while time.monotonic() < end:
+                rclpy.spin_once(node, timeout_sec=0.05)
+            count = pub.get_subscription_count()
         node.destroy_node()
     finally:
         rclpy.shutdown()
@@ -567,6 +578,7 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
         The player's report (states sent, commands, ``max_abs_u_diff`` …).
 
     Raises:
+        UsageError: The bag cannot be replayed, or ``start_offset`` lies past its end.
         LaunchError: A node died, discovery or the run timed out.
     """
     from arc_servo.bag import read_bag
@@ -574,13 +586,13 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
 
     data = read_bag(bag)
     if data.config is None:
-        raise LaunchError(f'{bag}: no configuration in custom_data, cannot configure the controller')
+        raise UsageError(f'{bag}: no configuration in custom_data, cannot configure the controller')
     sc = load_scenario(data.config)
     st = data[TOPIC_STATE]['t']
     if not len(st):
-        raise LaunchError(f'{bag}: no /servo/state in the bag, nothing to replay')
+        raise UsageError(f'{bag}: no /servo/state in the bag, nothing to replay')
     if start_offset >= st.max():
-        raise LaunchError(f'--start {start_offset:g} s: the recording ends at t = {st.max():.3f} s')
+        raise UsageError(f'--start {start_offset:g} s: the recording ends at t = {st.max():.3f} s')
     duration = float(st.max() - max(st.min(), start_offset))
     domain = fresh_domain_id() if domain is None else domain
     env = graph_env(domain)
