@@ -300,8 +300,8 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
 
         for name in modules:
             start(name)
-        mon = _start_monitor(mode, duration, timeout, progress, env, expected_endpoints(mode, plant),
-                             stall=stall_timeout)
+        mon = _start_monitor(env, mode=mode, duration=duration, timeout=timeout, progress=progress,
+                             endpoints=expected_endpoints(mode, plant), stall=stall_timeout)
         while mon.poll() is None:
             for p in list(procs.values()):
                 rc = p.popen.poll()
@@ -383,12 +383,26 @@ def _preexec(level: int | None) -> Any:
 
 
 def monitor(mode: str, duration: float, timeout: float, progress: bool,
-            endpoints: dict[str, tuple[int, int]] | None = None, stall: float = LOCKSTEP_STALL) -> int:
+            endpoints: dict[str, tuple[int, int]] | None = None, stall: float = LOCKSTEP_STALL,
+            t_end: float | None = None, wall_limit: float | None = None, label: str = 'run') -> int:
     """The launcher's ROS side, in a process of its own (``python -m arc_servo_ros.launcher monitor``).
 
     Waits until every publisher/subscriber pair of the graph is matched, publishes the
     latched start stamp, shows progress, and returns when plant_sim reports the end of the
     run. Prints ``{"wall_time": …}`` on stdout, or an error message.
+
+    Args:
+        mode: ``realtime`` or ``lockstep``.
+        duration: Experiment seconds the run covers.
+        timeout: Seconds allowed for discovery.
+        progress: Print progress to stderr.
+        endpoints: Topic -> (publishers, subscribers) to wait for (default: the run's graph).
+        stall: Lockstep: wall seconds without progress before the run is ended as stalled.
+        t_end: The experiment t at which the run ends, shown with the progress t (default
+            ``duration``; a replay from ``--start`` ends later).
+        wall_limit: Wall seconds allowed for the run (default: ``duration`` + 15 s in
+            realtime, 30 s + 50 per experiment second in lockstep).
+        label: Prefix of the progress lines (``run``, ``replay``).
 
     Returns:
         0 on success, 4 if discovery timed out, 5 if the run did not finish in time.
@@ -402,7 +416,8 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
     node = rclpy.create_node('arc_servo_launcher')
     try:
         start_pub = node.create_publisher(Int64, TOPIC_START, QOS_LATCHED)
-        state = {'done': False, 't': 0.0, 'rec': -1.0}
+        t_end = duration if t_end is None else t_end
+        state = {'done': False, 't': t_end - duration, 'rec': -1.0}    # t: the newest progress
         node.create_subscription(Int64, TOPIC_DONE, lambda m: state.update(done=True), QOS_LATCHED)
         node.create_subscription(Float64, TOPIC_PROGRESS, lambda m: state.update(t=m.data), QOS_CONTROL)
         node.create_subscription(Float64, TOPIC_RECORDER_PROGRESS, lambda m: state.update(rec=m.data),
@@ -426,9 +441,10 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
         t0 = node.get_clock().now().nanoseconds + (int(0.3e9) if mode == 'realtime' else 0)
         start_pub.publish(Int64(data=t0))
         domain = os.environ.get('ROS_DOMAIN_ID')
-        _say(progress, f'[run] graph matched on ROS_DOMAIN_ID={domain}; t = 0 ({mode}, {duration:g} s)')
+        _say(progress, f'[{label}] graph matched on ROS_DOMAIN_ID={domain}; t = 0 ({mode}, {duration:g} s)')
         t_start = time.monotonic()
-        limit = duration + 15.0 if mode == 'realtime' else 30.0 + 50.0 * duration
+        limit = wall_limit if wall_limit is not None else (
+            duration + 15.0 if mode == 'realtime' else 30.0 + 50.0 * duration)
         last_print = 0.0
         moved_t, moved_at = state['t'], t_start
         while not state['done']:
@@ -446,7 +462,7 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
                 return 5
             if progress and now - last_print >= 1.0:
                 last_print = now
-                _say(progress, f'[run] t = {state["t"]:6.2f} / {duration:g} s   '
+                _say(progress, f'[{label}] t = {state["t"]:6.2f} / {t_end:.2f} s   '
                                f'(wall {now - t_start:5.1f} s)', end='\r')
         wall = time.monotonic() - t_start
         _say(progress, '')
@@ -543,13 +559,9 @@ def _say(enabled: bool, text: str, end: str = '\n') -> None:
 
 
 
-def _start_monitor(mode: str, duration: float, timeout: float, progress: bool, env: dict[str, str],
-                   endpoints: dict[str, tuple[int, int]] | None = None,
-                   stall: float = LOCKSTEP_STALL) -> subprocess.Popen[bytes]:
-    args = [sys.executable, '-m', 'arc_servo_ros.launcher', 'monitor', mode, str(duration), str(timeout),
-            '1' if progress else '0', str(stall)]
-    if endpoints is not None:
-        args.append(json.dumps(endpoints))
+def _start_monitor(env: dict[str, str], **kwargs: Any) -> subprocess.Popen[bytes]:
+    """:func:`monitor` in a process of its own, with ``kwargs`` as its arguments."""
+    args = [sys.executable, '-m', 'arc_servo_ros.launcher', 'monitor', json.dumps(kwargs)]
     return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, start_new_session=True, preexec_fn=_preexec(None))
 
 
@@ -626,8 +638,11 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
             endpoints[state_topic] = (1, 1)          # somebody must listen before t = 0
             _say(progress, f'[replay] ROS_DOMAIN_ID={domain}: waiting up to {timeout:g} s for your '
                            f'controller to subscribe to {state_topic}')
-        mon = _start_monitor(mode, duration / rate if mode == 'realtime' else duration, timeout, progress,
-                             env, endpoints)
+        # progress in the bag's own t (from --start to the recording's end); the time
+        # limit in wall seconds of playback
+        mon = _start_monitor(env, mode=mode, duration=duration, timeout=timeout, progress=progress,
+                             endpoints=endpoints, t_end=float(st.max()), label='replay',
+                             wall_limit=(duration / rate + 15.0) if mode == 'realtime' else None)
         while mon.poll() is None:
             for p in procs.values():
                 rc = p.popen.poll()
@@ -653,9 +668,10 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
         shutil.rmtree(work, ignore_errors=True)
 
 if __name__ == '__main__':
-    if len(sys.argv) in (7, 8) and sys.argv[1] == 'monitor':
-        eps = {k: tuple(v) for k, v in json.loads(sys.argv[7]).items()} if len(sys.argv) == 8 else None
-        raise SystemExit(monitor(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5] == '1', eps,
-                                 float(sys.argv[6])))
-    raise SystemExit('usage: python -m arc_servo_ros.launcher monitor MODE DURATION TIMEOUT PROGRESS(0|1) '
-                     'STALL_S [ENDPOINTS_JSON]')
+    if len(sys.argv) == 3 and sys.argv[1] == 'monitor':
+        kw = json.loads(sys.argv[2])
+        if kw.get('endpoints') is not None:
+            kw['endpoints'] = {k: tuple(v) for k, v in kw['endpoints'].items()}
+        raise SystemExit(monitor(**kw))
+    raise SystemExit('usage: python -m arc_servo_ros.launcher monitor \'{"mode": …, "duration": …, '
+                     '"timeout": …, "progress": …}\' (the arguments of monitor() as JSON)')
