@@ -53,10 +53,11 @@ QOS_REFERENCE_LIVE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_E
 # does not help if the writer has already overwritten the sample).
 QOS_PUBLISH = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
-# The reference is published ahead of time (preview): the queue must hold the whole window,
-# and a reliable reader that matches late (the recorder, a lockstep controller) still gets
-# the window already sent (a best-effort one, QOS_REFERENCE_LIVE, does not).
-QOS_REFERENCE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+# The reference is published ahead of time (preview, up to 0.3 s): the queue must hold the
+# whole window plus what a reliable reader (the recorder) has not acknowledged yet, and a
+# reliable reader that matches late (the recorder, a lockstep controller) still gets the
+# window already sent (a best-effort one, QOS_REFERENCE_LIVE, does not).
+QOS_REFERENCE = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE,
                            history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Recorder side: deep enough to ride out ~5 s of a starved recorder at 1 kHz without loss.
 QOS_RECORD = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,

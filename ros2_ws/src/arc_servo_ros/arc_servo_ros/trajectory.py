@@ -32,11 +32,14 @@ def trajectory_params() -> list[Param]:
     """Declarations of the trajectory's own parameters (paper's sum of sines by default)."""
     return [
         Param('order', 2, 'plant order n: derivatives published up to y_d^(n)', 1, 10),
-        # 0.1 s: a trajectory process starved for 170 ms under CPU load left the controller
-        # without a reference with 20 ms of preview (the watchdog went safe); the samples
-        # are known in advance, and a longer preview costs no latency.
-        Param('preview', 0.1, 'how far ahead of time samples are published (s); the controller '
-              'keeps 2000 samples and the topic 1000, so at most 0.3 s', 0.0, 0.3),
+        # 0.3 s: with 20 ms a trajectory process starved for 170 ms left the controller
+        # without a reference; with 100 ms a controller under CPU load that took its events
+        # ~150 ms late (the keep-last-1 state is always the newest, the reference is not)
+        # found no reference for 1 s (|e| up to 5). The samples are known in advance, and a
+        # longer preview costs no latency.
+        Param('preview', 0.3, 'how far ahead of time samples are published (s); the controller '
+              'reader holds 1000 samples, which must cover preview plus any backlog, so at '
+              'most 0.3 s', 0.0, 0.3),
         Param('publish_period', 0.01, 'realtime: seconds between bursts of samples (<= preview/2)', 1e-4, 1.0),
         Param('trajectory.type', 'sines', 'sines | constant | smooth_square', choices=TRAJECTORY_TYPES),
         Param('trajectory.amplitudes', [0.5, 0.5, 0.5, 0.5], 'sines: amplitudes'),
