@@ -94,6 +94,13 @@ def assert_commands_answer_states(data: BagData, min_fraction: float = 0.5) -> f
     with plant_sim, 78 % through the serial link; a quiet machine: 94-97 %). What must hold:
     each command answers a state the plant sent, newer than the one before, and the loop
     stays alive. How well it tracks is each test's own tracking bound.
+
+    Args:
+        data: The run's bag.
+        min_fraction: Commands per state at least (the loop is alive).
+
+    Returns:
+        Commands per state.
     """
     cmd = data[TOPIC_COMMAND].sorted_by('t')
     states = data[TOPIC_STATE]['t']

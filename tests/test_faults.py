@@ -182,3 +182,6 @@ def test_lockstep_run_with_a_stopped_controller_ends_as_stalled(tmp_path: Path, 
     assert log.rstrip().splitlines()[-1].endswith('stopped (exit code 0)'), log[-500:]
     st = read_bag(bag)[TOPIC_STATE]['t']                    # the bag was closed properly
     assert 0 < st.max() < 60.0
+    # it stalled where the controller stopped: at the last state (progress comes every 0.1 s)
+    t_stall = float(err.split('stalled at t = ')[1].split()[0])
+    assert st.max() - 0.15 < t_stall <= st.max(), (t_stall, st.max())

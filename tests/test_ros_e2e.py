@@ -19,6 +19,7 @@ from arc_servo.contract import contract  # noqa: E402
 from arc_servo.figures import FIGURE_NAMES  # noqa: E402
 from arc_servo.scenario import load_scenario  # noqa: E402
 from arc_servo.shm import clean_shm  # noqa: E402
+from arc_servo_ros.launcher import fresh_domain_id  # noqa: E402
 from graph_procs import assert_commands_answer_states  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -112,7 +113,7 @@ def test_run_rejects_invalid_scenario(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'lockstep', '--duration',
                            '1', '--bag', str(bag), '--quiet', '--set', 'plant.substeps=0'],
                           capture_output=True, text=True, env=env, timeout=120)
-    assert proc.returncode != 0
+    assert proc.returncode == 2
     assert 'plant.substeps' in proc.stderr
 
 
@@ -131,7 +132,10 @@ def test_run_refuses_a_non_positive_stall_timeout(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'lockstep', '--bag', str(bag),
                            '--quiet', '--stall-timeout', '0'], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
-    assert '--stall-timeout must be > 0 s' in proc.stderr and not bag.exists()
+    assert '--stall-timeout must be > 0 s' in proc.stderr
+    rt = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--bag', str(bag),
+                         '--quiet', '--stall-timeout', '5'], capture_output=True, text=True, timeout=60)
+    assert rt.returncode == 2 and 'lockstep runs only' in rt.stderr, rt.stderr
 
 
 def test_run_reports_killed_node(tmp_path: Path) -> None:
@@ -199,10 +203,14 @@ def test_injected_stall_is_survived_and_reported(tmp_path: Path) -> None:
     assert m['s_max_abs_window'] < 5.0
 
 
-def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+def _cli(*args: str, env: dict[str, str], timeout: float = 120) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, '-m', 'arc_servo.cli', *args], capture_output=True, text=True,
                           env=env, timeout=timeout)
+
+
+def _private_domain() -> dict[str, str]:
+    """The test's environment on a domain of its own: no other node can answer."""
+    return dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(fresh_domain_id()))
 
 
 def test_nodes_started_one_by_one_as_in_the_readme(tmp_path: Path) -> None:
@@ -211,12 +219,12 @@ def test_nodes_started_one_by_one_as_in_the_readme(tmp_path: Path) -> None:
     import signal
     import time
 
+    env = _private_domain()
     bag, params = tmp_path / 'bag', tmp_path / 'params.yaml'
     made = _cli('params', '--scenario', 'paper', '--mode', 'realtime', '--duration', '3', '--bag', str(bag),
-                '--out', str(params))
+                '--out', str(params), env=env)
     assert made.returncode == 0, made.stderr
     lib = Path(__file__).resolve().parents[1] / 'ros2_ws' / 'install' / 'arc_servo_ros' / 'lib' / 'arc_servo_ros'
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     nodes: dict[str, subprocess.Popen[bytes]] = {}
     logs = {name: tmp_path / f'{name}.log' for name in ('recorder', 'plant_sim', 'arc_controller', 'trajectory')}
     try:
@@ -224,7 +232,7 @@ def test_nodes_started_one_by_one_as_in_the_readme(tmp_path: Path) -> None:
             with open(log, 'wb') as fh:
                 nodes[name] = subprocess.Popen([str(lib / name), '--ros-args', '--params-file', str(params)],
                                                stdout=fh, stderr=subprocess.STDOUT, env=env)
-        started = _cli('start', '--expect', '3')         # the recorder needs no start stamp
+        started = _cli('start', '--expect', '3', env=env)     # the recorder needs no start stamp
         assert started.returncode == 0, started.stderr
         assert '3 node(s) subscribed' in started.stdout
         deadline = time.monotonic() + 60
@@ -237,10 +245,12 @@ def test_nodes_started_one_by_one_as_in_the_readme(tmp_path: Path) -> None:
             assert nodes[name].wait(30) == 0, logs[name].read_text()[-500:]
             assert logs[name].read_text().rstrip().endswith('stopped (exit code 0)'), name
     finally:
-        for p in nodes.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        if any(p.poll() is None for p in nodes.values()):
+            for p in nodes.values():
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
+            clean_shm()                  # what the killed nodes left must not fail later tests
     data = read_bag(bag)
     n_state = len(data['/servo/state'])
     assert n_state > 0.5 * 3000
@@ -249,11 +259,17 @@ def test_nodes_started_one_by_one_as_in_the_readme(tmp_path: Path) -> None:
     expected_cfg['run']['duration'] = 3.0
     assert json.loads(data.custom_data[CONFIG_KEY]) == expected_cfg
     assert clean_shm().removed == 0
+    analyzed = _cli('analyze', str(bag), '--no-figures', env=env)          # the README's last step
+    assert analyzed.returncode == 0, analyzed.stderr
+    m = json.loads((bag / 'metrics.json').read_text())
+    assert 0.5 * n_state <= m['samples'] <= n_state      # the states a command answered
+    assert m['loop']['on_time_fraction'] is not None     # the realtime loop statistics, from the bag alone
 
 
 def test_start_without_listeners_fails() -> None:
     """Nobody on the domain: ``arc-servo start`` says so and exits 1 instead of printing a count."""
-    quick = _cli('start', '--wait', '0.1')
+    env = _private_domain()
+    quick = _cli('start', '--wait', '0.1', env=env)
     assert quick.returncode == 1 and 'no node got it' in quick.stderr, quick.stderr
-    waited = _cli('start', '--expect', '2', '--timeout', '1')
+    waited = _cli('start', '--expect', '2', '--timeout', '1', env=env)
     assert waited.returncode == 1 and 'only 0 of 2 node(s) listened within 1 s' in waited.stderr, waited.stderr

@@ -275,8 +275,8 @@ def _add_run(p: argparse.ArgumentParser) -> None:
     p.add_argument('--domain-id', type=_domain_id, default=None, metavar='N',
                    help='ROS_DOMAIN_ID of the graph (default: a fresh one), e.g. to attach your own nodes')
     p.add_argument('--stall-timeout', type=float, default=None, metavar='S',
-                   help='lockstep: end the run as stalled after S wall seconds without progress '
-                        '(default 30)')
+                   help='lockstep only: end the run as stalled after S wall seconds without progress '
+                        '(default: LOCKSTEP_STALL of arc_servo_ros.launcher, 30 s)')
     p.add_argument('--no-figures', action='store_true', help='skip the figures')
     p.add_argument('--quiet', action='store_true', help='no progress output')
 
@@ -307,8 +307,7 @@ def run_graph(args: argparse.Namespace) -> int:
         result = launch(scenario, mode=args.mode, duration=duration, bag=bag, plant=args.plant,
                         progress=not args.quiet, rt_priority=args.rt_priority,
                         node_params=parse_node_params(args.node_params), port=args.port,
-                        respawn=args.respawn, domain=args.domain_id,
-                        **({} if args.stall_timeout is None else {'stall_timeout': args.stall_timeout}))
+                        respawn=args.respawn, domain=args.domain_id, stall_timeout=args.stall_timeout)
     except UsageError as exc:          # nothing started
         print(f'{PROG} run: {exc}', file=sys.stderr)
         return 2
@@ -317,15 +316,19 @@ def run_graph(args: argparse.Namespace) -> int:
         return 1
     finally:
         clean_shm()
-    data = read_bag(result.bag)
     from .contract import TOPIC_STATE  # noqa: PLC0415
 
-    if TOPIC_STATE not in data.topics or len(data[TOPIC_STATE]) == 0:
+    try:
+        data = read_bag(result.bag)
+        metrics = metrics_from_bag(data) if len(data.topics.get(TOPIC_STATE, ())) else None
+    except ArcServoError as exc:    # the run happened: its bag is what went wrong, not the usage
+        print(f'{PROG} run: the run ended, but its bag {result.bag} cannot be analysed: {exc}', file=sys.stderr)
+        return 1
+    if metrics is None:
         print(f'{PROG} run: no /servo/state was recorded: the plant side ({args.plant}) never produced a '
               f'state{" (is the drive on " + str(args.port) + "?)" if args.plant == "driver" else ""}; '
               f'see {result.bag / "logs"}', file=sys.stderr)
         return 1
-    metrics = metrics_from_bag(data)
     metrics['wall_time'] = result.wall_time
     metrics['real_time_factor'] = duration / result.wall_time if result.wall_time > 0 else None
     metrics['mode'] = args.mode
@@ -382,7 +385,7 @@ def loop_lines(loop: dict[str, Any]) -> list[str]:
         st = loop['stalls']
         lines.append(f'  stalls > {st["threshold"] * 1e3:.0f} ms: {st["count"]}, longest {ms(st["longest"])}')
         if 'skipped_states' in loop:
-            lines.append(f'  states without a command (the controller took a newer one): {loop["skipped_states"]}')
+            lines.append(f'  states no command answered: {loop["skipped_states"]}')
         wd = loop.get('watchdog')
         if wd is not None:
             lines.append(f'  watchdog: {wd["trips"]} trips, {wd["safe_cycles"]} cycles ({ms(wd["safe_time"])}) '
@@ -425,7 +428,8 @@ def run_params(args: argparse.Namespace) -> int:
 
 
 def _add_start(p: argparse.ArgumentParser) -> None:
-    p.add_argument('--delay', type=float, default=0.5, metavar='S', help='t = 0 this many seconds from now')
+    p.add_argument('--delay', type=float, default=0.5, metavar='S',
+                   help='t = 0 this many seconds after the stamp is published')
     p.add_argument('--wait', type=float, default=2.0, metavar='S',
                    help='seconds to keep the latched stamp available to late joiners')
     p.add_argument('--expect', type=int, default=0, metavar='N',
@@ -443,14 +447,14 @@ def run_start(args: argparse.Namespace) -> int:
     except ImportError as exc:
         print(f'{PROG} start: the ROS workspace is not available ({exc}); source scripts/env.sh', file=sys.stderr)
         return 2
-    if args.expect < 0 or not args.timeout > 0 or args.delay < 0 or args.wait < 0:
+    if args.expect < 0 or not args.timeout > 0 or not args.delay >= 0 or not args.wait >= 0:   # NaN too
         print(f'{PROG} start: --expect, --delay and --wait must be >= 0, --timeout > 0', file=sys.stderr)
         return 2
     domain = os.environ.get('ROS_DOMAIN_ID', '0')
-    n = publish_start(args.delay, args.wait, args.expect, args.timeout)
-    if n < max(args.expect, 1):
+    published, n = publish_start(args.delay, args.wait, args.expect, args.timeout)
+    if not published or n == 0:
         what = (f'only {n} of {args.expect} node(s) listened within {args.timeout:g} s: nothing published'
-                if n < args.expect else 'no node got it')
+                if not published else 'no node got it')
         print(f'{PROG} start: {what} (ROS_DOMAIN_ID={domain}; are the nodes running, on this domain?)',
               file=sys.stderr)
         return 1
@@ -603,12 +607,13 @@ def run_bag(args: argparse.Namespace) -> int:
         lines = info.lines()
         if info.ok and info.topics.get(TOPIC_STATE, TopicInfo('', 0)).count:
             # the experiment's own time base (t), which in lockstep runs faster than the wall clock
+            at = next(i for i, line in enumerate(lines) if line.startswith('duration:')) + 1
             try:
                 t = read_bag(args.bag, topics=[TOPIC_STATE])[TOPIC_STATE]['t']
-            except (BagError, ContractError) as exc:
-                lines.insert(4, f'experiment: unknown ({TOPIC_STATE} not readable: {exc})')
+            except (BagError, ContractError, KeyError) as exc:
+                lines.insert(at, f'experiment: unknown ({TOPIC_STATE} has no readable t: {exc})')
             else:
-                lines.insert(4, f'experiment: t = {t.min():.3f} .. {t.max():.3f} s ({len(t)} states)')
+                lines.insert(at, f'experiment: t = {t.min():.3f} .. {t.max():.3f} s ({len(t)} states)')
         print('\n'.join(lines))
         return 0 if info.ok else 1
     print('\n'.join(repair_bag(args.bag, out=args.out).lines()))

@@ -57,7 +57,7 @@ every value finite and at most :data:`ABSURD` in magnitude, t never decreasing.
 
 QoS: publishers offer reliable. Writers of recorded topics keep 5000 samples, so a recorder
 that is a few seconds behind can still be repaired. ``/servo/desired`` is transient-local
-(depth 1000): the reference is published ahead of time, and the recorder (and a lockstep
+(depth 2000): the reference is published ahead of time, and the recorder (and a lockstep
 controller) that matches late must still get it; its publisher must therefore offer
 transient-local durability. In realtime the loop's own readers (state and reference at the
 controller, command at the plant side) are best effort, state and command keep-last 1: a

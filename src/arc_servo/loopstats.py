@@ -52,8 +52,9 @@ def loop_stats(bag: BagData, period: float) -> dict[str, Any]:
         ``missed_cycles`` (cycles the plant did not run on time: Σ round(dt/T) − 1),
         ``late_commands``, ``stalls`` (count and longest dt above 2 ms) and
         ``invalid_commands``, ``watchdog`` (trips, cycles and seconds in the safe state,
-        clamped commands), and ``skipped_states`` (states no command was computed from: a
-        realtime controller that falls behind answers only the newest state it holds).
+        clamped commands), and ``skipped_states`` (states no command answered: a realtime
+        controller that falls behind answers only the newest state it holds; a lost state,
+        one without a reference or one before the start stamp gets none either).
         Missing timing topic (offline or lockstep run): only rates, gaps and skipped states.
     """
     out: dict[str, Any] = {'rates': {}, 'longest_gap': {}, 'period': period}
@@ -65,8 +66,10 @@ def loop_stats(bag: BagData, period: float) -> dict[str, Any]:
         span = ts[-1] - ts[0]
         out['rates'][topic] = (len(ts) - 1) / span if span > 0 else None
         out['longest_gap'][topic] = float(np.max(np.diff(ts)))
-    if TOPIC_STATE in bag.topics and TOPIC_COMMAND in bag.topics:
-        answered = np.isin(bag.topics[TOPIC_STATE]['t'], bag.topics[TOPIC_COMMAND]['t_state'])
+    if TOPIC_STATE in bag.topics and len(bag.topics[TOPIC_STATE]):
+        cmd = bag.topics.get(TOPIC_COMMAND)
+        answered = (np.isin(bag.topics[TOPIC_STATE]['t'], cmd['t_state']) if cmd is not None and len(cmd)
+                    else np.zeros(len(bag.topics[TOPIC_STATE]), bool))
         out['skipped_states'] = int(np.sum(~answered))
     if TOPIC_PLANT_TIMING not in bag.topics or len(bag.topics[TOPIC_PLANT_TIMING]) < 2:
         return out

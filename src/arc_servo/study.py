@@ -259,7 +259,7 @@ def run_lockstep_case(case: Case, scenario: Scenario, bag: Path, progress: bool 
         ``diverged`` with the launcher's message as ``note`` and no series.
 
     Raises:
-        StudyError: ROS is not available.
+        StudyError: ROS is not available, or the launcher refused the case (a usage error).
         BagError: The bag cannot be read.
     """
     from .bag import read_bag  # noqa: PLC0415
@@ -269,6 +269,8 @@ def run_lockstep_case(case: Case, scenario: Scenario, bag: Path, progress: bool 
     launcher = _launcher()
     try:
         launcher.launch(scenario, mode='lockstep', duration=scenario.run.duration, bag=bag, progress=progress)
+    except launcher.UsageError as exc:       # not a result of the case: the study is misconfigured
+        raise StudyError(f'case {case}: {exc}') from None
     except launcher.LaunchError as exc:
         return CaseResult(case, bag, None, {}, True, ' '.join(str(exc).split())[:300])
     finally:

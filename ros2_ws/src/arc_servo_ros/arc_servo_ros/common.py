@@ -326,6 +326,9 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None, *, poll
     except ParameterError as exc:
         print(f'[fatal] {exc}', flush=True)
         code = 2
+    except BaseException:
+        code = 1                   # a crash: no "stopped (exit code 0)" on the way out
+        raise
     finally:
         if node is not None:
             close = getattr(node, 'close', None)

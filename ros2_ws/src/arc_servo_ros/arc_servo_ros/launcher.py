@@ -17,7 +17,9 @@ There is no ``launch`` package on this platform, so the project launches itself:
 from __future__ import annotations
 
 import ctypes
+import inspect
 import json
+import math
 import os
 import random
 import shutil
@@ -198,7 +200,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
            progress: bool = True, timeout: float = 30.0, rt_priority: int = 0,
            node_params: dict[str, dict[str, Any]] | None = None, port: str | None = None,
            respawn: Sequence[str] = (), domain: int | None = None,
-           stall_timeout: float = LOCKSTEP_STALL) -> RunResult:
+           stall_timeout: float | None = None) -> RunResult:
     """Run the node graph once and record it.
 
     The ROS side of the launcher (waiting for the graph, the start stamp, progress, the end
@@ -224,8 +226,9 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
             end the run with an error.
         domain: ROS_DOMAIN_ID of the graph (default: a fresh one, different from the
             caller's), e.g. to attach your own nodes.
-        stall_timeout: Lockstep: wall seconds without progress before the run is ended as
-            stalled (a step whose command never comes holds simulated time forever).
+        stall_timeout: Lockstep only: wall seconds without progress before the run is
+            ended as stalled (a step whose command never comes holds simulated time
+            forever); default :data:`LOCKSTEP_STALL`.
 
     Returns:
         Where the bag is, with exit codes.
@@ -253,11 +256,13 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     if respawn and mode != 'realtime':
         raise UsageError('--respawn works in realtime mode only (in lockstep a restarted node '
                           'cannot rejoin the simulated clock)')
+    if stall_timeout is not None and mode != 'lockstep':
+        raise UsageError('--stall-timeout applies to lockstep runs only (realtime runs end on the wall clock)')
+    stall_timeout = LOCKSTEP_STALL if stall_timeout is None else stall_timeout
     if not stall_timeout > 0:
         raise UsageError(f'--stall-timeout must be > 0 s, got {stall_timeout}')
     if bag.exists():
         raise UsageError(f'{bag} exists already; choose another --bag')
-    bag.parent.mkdir(parents=True, exist_ok=True)
     domain = fresh_domain_id() if domain is None else domain
     env = graph_env(domain)
     params = node_parameters(sc, mode, duration, bag, 'node_graph',
@@ -268,6 +273,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         if node not in params:
             raise UsageError(f'--param: unknown node {node!r}; nodes: {", ".join(params)}')
         params[node].update(extra)
+    bag.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix='arc_servo_run_'))
     params_file = work / 'params.yaml'
     # A respawned controller resumes from its predecessor's checkpoint (this run's only),
@@ -282,6 +288,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     procs: dict[str, Proc] = {}
     result = RunResult(bag, domain=domain)
     mon = None
+    failed = ''
     try:
         levels = _rt_levels(rt_priority, pnode)
 
@@ -319,9 +326,10 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
                                   f'{p.tail()}')
             time.sleep(0.05)
         out = mon.stdout.read().decode() if mon.stdout else ''
-        if mon.returncode != 0:
-            raise LaunchError(out.strip() or f'monitor exited with code {mon.returncode}')
-        result.wall_time = float(json.loads(out.strip().splitlines()[-1])['wall_time'])
+        if mon.returncode != 0:       # reported with the nodes' logs once they are stopped
+            failed = out.strip() or f'monitor exited with code {mon.returncode}'
+        else:
+            result.wall_time = float(json.loads(out.strip().splitlines()[-1])['wall_time'])
     finally:
         if mon is not None and mon.poll() is None:
             mon.kill()
@@ -339,6 +347,9 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
                     (logs / p.log.name).write_bytes(p.log.read_bytes())
         shutil.rmtree(work, ignore_errors=True)
         shutil.rmtree(ckpt, ignore_errors=True)
+    if failed:
+        detail = '\n'.join(f'--- {k}:\n{tails[k]}' for k in tails)
+        raise LaunchError(f'{failed}\nlast log lines of the nodes:\n{detail}')
     bad = {k: v for k, v in result.exit_codes.items() if v != 0}
     if bad:
         detail = '\n'.join(f'--- {k} (exit {v}):\n{tails[k]}' for k, v in bad.items())
@@ -441,7 +452,8 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
         t0 = node.get_clock().now().nanoseconds + (int(0.3e9) if mode == 'realtime' else 0)
         start_pub.publish(Int64(data=t0))
         domain = os.environ.get('ROS_DOMAIN_ID')
-        _say(progress, f'[{label}] graph matched on ROS_DOMAIN_ID={domain}; t = 0 ({mode}, {duration:g} s)')
+        _say(progress, f'[{label}] graph matched on ROS_DOMAIN_ID={domain}; t = {t_end - duration:g} '
+                       f'({mode}, {duration:g} s)')
         t_start = time.monotonic()
         limit = wall_limit if wall_limit is not None else (
             duration + 15.0 if mode == 'realtime' else 30.0 + 50.0 * duration)
@@ -494,7 +506,7 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
         rclpy.shutdown()
 
 
-def publish_start(delay: float, linger: float, expect: int = 0, timeout: float = 30.0) -> int:
+def publish_start(delay: float, linger: float, expect: int = 0, timeout: float = 30.0) -> tuple[bool, int]:
     """Publish the latched start stamp from a short-lived node (``arc-servo start``).
 
     Args:
@@ -505,8 +517,8 @@ def publish_start(delay: float, linger: float, expect: int = 0, timeout: float =
         timeout: Seconds to wait for ``expect`` subscribers.
 
     Returns:
-        How many subscribers /servo/start had; fewer than ``expect`` (nothing published)
-        after ``timeout``.
+        (published, subscribers): whether the stamp went out (not when fewer than
+        ``expect`` nodes listened within ``timeout``), and how many listened then.
     """
     import rclpy
     from std_msgs.msg import Int64
@@ -525,16 +537,17 @@ def publish_start(delay: float, linger: float, expect: int = 0, timeout: float =
         while time.monotonic() < end and not 0 < expect <= pub.get_subscription_count():
             rclpy.spin_once(node, timeout_sec=0.05)     # let discovery find the nodes first
         count = pub.get_subscription_count()
-        if count >= expect:
+        published = count >= expect
+        if published:
             pub.publish(Int64(data=node.get_clock().now().nanoseconds + int(delay * 1e9)))
             end = time.monotonic() + linger
             while time.monotonic() < end:
                 rclpy.spin_once(node, timeout_sec=0.05)
-            count = pub.get_subscription_count()
+            count = max(count, pub.get_subscription_count())    # late joiners got it too
         node.destroy_node()
     finally:
         rclpy.shutdown()
-    return count
+    return published, count
 
 
 def _stop(p: Proc, wait: float) -> int | None:
@@ -560,7 +573,20 @@ def _say(enabled: bool, text: str, end: str = '\n') -> None:
 
 
 def _start_monitor(env: dict[str, str], **kwargs: Any) -> subprocess.Popen[bytes]:
-    """:func:`monitor` in a process of its own, with ``kwargs`` as its arguments."""
+    """:func:`monitor` in a process of its own.
+
+    Args:
+        env: The graph's environment.
+        **kwargs: Arguments of :func:`monitor` (JSON-serialisable).
+
+    Returns:
+        The process; its stdout is piped.
+
+    Raises:
+        TypeError: ``kwargs`` do not fit :func:`monitor` (checked here: in the child the
+            error would only show as an exit code).
+    """
+    inspect.signature(monitor).bind(**kwargs)
     args = [sys.executable, '-m', 'arc_servo_ros.launcher', 'monitor', json.dumps(kwargs)]
     return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, start_new_session=True, preexec_fn=_preexec(None))
 
@@ -600,9 +626,9 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
     if data.config is None:
         raise UsageError(f'{bag}: no configuration in custom_data, cannot configure the controller')
     sc = load_scenario(data.config)
-    st = data[TOPIC_STATE]['t']
-    if not len(st):
+    if TOPIC_STATE not in data.topics or not len(data.topics[TOPIC_STATE]):
         raise UsageError(f'{bag}: no /servo/state in the bag, nothing to replay')
+    st = data[TOPIC_STATE]['t']
     if start_offset >= st.max():
         raise UsageError(f'--start {start_offset:g} s: the recording ends at t = {st.max():.3f} s')
     duration = float(st.max() - max(st.min(), start_offset))
@@ -642,7 +668,8 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
         # limit in wall seconds of playback
         mon = _start_monitor(env, mode=mode, duration=duration, timeout=timeout, progress=progress,
                              endpoints=endpoints, t_end=float(st.max()), label='replay',
-                             wall_limit=(duration / rate + 15.0) if mode == 'realtime' else None)
+                             wall_limit=(math.inf if loop else (float(st.max() - st.min()) / rate + 15.0)
+                                         if mode == 'realtime' else None))
         while mon.poll() is None:
             for p in procs.values():
                 rc = p.popen.poll()

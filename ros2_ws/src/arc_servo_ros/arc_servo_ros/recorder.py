@@ -47,7 +47,14 @@ DEFAULT_TOPICS = [TOPIC_DESIRED, TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS, 
 
 
 def _contract_layouts(config: dict[str, Any]) -> dict[str, tuple[str, ...]]:
-    """The contract's field lists for the plant of a run configuration ({} if it names none)."""
+    """The contract's field lists for the plant of a run configuration.
+
+    Args:
+        config: The run configuration (a scenario as a dict), possibly empty.
+
+    Returns:
+        Topic -> fields for the plant's n and p; {} if the configuration names no plant.
+    """
     try:
         plant = config['plant']
         return contract(int(plant['order']), len(plant['regressors']))
@@ -104,6 +111,7 @@ class Recorder(Node):
         # without a configuration to take n and p from, the topic's first usable layout.
         layouts = _contract_layouts(json.loads(values['config_json']))
         self._labels: dict[str, Any] = {t: f for t, f in layouts.items() if t in self.newest}
+        self.foreign = {t: 0 for t in self.newest}    # recorded, but not counted in the progress
         self.lost = {t: 0 for t in values['topics']}
         self._seq: dict[tuple[str, bytes], tuple[int, int]] = {}   # (highest seq, received)
         self.last_rx = time.monotonic()
@@ -148,7 +156,13 @@ class Recorder(Node):
             return
         if not len(data) or len(data) != len(labels) or not -ABSURD <= data[0] <= ABSURD:
             return
-        if self._labels.setdefault(topic, labels) != labels:   # not the layout this topic has
+        expected = self._labels.setdefault(topic, labels)
+        if expected != labels:                  # not the layout this topic has
+            self.foreign[topic] += 1
+            # said aloud: in lockstep a topic whose every message is refused stalls the run
+            self.get_logger().warning(
+                f'{topic}: layout {",".join(labels)} is not {",".join(expected)}: recorded, but it does '
+                f'not count as progress ({self.foreign[topic]} such messages)', throttle_duration_sec=1.0)
             return
         self.newest[topic] = max(self.newest[topic], float(data[0]))
         t = min(self.newest.values())

@@ -38,8 +38,8 @@ def trajectory_params() -> list[Param]:
         # found no reference for 1 s (|e| up to 5). The samples are known in advance, and a
         # longer preview costs no latency.
         Param('preview', 0.3, 'how far ahead of time samples are published (s); the controller '
-              'reader holds 1000 samples, which must cover preview plus any backlog, so at '
-              'most 0.3 s', 0.0, 0.3),
+              'reader holds 1000 samples, which must cover preview plus any backlog: at most '
+              '0.3 s, and at most 900 periods with one burst', 0.0, 0.3),
         Param('publish_period', 0.01, 'realtime: seconds between bursts of samples (<= preview/2)', 1e-4, 1.0),
         Param('trajectory.type', 'sines', 'sines | constant | smooth_square', choices=TRAJECTORY_TYPES),
         Param('trajectory.amplitudes', [0.5, 0.5, 0.5, 0.5], 'sines: amplitudes'),
@@ -75,6 +75,12 @@ class TrajectoryNode(Node):
             raise ParameterError(f"parameter 'publish_period': {values['publish_period']} exceeds "
                                  f'preview/2 = {self.preview / 2}; samples would arrive late')
         self.publish_period = values['publish_period']
+        window = (self.preview + self.publish_period) / self.period
+        if window > 1000 - 100 and self.mode == 'realtime':
+            # the controller's reference reader keeps 1000 samples (QOS_REFERENCE_LIVE); leave
+            # it room for a backlog
+            raise ParameterError(f"parameter 'preview': {self.preview} s + one burst is {window:.0f} samples "
+                                 f'at period {self.period} s; at most 900 fit the controller\'s reader')
         self.n = values['order']
         kind = values['trajectory.type']
         cfg = {'type': kind, **{k: values[f'trajectory.{k}'] for k in _KEYS[kind]}}
