@@ -84,6 +84,7 @@ class TrajectoryNode(Node):
         self.n = values['order']
         kind = values['trajectory.type']
         cfg = {'type': kind, **{k: values[f'trajectory.{k}'] for k in _KEYS[kind]}}
+        self.kind = kind
         try:
             self.traj = make_trajectory(cfg)
         except ScenarioError as exc:
@@ -107,6 +108,8 @@ class TrajectoryNode(Node):
 
     def on_start(self) -> None:
         """Realtime: start the timer (and publish the preview window at once)."""
+        ahead = self.preview if self.mode == 'realtime' else self.lockstep_preview
+        self.get_logger().info(f'start: {self.kind} trajectory, mode={self.mode}, samples {ahead:g} s ahead')
         if self.mode == 'realtime':
             # Bursts every publish_period instead of a 1 kHz timer: each wake-up of a
             # process costs ~0.1–0.3 ms of CPU here, and the preview covers the gap.
