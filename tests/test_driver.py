@@ -30,10 +30,21 @@ from graph_procs import (ENV, assert_commands_answer_states, children, start_run
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
+# The drive and the host side run at SCHED_FIFO 50 where that is permitted, as
+# scripts/run_paper.sh runs a loop. The driver path has two processes more than plant_sim
+# (the drive and its link), and the driver node alone takes ~50 % of a core. Under normal
+# scheduling on 2 cores the controller answered only ~50 % of the states, and once (1 of 6
+# clean-clone CI runs) the loop went unstable (u at ±9000). Under FIFO 1-2 % of the states
+# were skipped, at the same tracking error. Where FIFO is not permitted, the tests run
+# without it.
+FIFO = subprocess.run(['chrt', '-f', '1', 'true'], capture_output=True).returncode == 0
+RT_RUN = ['--rt-priority', '50'] if FIFO else []
+RT_DEVICE = ['chrt', '-f', '50'] if FIFO else []
+
 
 
 def _device(link: Path, *extra: str) -> subprocess.Popen[str]:
-    p = subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'device', '--link', str(link), *extra],
+    p = subprocess.Popen([*RT_DEVICE, sys.executable, '-m', 'arc_servo.cli', 'device', '--link', str(link), *extra],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
     deadline = time.monotonic() + 20
     while not link.exists():
@@ -55,7 +66,7 @@ def _device_and_run(tmp: Path, procs: list, duration: float) -> tuple[Path, subp
     link, bag = tmp / 'tty', tmp / 'bag'
     dev = _device(link)
     procs.append(dev)
-    run = start_run(bag, duration, '--plant', 'driver', '--port', str(link))
+    run = start_run(bag, duration, '--plant', 'driver', '--port', str(link), *RT_RUN)
     procs.append(run)
     return link, dev, bag, run
 
