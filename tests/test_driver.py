@@ -34,7 +34,7 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 # scripts/run_paper.sh runs a loop. The driver path has two processes more than plant_sim
 # (the drive and its link), and the driver node alone takes ~50 % of a core. Under normal
 # scheduling on 2 cores the controller answered only ~50 % of the states, and once (1 of 6
-# clean-clone CI runs) the loop went unstable (u at ±9000). Under FIFO 1-2 % of the states
+# clean-clone CI runs) the loop went unstable (u at ±9000). Under FIFO 0-7 % of the states
 # were skipped, at the same tracking error. Where FIFO is not permitted, the tests run
 # without it.
 FIFO = subprocess.run(['chrt', '-f', '1', 'true'], capture_output=True).returncode == 0
