@@ -11,7 +11,8 @@ import os
 import signal
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any, Callable, Iterable, MutableMapping, Sequence
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
@@ -267,6 +268,32 @@ class Validator:
         return data
 
 
+def fastdds_profile() -> Path | None:
+    """The project's Fast DDS profile (share/arc_servo_ros/config/fastdds.xml), if installed."""
+    for prefix in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
+        path = Path(prefix) / 'share' / 'arc_servo_ros' / 'config' / 'fastdds.xml'
+        if prefix and path.is_file():
+            return path
+    return None
+
+
+def ros_env_defaults(env: MutableMapping[str, str]) -> None:
+    """Fill in what every process of the project runs with, unless the caller set it.
+
+    Loopback-only discovery, Fast DDS, and the project's Fast DDS profile (50 ms heartbeats
+    instead of 3 s: a lost sample held a lockstep run still for 2 s). For ``os.environ``
+    this must run before ``rclpy.init``.
+
+    Args:
+        env: The environment to complete (``os.environ``, or a child's copy).
+    """
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    profile = fastdds_profile()
+    if profile is not None:
+        env.setdefault('FASTDDS_DEFAULT_PROFILES_FILE', str(profile))
+
+
 def wall_ns(node: Node) -> int:
     """Current ROS time of the node in nanoseconds (system time unless use_sim_time)."""
     return node.get_clock().now().nanoseconds
@@ -299,7 +326,7 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None, *, poll
     Returns:
         Exit code: 0 normal, 2 invalid parameters.
     """
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    ros_env_defaults(os.environ)        # also for a node started by hand, without env.sh
     rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     stop = {'flag': False}
 

@@ -39,7 +39,7 @@ from arc_servo.contract import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC
 from arc_servo.scenario import Scenario
 from arc_servo.shm import CKPT_PREFIX
 
-from .common import TOPIC_DONE, TOPIC_PROGRESS, TOPIC_RECORDER_PROGRESS, TOPIC_START, flatten
+from .common import TOPIC_DONE, TOPIC_PROGRESS, TOPIC_RECORDER_PROGRESS, TOPIC_START, flatten, ros_env_defaults
 
 PLANTS = {'sim': 'arc_servo_ros.plant_sim', 'driver': 'arc_servo_ros.servo_driver'}
 """``--plant`` choice -> module of the plant-side node (its node name is the module's)."""
@@ -135,26 +135,14 @@ def fresh_domain_id() -> int:
             return d
 
 
-def fastdds_profile() -> Path | None:
-    """The project's Fast DDS profile (share/arc_servo_ros/config/fastdds.xml), if installed."""
-    for prefix in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
-        path = Path(prefix) / 'share' / 'arc_servo_ros' / 'config' / 'fastdds.xml'
-        if prefix and path.is_file():
-            return path
-    return None
-
-
 def graph_env(domain: int) -> dict[str, str]:
     """Environment of every process of the graph: own domain, loopback-only discovery, and
     the project's Fast DDS profile (50 ms heartbeats) unless the caller set one."""
     env = dict(os.environ)
     env['ROS_DOMAIN_ID'] = str(domain)
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'     # forced: the graph never leaves loopback
     env.pop('ROS_LOCALHOST_ONLY', None)
-    env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
-    profile = fastdds_profile()
-    if profile is not None:
-        env.setdefault('FASTDDS_DEFAULT_PROFILES_FILE', str(profile))
+    ros_env_defaults(env)
     env['PYTHONUNBUFFERED'] = '1'
     return env
 
@@ -525,10 +513,7 @@ def publish_start(delay: float, linger: float, expect: int = 0, timeout: float =
 
     from .common import QOS_LATCHED
 
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    profile = fastdds_profile()
-    if profile is not None:
-        os.environ.setdefault('FASTDDS_DEFAULT_PROFILES_FILE', str(profile))
+    ros_env_defaults(os.environ)
     rclpy.init(args=['--ros-args', '--disable-rosout-logs'])
     try:
         node = rclpy.create_node('arc_servo_start')

@@ -1,7 +1,8 @@
 <?xml version="1.0" encoding="UTF-8" ?>
 <!--
-  Fast DDS profile of the arc_servo graph (the launcher and scripts/env.sh point
-  FASTDDS_DEFAULT_PROFILES_FILE here unless it is already set).
+  Fast DDS profile of the arc_servo graph (the launcher, every node via
+  common.ros_env_defaults, and scripts/env.sh point FASTDDS_DEFAULT_PROFILES_FILE here
+  unless it is already set).
 
   Reliable writers repair a lost sample only after a heartbeat, and Fast DDS's default
   heartbeat period is 3 s. Readers deliver in order, so everything behind the lost sample
