@@ -35,7 +35,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from arc_servo.scenario import load_scenario  # noqa: E402
-from arc_servo.simulate import draw_parameters, simulate, simulate_batch  # noqa: E402
+from arc_servo.sim.simulate import draw_parameters, simulate, simulate_batch  # noqa: E402
 
 RTF_TARGET = 50.0
 PLANT_STEPS_TARGET = 1e7

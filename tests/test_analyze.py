@@ -10,7 +10,7 @@ import pytest
 from arc_servo.bag import BagWriter, read_bag, read_with_mcap
 from arc_servo.cli import main
 from arc_servo.contract import TOPIC_TRUTH
-from arc_servo.figures import FIGURE_NAMES
+from arc_servo.analysis.figures import FIGURE_NAMES
 
 
 @pytest.fixture(scope='module')

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from arc_servo.backlash import Backlash, BacklashBounds, BacklashParams, model_error, play
+from arc_servo.model.backlash import Backlash, BacklashBounds, BacklashParams, model_error, play
 from arc_servo.errors import ModelError
-from arc_servo.ops import ARRAY, SCALAR
+from arc_servo.model.ops import ARRAY, SCALAR
 
 # Relative round-off allowance of one clip against lines computed from the same inputs.
 TOL = 1e-12

@@ -14,12 +14,12 @@ from typing import Any, Iterator
 import numpy as np
 import pytest
 
-from arc_servo.baselines import (InverseController, PIDConfig, PIDController, make_controller)
-from arc_servo.controller import ARCController
+from arc_servo.control.baselines import (InverseController, PIDConfig, PIDController, make_controller)
+from arc_servo.control.arc import ARCController
 from arc_servo.errors import ModelError, ScenarioError
-from arc_servo.ops import ARRAY
+from arc_servo.model.ops import ARRAY
 from arc_servo.scenario import load_scenario
-from arc_servo.simulate import draw_parameters, simulate, simulate_batch
+from arc_servo.sim.simulate import draw_parameters, simulate, simulate_batch
 
 DURATION, WINDOW = 6.0, 2.0
 
@@ -57,7 +57,7 @@ def test_arc_default_unchanged() -> None:
     a = simulate(sc, duration=0.3)
     direct = ARCController(sc.spec, sc.bounds, sc.controller)
     u = []
-    from arc_servo.plant import Plant
+    from arc_servo.model.plant import Plant
     plant = Plant.from_params(sc.spec, sc.params, period=sc.period, substeps=sc.substeps)
     traj = sc.trajectory
     for k in range(300):

@@ -11,10 +11,10 @@ import pytest
 from arc_servo.bag import CONFIG_KEY, SOURCE_KEY, read_bag, read_with_mcap
 from arc_servo.cli import main
 from arc_servo.contract import TOPIC_COMMAND, TOPIC_STATE, TOPIC_TRUTH, contract
-from arc_servo.figures import FIGURE_NAMES
-from arc_servo.metrics import METRIC_KEYS
+from arc_servo.analysis.figures import FIGURE_NAMES
+from arc_servo.analysis.metrics import METRIC_KEYS
 from arc_servo.scenario import load_scenario
-from arc_servo.simulate import simulate
+from arc_servo.sim.simulate import simulate
 
 DURATION = 2.0
 

@@ -14,9 +14,9 @@ import pytest
 
 serial = pytest.importorskip('serial')
 
-from arc_servo.device import DeviceConfig, VirtualServo  # noqa: E402
+from arc_servo.hardware.device import DeviceConfig, VirtualServo  # noqa: E402
 from arc_servo.errors import DeviceError  # noqa: E402
-from arc_servo.protocol import (FLAG_LIMITED, FLAG_RESET, FLAG_WATCHDOG, TYPE_HELLO, TYPE_STATE,  # noqa: E402
+from arc_servo.hardware.protocol import (FLAG_LIMITED, FLAG_RESET, FLAG_WATCHDOG, TYPE_HELLO, TYPE_STATE,  # noqa: E402
                                 FrameParser, ProtocolSpec, SeqTracker, StateFrame, check_hello, decode_hello,
                                 decode_state, encode_command, encode_frame, encode_info_request, next_seq)
 from arc_servo.scenario import load_scenario  # noqa: E402

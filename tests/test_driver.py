@@ -168,7 +168,7 @@ class _FakeDrive:
     def __init__(self) -> None:
         import tty
 
-        from arc_servo.protocol import FrameParser, ProtocolSpec
+        from arc_servo.hardware.protocol import FrameParser, ProtocolSpec
 
         self.master, slave = os.openpty()
         tty.setraw(slave)
@@ -180,7 +180,7 @@ class _FakeDrive:
 
     def pump(self) -> None:
         """Read what the driver wrote: answer INFO_REQUEST with HELLO, keep COMMANDs."""
-        from arc_servo.protocol import TYPE_COMMAND, TYPE_INFO_REQUEST, decode_command, encode_hello
+        from arc_servo.hardware.protocol import TYPE_COMMAND, TYPE_INFO_REQUEST, decode_command, encode_hello
 
         try:
             data = os.read(self.master, 65536)
@@ -193,7 +193,7 @@ class _FakeDrive:
                 self.commands.append(decode_command(self.spec, f))
 
     def state(self, seq: int, t_us: int, flags: int = 0) -> None:
-        from arc_servo.protocol import encode_state
+        from arc_servo.hardware.protocol import encode_state
 
         os.write(self.master, encode_state(self.spec, seq, t_us, flags, (0.1, 0.0), 0.0))
 
@@ -219,7 +219,7 @@ def test_driver_resync_after_drive_reboot_and_host_safety(rclpy_ctx) -> None:
     safe_u after the watchdog time and reports it in /servo/plant/timing."""
     from std_msgs.msg import Float64MultiArray
 
-    from arc_servo.protocol import FLAG_RESET
+    from arc_servo.hardware.protocol import FLAG_RESET
     from arc_servo_ros.common import QOS_CONTROL, make_executor, multiarray
     from arc_servo_ros.servo_driver import ServoDriver
     from rclpy.parameter import Parameter

@@ -29,7 +29,7 @@ from arc_servo.contract import (ABSURD, SEPARATOR, TOPIC_COMMAND, TOPIC_DESIRED,
                                 TOPIC_STATE, TOPIC_TRUTH, command_fields, desired_fields,
                                 diagnostics_fields, state_fields, truth_fields)
 from arc_servo.scenario import load_scenario  # noqa: E402
-from arc_servo.simulate import simulate  # noqa: E402
+from arc_servo.sim.simulate import simulate  # noqa: E402
 
 from arc_servo_ros.arc_controller import ArcControllerNode  # noqa: E402
 from arc_servo_ros.common import QOS_REFERENCE, Validator, make_executor, start_publisher, wall_ns  # noqa: E402

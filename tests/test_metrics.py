@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from arc_servo.bag import TopicSeries, read_bag
-from arc_servo.loopstats import loop_stats
-from arc_servo.metrics import (
+from arc_servo.analysis.loopstats import loop_stats
+from arc_servo.analysis.metrics import (
     METRIC_KEYS,
     RunSeries,
     compute_metrics,
@@ -20,8 +20,8 @@ from arc_servo.metrics import (
     paper_envelope,
 )
 from arc_servo.scenario import load_scenario
-from arc_servo.simbag import write_result_bag
-from arc_servo.simulate import simulate
+from arc_servo.sim.result_bag import write_result_bag
+from arc_servo.sim.simulate import simulate
 
 
 def _close(a: object, b: object) -> bool:

@@ -11,11 +11,11 @@ import pytest
 
 from arc_servo.cli import main
 from arc_servo.errors import ModelError
-from arc_servo.metrics import metrics_from_result
-from arc_servo.montecarlo import (METRIC_NAMES, MonteCarloResult, case_config, progress_bar,
+from arc_servo.analysis.metrics import metrics_from_result
+from arc_servo.analysis.montecarlo import (METRIC_NAMES, MonteCarloResult, case_config, progress_bar,
                                   run_montecarlo, select_worst)
 from arc_servo.scenario import Scenario, load_scenario
-from arc_servo.simulate import BatchParams, simulate
+from arc_servo.sim.simulate import BatchParams, simulate
 
 N = 8
 DURATION = 2.0
@@ -47,7 +47,7 @@ def test_same_seed_same_metrics_exactly(scenario: Scenario, result: MonteCarloRe
 
 
 def test_different_seed_different_draws(scenario: Scenario, result: MonteCarloResult) -> None:
-    from arc_servo.simulate import draw_parameters
+    from arc_servo.sim.simulate import draw_parameters
 
     other = run_montecarlo(scenario, N, seed=8, duration=TRANSIENT + 0.1, worst=0)
     for name in ('b', 'm', 'B_r', 'B_l'):

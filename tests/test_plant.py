@@ -5,12 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from arc_servo.backlash import BacklashParams
+from arc_servo.model.backlash import BacklashParams
 from arc_servo.errors import ModelError
-from arc_servo.ops import ARRAY
-from arc_servo.plant import Plant, PlantParams, PlantSpec
+from arc_servo.model.ops import ARRAY
+from arc_servo.model.plant import Plant, PlantParams, PlantSpec
 from arc_servo.scenario import load_scenario
-from arc_servo.simulate import BatchParams, simulate, simulate_batch
+from arc_servo.sim.simulate import BatchParams, simulate, simulate_batch
 
 
 def test_user_defined_third_order_plant_simulates(third_order_dict):

@@ -5,11 +5,11 @@ import itertools
 import numpy as np
 import pytest
 
-from arc_servo.backlash import BacklashBounds
-from arc_servo.bounds import (Interval, ParameterBounds, midpoint_split, paper_theta_bounds,
+from arc_servo.model.backlash import BacklashBounds
+from arc_servo.model.bounds import (Interval, ParameterBounds, midpoint_split, paper_theta_bounds,
                               theta_true)
-from arc_servo.ops import ARRAY, SCALAR
-from arc_servo.projection import proj, projected_step
+from arc_servo.model.ops import ARRAY, SCALAR
+from arc_servo.control.projection import proj, projected_step
 from arc_servo.scenario import load_scenario
 
 

@@ -9,7 +9,7 @@ import struct
 import pytest
 
 from arc_servo.errors import ArcServoError, ProtocolError
-from arc_servo.protocol import (FLAG_LIMITED, FLAG_RANGE, FLAG_RESET, FLAG_WATCHDOG, I32_MAX, I32_MIN,
+from arc_servo.hardware.protocol import (FLAG_LIMITED, FLAG_RANGE, FLAG_RESET, FLAG_WATCHDOG, I32_MAX, I32_MIN,
                                 MAX_PAYLOAD, PROTOCOL_VERSION, SYNC, TYPE_COMMAND, TYPE_HELLO,
                                 TYPE_INFO_REQUEST, TYPE_STATE, CommandFrame, Frame, FrameParser, HelloFrame,
                                 ProtocolSpec, SeqTracker, StateFlag, check_hello, crc16, decode_command,

@@ -18,7 +18,7 @@ from arc_servo.bag import (CONFIG_KEY, SIDECAR_FILE, STATUS_KEY, BagWriter, make
 from arc_servo.cli import main
 from arc_servo.contract import TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_STATE, contract
 from arc_servo.errors import BagError
-from arc_servo.repair import DAMAGED_SUFFIX, REPAIR_KEY, bag_info, repair_bag
+from arc_servo.bag.repair import DAMAGED_SUFFIX, REPAIR_KEY, bag_info, repair_bag
 
 CONFIG = {'run': {'duration': 1.0}, 'controller': {'period': 0.001}}
 

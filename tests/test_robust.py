@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from arc_servo.controller import ARCController
+from arc_servo.control.arc import ARCController
 from arc_servo.errors import ModelError
-from arc_servo.ops import ARRAY
-from arc_servo.robust import RobustTerm, delay_gain_limit
+from arc_servo.model.ops import ARRAY
+from arc_servo.control.robust import RobustTerm, delay_gain_limit
 from arc_servo.scenario import load_scenario
 
 

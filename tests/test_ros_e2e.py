@@ -16,7 +16,7 @@ pytest.importorskip('arc_servo_ros')   # the colcon overlay: source scripts/env.
 
 from arc_servo.bag import CONFIG_KEY, read_bag, read_with_mcap  # noqa: E402
 from arc_servo.contract import contract  # noqa: E402
-from arc_servo.figures import FIGURE_NAMES  # noqa: E402
+from arc_servo.analysis.figures import FIGURE_NAMES  # noqa: E402
 from arc_servo.scenario import load_scenario  # noqa: E402
 from arc_servo.shm import clean_shm  # noqa: E402
 from arc_servo_ros.launcher import fresh_domain_id  # noqa: E402

@@ -20,7 +20,7 @@ from std_msgs.msg import Float64MultiArray, Int64, MultiArrayDimension  # noqa: 
 from arc_servo.bag import read_bag, read_with_mcap  # noqa: E402
 from arc_servo.contract import TOPIC_DESIRED, TOPIC_STATE, contract  # noqa: E402
 from arc_servo.scenario import load_scenario  # noqa: E402
-from arc_servo.simulate import simulate  # noqa: E402
+from arc_servo.sim.simulate import simulate  # noqa: E402
 
 from arc_servo_ros.arc_controller import ArcControllerNode  # noqa: E402
 from arc_servo_ros.common import (QOS_PUBLISH, QOS_REFERENCE, ParameterError, make_executor,  # noqa: E402

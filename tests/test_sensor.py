@@ -9,8 +9,8 @@ import pytest
 
 from arc_servo.errors import ModelError, ScenarioError
 from arc_servo.scenario import load_scenario
-from arc_servo.sensor import Sensor, SensorConfig, parse_sensor
-from arc_servo.simulate import draw_parameters, simulate, simulate_batch
+from arc_servo.model.sensor import Sensor, SensorConfig, parse_sensor
+from arc_servo.sim.simulate import draw_parameters, simulate, simulate_batch
 
 ENCODER = 2 * math.pi / 4096
 

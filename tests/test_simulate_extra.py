@@ -6,9 +6,9 @@ import warnings
 import numpy as np
 import pytest
 
-from arc_servo.ops import ARRAY, SCALAR
+from arc_servo.model.ops import ARRAY, SCALAR
 from arc_servo.scenario import load_scenario
-from arc_servo.simulate import DIVERGENCE_LIMIT, BatchParams, simulate, simulate_batch
+from arc_servo.sim.simulate import DIVERGENCE_LIMIT, BatchParams, simulate, simulate_batch
 
 
 def _remark1():

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from arc_servo import study as st
+from arc_servo.analysis import study as st
 from arc_servo.cli import main
 from arc_servo.scenario import load_scenario
-from arc_servo.simulate import simulate
+from arc_servo.sim.simulate import simulate
 
 DURATION, TRANSIENT = 1.5, 0.5
 
@@ -74,7 +74,7 @@ def test_noise_changes_the_run(offline_study: st.StudyResult, controller: str) -
 def test_bags_hold_the_same_numbers(offline_study: st.StudyResult) -> None:
     """Each case's bag reproduces its metrics (the bag is what `arc-servo analyze` reads)."""
     from arc_servo.bag import read_bag
-    from arc_servo.metrics import series_from_bag
+    from arc_servo.analysis.metrics import series_from_bag
 
     r = offline_study.get('pid', 'on', 'offline')
     assert r.bag == st.bag_path(r.bag.parent.parent, r.case)

@@ -6,12 +6,12 @@ import warnings
 import numpy as np
 import pytest
 
-from arc_servo.backlash import BacklashBounds
-from arc_servo.bounds import Interval, midpoint_d_c, midpoint_split
-from arc_servo.controller import ARCController
-from arc_servo.plant import PlantSpec
+from arc_servo.model.backlash import BacklashBounds
+from arc_servo.model.bounds import Interval, midpoint_d_c, midpoint_split
+from arc_servo.control.arc import ARCController
+from arc_servo.model.plant import PlantSpec
 from arc_servo.scenario import load_scenario
-from arc_servo.simulate import simulate
+from arc_servo.sim.simulate import simulate
 
 
 @pytest.fixture(scope='module')

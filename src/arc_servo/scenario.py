@@ -19,17 +19,17 @@ from typing import Any, Mapping
 
 import yaml
 
-from .backlash import BacklashBounds, BacklashParams
-from .baselines import (ANTIWINDUP_KINDS, CONTROLLER_TYPES, InverseConfig, PIDConfig, inverse_boxes,
+from .model.backlash import BacklashBounds, BacklashParams
+from .control.baselines import (ANTIWINDUP_KINDS, CONTROLLER_TYPES, InverseConfig, PIDConfig, inverse_boxes,
                         inverse_defaults)
-from .bounds import Interval, ParameterBounds, theta_true
-from .controller import ControllerConfig
+from .model.bounds import Interval, ParameterBounds, theta_true
+from .control.arc import ControllerConfig
 from .errors import ScenarioError
-from .plant import PlantParams, PlantSpec
-from .robust import ROBUST_KINDS, delay_gain_limit
-from .safety import SafetyConfig, parse_safety
-from .sensor import SensorConfig, parse_sensor
-from .trajectory import Trajectory, make_trajectory
+from .model.plant import PlantParams, PlantSpec
+from .control.robust import ROBUST_KINDS, delay_gain_limit
+from .model.safety import SafetyConfig, parse_safety
+from .model.sensor import SensorConfig, parse_sensor
+from .model.trajectory import Trajectory, make_trajectory
 
 _MISSING = object()
 SECTIONS = ('name', 'description', 'plant', 'sensor', 'safety', 'bounds', 'controller', 'pid', 'inverse',

@@ -55,7 +55,7 @@ from std_msgs.msg import Float64MultiArray
 
 from arc_servo.contract import (STALE_DESIRED, STALE_STATE, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS,
                                 TOPIC_STATE, command_fields, desired_fields, diagnostics_fields, state_fields)
-from arc_servo.baselines import ControllerParts, make_controller
+from arc_servo.control.baselines import ControllerParts, make_controller
 from arc_servo.errors import ModelError, ScenarioError
 from arc_servo.scenario import (parse_bounds, parse_controller, parse_controller_type, parse_inverse, parse_pid,
                                 parse_plant_spec)

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from arc_servo.baselines import ANTIWINDUP_KINDS, CONTROLLER_TYPES
+from arc_servo.control.baselines import ANTIWINDUP_KINDS, CONTROLLER_TYPES
 from arc_servo.errors import ScenarioError
-from arc_servo.robust import ROBUST_KINDS
+from arc_servo.control.robust import ROBUST_KINDS
 from arc_servo.scenario import load_scenario
 
 from .common import MODES, Param, ParameterError, flatten

@@ -25,10 +25,10 @@ from std_msgs.msg import Float64, Float64MultiArray, Int64
 from arc_servo.contract import (ABSURD, PLANT_TIMING_FIELDS, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_PLANT_TIMING,
                                 TOPIC_STATE, TOPIC_TRUTH, command_fields, state_fields, truth_fields)
 from arc_servo.errors import ScenarioError
-from arc_servo.plant import Plant
-from arc_servo.safety import ActuatorGuard, parse_safety
+from arc_servo.model.plant import Plant
+from arc_servo.model.safety import ActuatorGuard, parse_safety
 from arc_servo.scenario import PLANT_KEYS, parse_plant_spec, parse_plant_truth
-from arc_servo.sensor import Sensor, parse_sensor
+from arc_servo.model.sensor import Sensor, parse_sensor
 
 from .common import (QOS_CONTROL, QOS_LATCHED, QOS_LATEST, QOS_PUBLISH, TOPIC_DONE, TOPIC_PROGRESS,
                      TOPIC_RECORDER_PROGRESS, Param, StartGate, Validator, declare, multiarray, nest, run_node)

@@ -37,10 +37,10 @@ from std_msgs.msg import Float64, Float64MultiArray, Int64
 from arc_servo.contract import (PLANT_TIMING_FIELDS, TOPIC_COMMAND, TOPIC_PLANT_TIMING, TOPIC_STATE, command_fields,
                                 state_fields)
 from arc_servo.errors import ArcServoError, ScenarioError
-from arc_servo.protocol import (FLAG_RANGE, FLAG_RESET, FLAG_WATCHDOG, TYPE_HELLO, TYPE_STATE, FrameParser,
+from arc_servo.hardware.protocol import (FLAG_RANGE, FLAG_RESET, FLAG_WATCHDOG, TYPE_HELLO, TYPE_STATE, FrameParser,
                                 ProtocolSpec, SeqTracker, check_hello, decode_hello, decode_state, encode_command,
                                 encode_info_request, next_seq)
-from arc_servo.safety import ActuatorGuard, parse_safety
+from arc_servo.model.safety import ActuatorGuard, parse_safety
 
 from .common import (QOS_CONTROL, QOS_LATCHED, QOS_LATEST, QOS_PUBLISH, TOPIC_DONE, TOPIC_PROGRESS, Param,
                      ParameterError, StartGate, Validator, declare, multiarray, nest, run_node)

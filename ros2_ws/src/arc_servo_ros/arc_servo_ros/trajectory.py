@@ -18,7 +18,7 @@ from std_msgs.msg import Float64, Float64MultiArray
 
 from arc_servo.contract import TOPIC_DESIRED, desired_fields
 from arc_servo.errors import ScenarioError
-from arc_servo.trajectory import TRAJECTORY_TYPES, make_trajectory
+from arc_servo.model.trajectory import TRAJECTORY_TYPES, make_trajectory
 
 from .common import (QOS_CONTROL, QOS_REFERENCE, TOPIC_PROGRESS, Param, ParameterError, StartGate, declare,
                      multiarray, run_node)

@@ -1,0 +1,379 @@
+"""Performance metrics of a closed-loop run, the same for an offline run and a recorded bag.
+
+Everything is computed by one function, :func:`compute_metrics`, from a :class:`RunSeries`
+of plain arrays. :func:`metrics_from_result` (an offline :class:`~arc_servo.simulate.SimResult`)
+and :func:`metrics_from_bag` (a bag read back with :func:`~arc_servo.bag.read_bag`) only
+build that series, so a run and its bag give identical numbers.
+
+The steady-state window is t ≥ ``run.transient`` of the configuration; the output says
+which window was used. Non-finite results (a diverged run, a NaN envelope) are ``None``
+so the dict stays valid JSON.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
+
+import numpy as np
+
+from ..model.backlash import gap_mask
+from ..model.bounds import midpoint_d_c, theta_true
+from ..contract import TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_STATE, TOPIC_TRUTH
+from ..errors import BagError
+
+if TYPE_CHECKING:
+    from ..bag import BagData
+    from ..sim.simulate import SimResult
+
+WALL_TIME_KEY = 'arc_servo.wall_time'
+"""custom_data key of the wall time (s) an offline run took (written by :mod:`arc_servo.simbag`)."""
+
+GAP_TOL = 1e-12
+"""Tolerance of the 'strictly inside the gap' test, as in :meth:`arc_servo.plant.Plant.in_gap`."""
+
+METRIC_KEYS = (
+    'window', 'samples', 'samples_window', 'duration', 'period', 'robust',
+    'e_max_abs', 'e_rms', 'u_max_abs', 'u_max_abs_window', 'du_rms_window', 's_max_abs_window',
+    'envelope_frac_inside', 'envelope_frac_inside_window',
+    'paper19_epsilon', 'paper19_frac_inside', 'paper19_frac_inside_window',
+    'gap_fraction', 'u_limited_fraction', 'theta_final', 'theta_true', 'wall_time', 'real_time_factor',
+)
+"""Keys of the dict :func:`compute_metrics` returns (documented in its docstring)."""
+
+
+@dataclass
+class RunSeries:
+    """Plain arrays of one run, one row per control sample.
+
+    Attributes:
+        config: Normalised scenario (:meth:`~arc_servo.scenario.Scenario.to_dict`).
+        t: Sample times (K,).
+        y: Output x1 (K,).
+        yd: Reference y_d (K,).
+        u: Command (K,).
+        s: Sliding variable (10) (K,).
+        envelope: Controller's Theorem-1 bound on |s| (K,) (NaN: none promised).
+        theta: Estimates used for u (K, p + 2).
+        x: Full state (K, n), for plots only; may be ``None``.
+        u_applied: Input the plant applied (truth), or ``None``.
+        w: Backlash output (truth), or ``None``.
+        theta_true: True ϑ of (12), or ``None``.
+        wall_time: Seconds the run took, or ``None``.
+    """
+
+    config: Mapping[str, Any]
+    t: np.ndarray
+    y: np.ndarray
+    yd: np.ndarray
+    u: np.ndarray
+    s: np.ndarray
+    envelope: np.ndarray
+    theta: np.ndarray
+    x: np.ndarray | None = None
+    u_applied: np.ndarray | None = None
+    w: np.ndarray | None = None
+    theta_true: Sequence[float] | None = None
+    wall_time: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def window(self) -> np.ndarray:
+        """Boolean mask of the steady-state window t ≥ run.transient."""
+        return self.t >= transient(self.config)
+
+    @property
+    def has_truth(self) -> bool:
+        """Whether the plant truth (w, u_applied) is available."""
+        return self.w is not None and self.u_applied is not None
+
+
+def transient(config: Mapping[str, Any]) -> float:
+    """Start of the metrics window (``run.transient``, default 2 s as in the scenario loader)."""
+    return float(config.get('run', {}).get('transient', 2.0))
+
+
+def theta_true_from_config(config: Mapping[str, Any]) -> tuple[float, ...]:
+    """True ϑ of (12) from the plant section, with d_c of the midpoint split (bounds.midpoint_d_c).
+
+    Args:
+        config: Normalised scenario.
+
+    Returns:
+        [1/(mb), a_1/(mb), …, a_p/(mb), d_c/(mb)].
+    """
+    pl = config['plant']
+    bl = pl['backlash']
+    a, b, m = tuple(pl['a']), pl['b'], bl['m']
+    return theta_true(a, b, m, midpoint_d_c(b, m, bl['B_r'], bl['B_l']))
+
+
+def mb_range(config: Mapping[str, Any]) -> tuple[float, float]:
+    """[(mb)_min, (mb)_max] of Assumptions 1 and 4 (m, b > 0, so the endpoint products)."""
+    bd = config['bounds']
+    return bd['m_min'] * bd['b_min'], bd['m_max'] * bd['b_max']
+
+
+def paper_envelope(t: np.ndarray, s0: float, k_s1: float, epsilon: float,
+                   mb: tuple[float, float]) -> np.ndarray:
+    """Theorem 1's bound (19) on |s| with a constant ε, conservative over the unknown mb.
+
+    s²(t) ≤ ε/k + (s(0)² − ε/k) e^{−2 mb k t}; the right side is monotone in mb, so the
+    larger of its values at (mb)_min and (mb)_max bounds it for every mb in the box.
+
+    Args:
+        t: Times (s); the bound starts at t[0].
+        s0: s at t[0].
+        k_s1: Gain k_s1.
+        epsilon: ε of (17).
+        mb: ((mb)_min, (mb)_max).
+
+    Returns:
+        The bound on |s| at each t.
+    """
+    tau = np.asarray(t, dtype=float) - (t[0] if len(t) else 0.0)
+    target = epsilon / k_s1
+    env2 = np.maximum.reduce([target + (s0 * s0 - target) * np.exp(-2.0 * m * k_s1 * tau) for m in mb])
+    return np.sqrt(env2)
+
+
+def in_gap(u: np.ndarray, w: np.ndarray, backlash: Mapping[str, float], tol: float = GAP_TOL) -> np.ndarray:
+    """Whether w lies strictly between the lines m(u − B_r) and m(u − B_l) of (2).
+
+    Args:
+        u: Applied input.
+        w: Backlash output.
+        backlash: ``{'m', 'B_r', 'B_l'}`` (plant truth).
+        tol: Tolerance.
+
+    Returns:
+        Boolean array.
+    """
+    return gap_mask(w, u, backlash['m'], backlash['B_r'], backlash['B_l'], tol)
+
+
+def _num(v: Any) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _max_abs(a: np.ndarray) -> float | None:
+    if a.size == 0:
+        return None
+    with np.errstate(invalid='ignore', over='ignore'):
+        return _num(np.max(np.abs(a)))
+
+
+def _rms(a: np.ndarray) -> float | None:
+    if a.size == 0:
+        return None
+    with np.errstate(invalid='ignore', over='ignore'):
+        return _num(np.sqrt(np.mean(a * a)))
+
+
+def _frac(mask: np.ndarray) -> float | None:
+    return float(np.mean(mask)) if mask.size else None
+
+
+def _inside(s: np.ndarray, env: np.ndarray) -> np.ndarray | None:
+    """|s| ≤ envelope per sample, or None if no envelope is given (all NaN)."""
+    if env.size == 0 or np.all(np.isnan(env)):
+        return None
+    with np.errstate(invalid='ignore'):
+        return np.abs(s) <= env   # NaN |s| or NaN envelope counts as outside
+
+
+def compute_metrics(run: RunSeries) -> dict[str, Any]:
+    """Compute the metrics of one run (the single implementation behind both adapters).
+
+    Keys (see :data:`METRIC_KEYS`); "window" quantities use t ≥ ``run.transient``:
+
+    - ``window``: ``{'rule', 't_start', 't_end'}`` of the samples used (t values ``None``
+      when the window is empty); ``samples``, ``samples_window``: sample counts;
+      ``duration``: samples × T; ``period``: T; ``robust``: the u_s2 variant.
+    - ``e_max_abs``, ``e_rms``: max |e| and RMS e of e = x1 − y_d in the window.
+    - ``u_max_abs`` (all samples), ``u_max_abs_window``; ``du_rms_window``: chatter, the RMS
+      of the successive differences u_k − u_{k−1} inside the window.
+    - ``s_max_abs_window``: max |s| in the window.
+    - ``envelope_frac_inside[_window]``: fraction of samples with |s| ≤ the controller's
+      reported Theorem-1 envelope (``None`` if it reports none, e.g. ``robust: none``).
+    - ``paper19_epsilon``, ``paper19_frac_inside[_window]``: the same against (19) with the
+      configured ε (the paper's 0.01), s(0) of the first sample and both ends of the mb box.
+    - ``gap_fraction``: fraction of samples with w strictly inside the backlash gap (needs
+      the plant truth; ``None`` without it).
+    - ``u_limited_fraction``: fraction of commands beyond the actuator limit
+      ``safety.u_limit`` (clamped by the plant side; ``None`` if the configuration has no
+      ``safety`` section).
+    - ``theta_final``: last ϑ̂; ``theta_true``: true ϑ when known, else ``None``.
+    - ``wall_time``, ``real_time_factor`` (duration / wall time): ``None`` when unknown.
+
+    Args:
+        run: The run's arrays and configuration.
+
+    Returns:
+        JSON-serialisable dict.
+
+    Raises:
+        BagError: Arrays of different lengths.
+    """
+    cfg = run.config
+    K = len(run.t)
+    for name in ('y', 'yd', 'u', 's', 'envelope', 'theta'):
+        if len(getattr(run, name)) != K:
+            raise BagError(f'metrics: {name} has {len(getattr(run, name))} samples, t has {K}')
+    ct = cfg['controller']
+    T = float(ct['period'])
+    t0 = transient(cfg)
+    win = run.window
+    tw = run.t[win]
+    e = run.y - run.yd
+    u, s = run.u, run.s
+    uw = u[win]
+    inside = _inside(s, run.envelope)
+    eps = float(ct['epsilon'])
+    paper = paper_envelope(run.t, float(s[0]), float(ct['k_s1']), eps, mb_range(cfg)) if K else run.t
+    inside19 = _inside(s, paper)
+    gap = None
+    if run.has_truth:
+        assert run.u_applied is not None and run.w is not None
+        gap = _frac(in_gap(run.u_applied, run.w, cfg['plant']['backlash']))
+    duration = K * T
+    wall = run.wall_time
+    return {
+        'window': {'rule': f't >= run.transient = {t0:g} s',
+                   't_start': float(tw[0]) if tw.size else None,
+                   't_end': float(tw[-1]) if tw.size else None},
+        'samples': K,
+        'samples_window': int(np.count_nonzero(win)),
+        'duration': duration,
+        'period': T,
+        'robust': ct.get('robust'),
+        'e_max_abs': _max_abs(e[win]),
+        'e_rms': _rms(e[win]),
+        'u_max_abs': _max_abs(u),
+        'u_max_abs_window': _max_abs(uw),
+        'du_rms_window': _rms(np.diff(uw)) if uw.size > 1 else None,
+        's_max_abs_window': _max_abs(s[win]),
+        'envelope_frac_inside': None if inside is None else _frac(inside),
+        'envelope_frac_inside_window': None if inside is None else _frac(inside[win]),
+        'paper19_epsilon': eps,
+        'paper19_frac_inside': None if inside19 is None else _frac(inside19),
+        'paper19_frac_inside_window': None if inside19 is None else _frac(inside19[win]),
+        'gap_fraction': gap,
+        'u_limited_fraction': (_frac(np.abs(u) > float(cfg['safety']['u_limit'])) if 'safety' in cfg and K
+                               else None),
+        'theta_final': [_num(v) for v in run.theta[-1]] if K else None,
+        'theta_true': None if run.theta_true is None else [float(v) for v in run.theta_true],
+        'wall_time': None if wall is None else float(wall),
+        'real_time_factor': duration / wall if wall else None,
+    }
+
+
+def series_from_result(res: SimResult) -> RunSeries:
+    """Arrays of an offline single-plant run.
+
+    Args:
+        res: Result of :func:`~arc_servo.simulate.simulate`.
+
+    Returns:
+        The run series (truth included).
+
+    Raises:
+        BagError: A batch result (one series per plant is needed).
+    """
+    if res.x.ndim != 2:
+        raise BagError('metrics need a single-plant result, not a batch')
+    cfg = res.scenario.to_dict()
+    th_true = res.extra.get('theta_true')
+    return RunSeries(cfg, res.t, res.x[:, 0], res.xd[:, 0], res.u, res.s, res.envelope, res.theta,
+                     x=res.x, u_applied=res.u_applied, w=res.w,
+                     theta_true=theta_true_from_config(cfg) if th_true is None else th_true,
+                     wall_time=res.wall_time)
+
+
+def _aligned(t: np.ndarray, series_t: np.ndarray, topic: str) -> np.ndarray | slice:
+    """Row indices of ``series_t`` matching each t (exact match to 1 ns), or a full slice."""
+    if len(series_t) == len(t) and np.array_equal(series_t, t):
+        return slice(None)
+    idx = np.searchsorted(series_t, t)
+    idx = np.minimum(idx, len(series_t) - 1)
+    ok = np.abs(series_t[idx] - t) <= 1e-9
+    if len(series_t) == 0 or not ok.all():
+        raise BagError(f'{topic}: no sample at t={t[~ok][0] if len(series_t) else t[0]:.9g} '
+                       'of the state topic')
+    return idx
+
+
+def _matches(t: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """Which entries of ``t`` occur in the sorted ``other`` (to 1 ns)."""
+    if len(other) == 0:
+        return np.zeros(len(t), dtype=bool)
+    idx = np.minimum(np.searchsorted(other, t - 1e-9), len(other) - 1)
+    return np.abs(other[idx] - t) <= 1e-9
+
+
+def series_from_bag(bag: BagData) -> RunSeries:
+    """Arrays of a recorded run, aligned on the ``t`` field of ``/servo/state``.
+
+    Args:
+        bag: Bag read with :func:`~arc_servo.bag.read_bag`.
+
+    Returns:
+        The run series; truth fields only if ``/servo/plant/truth`` is in the bag.
+
+    Raises:
+        BagError: No configuration in custom_data, a required topic is missing, or the
+            topics do not share the state's sample times.
+    """
+    if bag.config is None:
+        raise BagError(f'{bag.path}: no run configuration in custom_data, cannot compute metrics')
+    cfg = bag.config
+    try:
+        st, de, di = (bag[x].sorted_by('t') for x in (TOPIC_STATE, TOPIC_DESIRED, TOPIC_DIAGNOSTICS))
+        co = bag[TOPIC_COMMAND].sorted_by('t_state')
+    except KeyError as exc:
+        raise BagError(f'{bag.path}: {exc.args[0]}') from None
+    q = len(cfg['controller']['theta0'])
+    n = int(cfg['plant']['order'])
+    # A realtime run may have state samples the controller never answered (before the
+    # first reference, or lost): keep the samples that have a command and diagnostics.
+    keep = (_matches(st['t'], co['t_state']) & _matches(st['t'], di['t']))
+    has_truth = TOPIC_TRUTH in bag.topics and len(bag.topics[TOPIC_TRUTH]) > 0
+    tr = bag[TOPIC_TRUTH].sorted_by('t') if has_truth else None
+    if tr is not None:
+        keep &= _matches(st['t'], tr['t'])
+    if not keep.any():
+        raise BagError(f'{bag.path}: no state sample has a command, diagnostics and truth sample')
+    t = st['t'][keep]
+    i_co = _aligned(t, co['t_state'], TOPIC_COMMAND)   # u computed from the state at t_state
+    i_di = _aligned(t, di['t'], TOPIC_DIAGNOSTICS)
+    # The reference lies on its own grid; where state times fall between grid points
+    # (realtime), interpolate as the controller does.
+    yd = de['yd'][_aligned(t, de['t'], TOPIC_DESIRED)] if _matches(t, de['t']).all() \
+        else np.interp(t, de['t'], de['yd'])
+    theta = np.column_stack([di[f'theta{i}'][i_di] for i in range(1, q + 1)])
+    x = np.column_stack([st[f'x{i}'][keep] for i in range(1, n + 1)])
+    u_app = w = th_true = None
+    if tr is not None:
+        i_tr = _aligned(t, tr['t'], TOPIC_TRUTH)
+        u_app, w = tr['u_applied'][i_tr], tr['w'][i_tr]
+        th_true = theta_true_from_config(cfg)
+    wall = bag.custom_data.get(WALL_TIME_KEY)
+    return RunSeries(cfg, t, st['x1'][keep], yd, co['u'][i_co], di['s'][i_di],
+                     di['envelope'][i_di], theta, x=x, u_applied=u_app, w=w, theta_true=th_true,
+                     wall_time=None if wall is None else float(wall))
+
+
+def metrics_from_result(res: SimResult) -> dict[str, Any]:
+    """Metrics of an offline run (see :func:`compute_metrics`)."""
+    return compute_metrics(series_from_result(res))
+
+
+def metrics_from_bag(bag: BagData) -> dict[str, Any]:
+    """Metrics of a recorded run (see :func:`compute_metrics`).
+
+    Raises:
+        BagError: See :func:`series_from_bag`.
+    """
+    return compute_metrics(series_from_bag(bag))

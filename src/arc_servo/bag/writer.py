@@ -1,0 +1,397 @@
+"""Rosbag2 (version 9, MCAP storage) writer of servo-loop data."""
+
+from __future__ import annotations
+
+import json
+import operator
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+
+from ..contract import CLOCK_MSGTYPE, MSGTYPE, TOPIC_CLOCK
+from ..errors import BagError
+from .codec import MultiArrayCodec, encode_clock, get_codec, get_store
+from .metadata import SIDECAR_FILE, STATUS_KEY, VERSION_KEY, package_version
+
+if TYPE_CHECKING:
+    from collections.abc import Mapping, Sequence
+    from types import TracebackType
+    from typing import Literal, Self
+
+    from numpy.typing import NDArray
+    from rosbags.interfaces import Connection, Qos
+
+
+# --------------------------------------------------------------------------
+# Writer
+
+
+@dataclass
+class _Topic:
+    name: str
+    msgtype: str
+    codec: MultiArrayCodec | None
+    msgdef: str | None = None
+    rihs01: str | None = None
+    qos: Sequence[Qos] = ()
+    connection: Connection | None = None
+
+
+class BagWriter:
+    """Rosbag2 (version 9, MCAP storage) writer of servo-loop data.
+
+    Use as context manager. Leaving the context with an exception still
+    finalizes the bag (so data written so far stays readable) and records
+    the exception under :data:`STATUS_KEY`.
+
+    Data safety: rosbags keeps the current MCAP chunk in memory until it
+    exceeds 1 MiB; the summary and ``metadata.yaml`` are written only by
+    :meth:`close`, the custom_data also at :meth:`open`, to :data:`SIDECAR_FILE`.
+    See :meth:`flush` for what survives a SIGKILL.
+
+    """
+
+    def __init__(
+        self,
+        path: Path | str,
+        topics: Mapping[str, Sequence[str]],
+        *,
+        custom_data: Mapping[str, str] | None = None,
+        include_clock: bool = False,
+    ) -> None:
+        """Initialize writer, :meth:`open` (or ``with``) creates the bag.
+
+        Args:
+            path: Bag directory to create.
+            topics: Float64MultiArray topics and their field names.
+            custom_data: Initial custom_data entries (see :func:`make_custom_data`).
+            include_clock: Also add ``/clock`` (rosgraph_msgs/msg/Clock).
+
+        Raises:
+            BagError: Path exists, or invalid custom_data.
+            ContractError: Invalid field name.
+
+        """
+        self.path = Path(path)
+        if self.path.exists():
+            msg = f'{self.path} exists already, not overwriting.'
+            raise BagError(msg)
+        self._writer: Writer | None = None
+        self._closed = False
+        self._topics: dict[str, _Topic] = {}
+        self.custom_data: dict[str, str] = {}
+        for name, labels in topics.items():
+            self.add_topic(name, MSGTYPE, labels=labels)
+        if include_clock:
+            self.add_topic(TOPIC_CLOCK, CLOCK_MSGTYPE)
+        for key, value in (custom_data or {}).items():
+            self.set_custom_data(key, value)
+        self.custom_data.setdefault(VERSION_KEY, package_version())
+
+    @property
+    def topics(self) -> dict[str, str]:
+        """Topic name -> msgtype of all added topics."""
+        return {x.name: x.msgtype for x in self._topics.values()}
+
+    def fields(self, topic: str) -> tuple[str, ...]:
+        """Field names of a Float64MultiArray topic.
+
+        Args:
+            topic: Topic name.
+
+        Returns:
+            Field names.
+
+        Raises:
+            BagError: Unknown topic or no field list.
+
+        """
+        codec = self._get(topic).codec
+        if codec is None:
+            msg = f'{topic} has no field list.'
+            raise BagError(msg)
+        return codec.labels
+
+    def open(self) -> None:
+        """Create the bag directory, add all topics and write :data:`SIDECAR_FILE`.
+
+        rosbags writes custom_data only at :meth:`close` (into ``metadata.yaml``
+        and an MCAP metadata record), so a SIGKILLed writer would lose the run
+        configuration. It is therefore also kept in a small JSON sidecar in the
+        bag folder, complete from the start and replaced atomically (temporary
+        file + rename), so a kill at any moment leaves either the old or the
+        new version. A sidecar rather than an extra MCAP metadata record
+        written at open: rosbags' summary (metadata index, statistics) only
+        knows its own record, so an extra one would be unindexed and make the
+        statistics wrong, and custom_data set later (status, recorder losses)
+        could not be updated in place in an append-only file. rosbags,
+        ``ros2 bag`` and the mcap tools ignore files that ``metadata.yaml``
+        does not list.
+
+        Raises:
+            BagError: Path exists, bag already opened, or the sidecar cannot be written.
+
+        """
+        if self._writer is not None or self._closed:
+            msg = f'{self.path} was opened already.'
+            raise BagError(msg)
+        try:
+            writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+            writer.open()
+        except (WriterError, OSError) as exc:
+            msg = f'Cannot create bag {self.path}: {exc}'
+            raise BagError(msg) from exc
+        self._writer = writer
+        for topic in self._topics.values():
+            self._connect(topic)
+        self._write_sidecar()
+
+    def _write_sidecar(self) -> None:
+        """Replace :data:`SIDECAR_FILE` atomically with the current custom_data and topics."""
+        text = json.dumps({'custom_data': self.custom_data, 'topics': self.topics}, indent=1, sort_keys=True)
+        tmp = self.path / f'.{SIDECAR_FILE}.tmp'
+        try:
+            tmp.write_text(text + '\n', 'utf8')
+            tmp.replace(self.path / SIDECAR_FILE)
+        except OSError as exc:
+            msg = f'Cannot write {self.path / SIDECAR_FILE}: {exc}'
+            raise BagError(msg) from exc
+
+    def _connect(self, topic: _Topic) -> None:
+        assert self._writer is not None
+        try:
+            if topic.msgdef is not None and topic.rihs01 is not None:
+                topic.connection = self._writer.add_connection(
+                    topic.name,
+                    topic.msgtype,
+                    msgdef=topic.msgdef,
+                    rihs01=topic.rihs01,
+                    offered_qos_profiles=topic.qos,
+                )
+            else:
+                topic.connection = self._writer.add_connection(
+                    topic.name,
+                    topic.msgtype,
+                    typestore=get_store(),
+                    offered_qos_profiles=topic.qos,
+                )
+        except (WriterError, KeyError) as exc:
+            msg = f'Cannot add topic {topic.name} ({topic.msgtype}): {exc!r}'
+            raise BagError(msg) from exc
+
+    def add_topic(
+        self,
+        name: str,
+        msgtype: str,
+        *,
+        labels: Sequence[str] | None = None,
+        msgdef: str | None = None,
+        rihs01: str | None = None,
+        offered_qos_profiles: Sequence[Qos] = (),
+    ) -> None:
+        """Add a topic, before or after opening.
+
+        Args:
+            name: Topic name.
+            msgtype: Message type, e.g. ``'std_msgs/msg/String'``.
+            labels: Field names, required to use :meth:`write` on a
+                Float64MultiArray topic.
+            msgdef: Message definition (ros2msg), with ``rihs01``, for types the
+                rosbags typestore does not know.
+            rihs01: Type hash ``RIHS01_...``.
+            offered_qos_profiles: QoS profiles stored in the metadata.
+
+        Raises:
+            BagError: Topic exists, labels given for another msgtype, or the
+                message type is unknown.
+            ContractError: Invalid field name.
+
+        """
+        if name in self._topics:
+            msg = f'Topic {name} was added already.'
+            raise BagError(msg)
+        if labels is not None and msgtype != MSGTYPE:
+            msg = f'{name}: labels are only supported for {MSGTYPE}, not {msgtype}.'
+            raise BagError(msg)
+        if (msgdef is None or rihs01 is None) and msgtype not in get_store().fielddefs:
+            msg = f'{name}: message type {msgtype} is unknown, pass msgdef and rihs01.'
+            raise BagError(msg)
+        codec = get_codec(labels) if labels is not None else None
+        topic = _Topic(name, msgtype, codec, msgdef, rihs01, tuple(offered_qos_profiles))
+        if self._writer is not None:
+            self._connect(topic)
+        self._topics[name] = topic
+        if self._writer is not None:
+            self._write_sidecar()
+
+    def _get(self, topic: str) -> _Topic:
+        try:
+            return self._topics[topic]
+        except KeyError:
+            msg = f'Unknown topic {topic}; add it with add_topic() first.'
+            raise BagError(msg) from None
+
+    def _store(self, topic: _Topic, t_ns: int, data: bytes | memoryview) -> None:
+        if self._writer is None or topic.connection is None:
+            msg = f'Bag {self.path} is not open.'
+            raise BagError(msg)
+        t_ns = operator.index(t_ns)
+        if not 0 <= t_ns < 2**63:
+            msg = f'{topic.name}: timestamp {t_ns} ns out of range.'
+            raise BagError(msg)
+        self._writer.write(topic.connection, t_ns, data)
+
+    def write(
+        self,
+        topic: str,
+        t_ns: int,
+        values: Sequence[float] | NDArray[np.floating],
+    ) -> None:
+        """Encode and write one Float64MultiArray message.
+
+        Args:
+            topic: Topic name, added with field names.
+            t_ns: Log timestamp (ns).
+            values: One value per field.
+
+        Raises:
+            BagError: Unknown topic, topic without field names, or bag not open.
+            ContractError: Number of values does not match the fields.
+
+        """
+        entry = self._get(topic)
+        if entry.codec is None:
+            msg = f'{topic} has no field list, use write_raw().'
+            raise BagError(msg)
+        self._store(entry, t_ns, entry.codec.encode(values, topic))
+
+    def write_raw(self, topic: str, t_ns: int, data: bytes | memoryview) -> None:
+        """Write an already serialized message unchanged.
+
+        Args:
+            topic: Topic name.
+            t_ns: Log timestamp (ns).
+            data: CDR bytes, e.g. as received by rclpy with ``raw=True``.
+
+        Raises:
+            BagError: Unknown topic or bag not open.
+
+        """
+        self._store(self._get(topic), t_ns, data)
+
+    def write_clock(self, t_ns: int, clock_ns: int) -> None:
+        """Write a ``/clock`` message.
+
+        Args:
+            t_ns: Log timestamp (ns).
+            clock_ns: Clock value (ns).
+
+        Raises:
+            BagError: ``/clock`` not added or bag not open.
+
+        """
+        self._store(self._get(TOPIC_CLOCK), t_ns, encode_clock(clock_ns))
+
+    def set_custom_data(self, key: str, value: str) -> None:
+        """Set a custom_data entry, stored in the metadata on :meth:`close` (and in :data:`SIDECAR_FILE` now).
+
+        Args:
+            key: Key.
+            value: String value.
+
+        Raises:
+            BagError: Value is not a string.
+
+        """
+        if not isinstance(key, str) or not isinstance(value, str):
+            msg = f'custom_data key and value must be strings, got {key!r}: {value!r}.'
+            raise BagError(msg)
+        self.custom_data[key] = value
+        if self._writer is not None:
+            self._write_sidecar()
+
+    def flush(self, *, fsync: bool = False) -> None:
+        """Push all messages written so far into the MCAP file.
+
+        Closes the pending MCAP chunk (rosbags buffers up to 1 MiB per chunk in
+        memory) and flushes the file buffer. After ``flush()`` returns, a
+        SIGKILL loses only messages written after it: flushed chunks are
+        complete records in the file. The killed bag has no MCAP summary,
+        footer or ``metadata.yaml`` though (the custom_data is in
+        :data:`SIDECAR_FILE`), so it must be read linearly, e.g. with
+        ``read_with_mcap(path, allow_truncated=True)``, or be repaired with
+        ``arc-servo bag repair`` (:func:`arc_servo.repair.repair_bag`). Without
+        ``flush()``, a SIGKILL loses up to the last ~1 MiB of messages. ``fsync=True`` also survives an OS
+        crash or power loss. Each flush adds a chunk (~100 bytes overhead on
+        disk and of index in memory), so flush periodically (e.g. every
+        second), not after each message.
+
+        Args:
+            fsync: Also fsync the file.
+
+        Raises:
+            BagError: Bag not open, or the rosbags storage does not support it.
+
+        """
+        storage = self._writer.storage if self._writer is not None else None
+        if storage is None:
+            msg = f'Bag {self.path} is not open.'
+            raise BagError(msg)
+        chunk = getattr(storage, 'chunk', None)
+        bio = getattr(storage, 'bio', None)
+        if chunk is None or bio is None or not hasattr(storage, 'close_chunk'):
+            msg = 'flush() is not supported by the installed rosbags MCAP writer.'  # pragma: no cover
+            raise BagError(msg)  # pragma: no cover
+        if chunk.msgs:
+            storage.close_chunk()
+        bio.flush()
+        if fsync:
+            os.fsync(bio.fileno())
+
+    def close(self, *, status: str = 'complete') -> None:
+        """Write index, custom_data and metadata.yaml, and close the bag.
+
+        Args:
+            status: Value stored under :data:`STATUS_KEY`.
+
+        Raises:
+            BagError: Bag not open.
+
+        """
+        writer, self._writer = self._writer, None
+        if writer is None:
+            msg = f'Bag {self.path} is not open.'
+            raise BagError(msg)
+        self._closed = True
+        self.custom_data[STATUS_KEY] = status
+        for key, value in self.custom_data.items():
+            writer.set_custom_data(key, value)
+        try:
+            writer.close()
+        except (WriterError, OSError) as exc:
+            msg = f'Cannot finalize bag {self.path}: {exc}'
+            raise BagError(msg) from exc
+        self._write_sidecar()
+
+    def __enter__(self) -> Self:
+        """Open the bag."""
+        self.open()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc_val: BaseException | None,
+        exc_tb: TracebackType | None,
+    ) -> Literal[False]:
+        """Close the bag, also after an exception."""
+        if self._writer is not None:
+            status = 'complete' if exc_val is None else f'aborted: {exc_val!r}'
+            self.close(status=status)
+        return False
+
+

@@ -1,0 +1,83 @@
+"""The ``arc-servo`` command line.
+
+Subcommands are registered in :data:`SUBCOMMANDS` (name → :class:`Subcommand`); adding one
+(``run``, ``analyze``, ``bag`` …) means writing an ``add_arguments`` and a ``run`` function
+and one entry there, nothing else. Every handler returns an exit code; a library error
+(:class:`~arc_servo.errors.ArcServoError`) is printed as one line on stderr and gives 2.
+
+Examples::
+
+    arc-servo simulate --scenario paper --out runs/paper
+    arc-servo simulate --scenario paper --duration 5 --set controller.lambda=40 --out runs/l40
+    arc-servo scenarios
+    arc-servo scenario show paper
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Sequence
+
+from ..errors import ArcServoError
+from . import bags, device, graph, offline, scenarios, study
+from .common import PROG, Subcommand
+
+__all__ = ['SUBCOMMANDS', 'Subcommand', 'build_parser', 'main']
+
+SUBCOMMANDS: dict[str, Subcommand] = {
+    'simulate': offline.COMMANDS['simulate'],
+    'run': graph.COMMANDS['run'],
+    'analyze': bags.COMMANDS['analyze'],
+    'replay': graph.COMMANDS['replay'],
+    'bag': bags.COMMANDS['bag'],
+    'params': graph.COMMANDS['params'],
+    'start': graph.COMMANDS['start'],
+    'device': device.COMMANDS['device'],
+    'scenarios': scenarios.COMMANDS['scenarios'],
+    'scenario': scenarios.COMMANDS['scenario'],
+    'montecarlo': offline.COMMANDS['montecarlo'],
+    'compare': study.COMMANDS['compare'],
+}
+"""Extension point: subcommand name → definition (``run``, ``analyze``, ``bag`` go here)."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every entry of :data:`SUBCOMMANDS`."""
+    parser = argparse.ArgumentParser(prog=PROG, description='Adaptive robust control of a plant '
+                                     'behind an unknown backlash: simulation and analysis.')
+    sub = parser.add_subparsers(dest='command', metavar='COMMAND', required=True)
+    for name, cmd in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=cmd.help, description=cmd.help)
+        cmd.add_arguments(p)
+        p.set_defaults(_handler=cmd.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``arc-servo``.
+
+    Args:
+        argv: Arguments without the program name (default: ``sys.argv[1:]``).
+
+    Returns:
+        Exit code: 0 success, 2 usage or library error.
+    """
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:   # argparse: --help (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else 2
+    try:
+        return int(args._handler(args))
+    except KeyboardInterrupt:      # Ctrl-C: the launcher has stopped its nodes on the way out
+        print(f'{PROG}: interrupted', file=sys.stderr)
+        return 130
+    except ArcServoError as exc:
+        msg = ' '.join(str(exc).split())
+        print(f'{PROG}: error: {msg}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""``arc-servo simulate`` and ``arc-servo montecarlo``: the offline simulators (no ROS)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+from ..control.robust import ROBUST_KINDS
+from ..errors import ArcServoError, BagError
+from .common import (
+    BAG_DIR,
+    METRICS_FILE,
+    PROG,
+    Subcommand,
+    apply_overrides,
+    fmt,
+    merge,
+    parse_set,
+    summary_lines,
+)
+
+# --------------------------------------------------------------------------
+# simulate
+
+
+def _add_simulate(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--scenario', required=True, metavar='NAME|PATH',
+                   help='built-in scenario name (see `arc-servo scenarios`) or a YAML file')
+    p.add_argument('--duration', type=float, metavar='S',
+                   help='seconds to simulate (sets run.duration; default: the scenario\'s)')
+    p.add_argument('--out', required=True, type=Path, metavar='DIR',
+                   help=f'output directory: DIR/{BAG_DIR} (rosbag2), DIR/{METRICS_FILE}, figures')
+    p.add_argument('--robust', choices=ROBUST_KINDS,
+                   help='robust term u_s2 (sets controller.robust): sampled (default), '
+                        'remark1 (literal (18)), none')
+    p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
+                   help='override a scenario entry, e.g. controller.lambda=40 (repeatable)')
+    p.add_argument('--no-figures', action='store_true', help='do not draw the figures')
+    p.add_argument('--force', action='store_true', help=f'replace an existing DIR/{BAG_DIR}')
+
+
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    """``arc-servo simulate``: run a scenario offline, write bag, metrics and figures.
+
+    Args:
+        args: Parsed options.
+
+    Returns:
+        Exit code 0.
+
+    Raises:
+        ArcServoError: Invalid scenario or override, output bag exists, writing fails.
+    """
+    from ..analysis.metrics import metrics_from_result  # noqa: PLC0415
+    from ..scenario import load_scenario  # noqa: PLC0415
+    from ..sim.result_bag import write_result_bag  # noqa: PLC0415
+    from ..sim.simulate import simulate  # noqa: PLC0415
+
+    overrides = parse_set(args.overrides)
+    if args.robust is not None:
+        overrides = merge(overrides, {'controller': {'robust': args.robust}})
+    if args.duration is not None:
+        # Recorded in the configuration, so the bag's custom_data describes this run.
+        overrides = merge(overrides, {'run': {'duration': args.duration}})
+    scenario = apply_overrides(load_scenario(args.scenario), overrides)
+    out: Path = args.out
+    bag_path = out / BAG_DIR
+    if bag_path.exists():
+        if not args.force:
+            raise BagError(f'{bag_path} exists already; choose another --out or pass --force to replace it')
+    res = simulate(scenario)
+    # Only now touch the output, so a failed run leaves an existing bag in place.
+    if bag_path.exists():
+        shutil.rmtree(bag_path)
+    out.mkdir(parents=True, exist_ok=True)
+    write_result_bag(res, bag_path)
+    metrics = metrics_from_result(res)
+    metrics['diverged_at'] = res.extra.get('diverged_at')
+    (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + '\n')
+    figs = []
+    if not args.no_figures:
+        from ..analysis.figures import write_figures  # noqa: PLC0415
+
+        figs = write_figures(res, out)
+    print(f'{scenario.name}: {metrics["duration"]:g} s, robust={metrics["robust"]} -> {out}')
+    for line in summary_lines(metrics):
+        print(line)
+    print(f'wrote {bag_path}, {out / METRICS_FILE}' + (f', {len(figs)} figures' if figs else ''))
+    if res.extra.get('diverged_at') is not None:
+        # The literal (18) at T = 1 ms, for instance: the record up to the blow-up is kept.
+        print(f'{PROG} simulate: the closed loop DIVERGED at t = {res.extra["diverged_at"]:g} s '
+              f'({res.extra["diverged_reason"]}); see docs/robust_term.md', file=sys.stderr)
+        return 3
+    return 0
+
+
+
+
+def _add_montecarlo(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--scenario', default='paper', metavar='NAME|PATH',
+                   help='scenario whose uncertainty box is sampled (built-in name or YAML file)')
+    p.add_argument('--n', type=int, default=1000, metavar='N', help='number of plants drawn (default 1000)')
+    p.add_argument('--seed', type=int, default=1, help='seed of numpy.random.default_rng (default 1)')
+    p.add_argument('--duration', type=float, default=None, metavar='S',
+                   help='seconds per plant (default: the scenario\'s run.duration)')
+    p.add_argument('--worst', type=int, default=5, metavar='K',
+                   help='write the K plants with the largest max|e| (and up to K diverged ones) '
+                        'as scenario files (default 5)')
+    p.add_argument('--out', required=True, type=Path, metavar='DIR',
+                   help='output directory: summary.json, per_plant.csv, histograms.png, worst/*.yaml')
+    p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
+                   help='override a scenario entry before sampling, e.g. plant.substeps=1 (repeatable)')
+    p.add_argument('--verify', action='store_true',
+                   help='re-run each worst case with the single-plant simulator and compare max|e|')
+    p.add_argument('--no-figures', action='store_true', help='do not draw histograms.png')
+    p.add_argument('--quiet', action='store_true', help='no progress bar')
+    p.add_argument('--force', action='store_true', help='overwrite the results of an earlier run in DIR')
+
+
+def run_montecarlo(args: argparse.Namespace) -> int:
+    """``arc-servo montecarlo``: N plants from the uncertainty box through the batch simulator.
+
+    Args:
+        args: Parsed options.
+
+    Returns:
+        Exit code 0 (1 if ``--verify`` finds a worst case that does not reproduce).
+
+    Raises:
+        ArcServoError: Invalid scenario, override or option, results already in DIR.
+    """
+    from ..analysis import montecarlo as mc  # noqa: PLC0415
+    from ..scenario import load_scenario  # noqa: PLC0415
+
+    scenario = apply_overrides(load_scenario(args.scenario), parse_set(args.overrides))
+    out: Path = args.out
+    if (out / mc.SUMMARY_FILE).exists() and not args.force:
+        raise ArcServoError(f'{out / mc.SUMMARY_FILE} exists already; choose another --out or pass --force')
+    bar = None if args.quiet else mc.progress_bar(scenario.period)
+    try:
+        result = mc.run_montecarlo(scenario, args.n, args.seed, args.duration, args.worst, progress=bar)
+    finally:
+        if bar is not None:
+            sys.stderr.write('\n')
+    out.mkdir(parents=True, exist_ok=True)
+    worst_dir = out / mc.WORST_DIR
+    if args.force and worst_dir.is_dir():
+        for old in worst_dir.glob('*.yaml'):     # files of the earlier run
+            old.unlink()
+    summary = result.summary()
+    files = mc.write_worst_cases(result, worst_dir)
+    summary['worst_files'] = [str(f) for f in files]
+    status = 0
+    if args.verify:
+        summary['verify'] = mc.verify_worst(result)
+        status = 0 if all(chk['ok'] for chk in summary['verify']) else 1
+    (out / mc.SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + '\n')
+    mc.write_per_plant_csv(result, out / mc.PER_PLANT_FILE)
+    if not args.no_figures:
+        mc.write_histograms(result, out / mc.HISTOGRAM_FILE)
+    for line in mc.summary_table(summary):
+        print(line)
+    for case in result.worst:
+        tag = 'DIVERGED' if case.diverged else f'max|e| {case.e_max_abs:.4g}'
+        print(f'  worst: {worst_dir / (case.name + ".yaml")}  ({tag}'
+              + (', a parameter moved into its box by rounding' if case.clipped else '') + ')')
+    for chk in summary.get('verify', []):
+        d = chk['abs_diff']
+        print(f"  verify {chk['name']}: single run max|e| {fmt(chk['single_e_max_abs'])}, "
+              f"|diff| {fmt(d, '.3g')} -> {'OK' if chk['ok'] else 'MISMATCH'}")
+    print(f'wrote {out / mc.SUMMARY_FILE}, {out / mc.PER_PLANT_FILE}'
+          + ('' if args.no_figures else f', {out / mc.HISTOGRAM_FILE}') + f', {len(files)} files in {worst_dir}')
+    return status
+
+
+COMMANDS: dict[str, Subcommand] = {
+    'simulate': Subcommand('run a scenario offline; write bag, metrics.json and figures',
+                           _add_simulate, run_simulate),
+    'montecarlo': Subcommand('Monte Carlo over the uncertainty box with the batch simulator: '
+                             'distributions of tracking error and envelope violations, worst cases '
+                             'as scenario files', _add_montecarlo, run_montecarlo),
+}
+"""The subcommands of this module (registered in :data:`arc_servo.cli.SUBCOMMANDS`)."""

@@ -1,0 +1,1 @@
+"""Hardware: the serial protocol and the virtual servo drive that speaks it."""

@@ -1,0 +1,436 @@
+"""Offline closed-loop simulation, for one plant or a batch of plants.
+
+The loop is the one the node graph runs, sample by sample: at t_k = kT the controller
+reads the state x(t_k) and the reference at t_k, computes u_k; the plant passes u_k
+through the backlash and integrates over [t_k, t_{k+1}] with w held. A lockstep run of the
+node graph follows the same order and therefore matches this simulator exactly.
+
+:func:`simulate` runs one plant on Python floats; :func:`simulate_batch` runs N plants at
+once on NumPy arrays. Both call :func:`run_loop`, so the control law, the backlash and the
+integrator are the same code in either path.
+
+Divergence. A run whose loop blows up (the literal (18) at T = 1 ms, a bad gain) stops
+instead of raising: a sample counts as diverged when computing it raised
+``OverflowError``, ``FloatingPointError``, ``ZeroDivisionError`` or a math-domain
+``ValueError`` (the float path), or when its state or command is non-finite or larger
+than :data:`DIVERGENCE_LIMIT` in magnitude. ``res.extra['diverged_at']`` is the time of
+that first diverged sample (``None`` if there was none) and ``res.extra['diverged_reason']``
+says why. :func:`simulate` *truncates* the recorded arrays: they hold every sample that
+was computed, the first absurd one included when it could be computed (so the blow-up is
+visible), and ``len(res.t) < steps``. :func:`simulate_batch` cannot stop for one plant,
+so it keeps the full length and fills each diverged plant's samples after its first
+diverged sample with NaN; there ``diverged_at`` is an (N,) array, NaN for the plants that
+did not diverge.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from ..model.bounds import midpoint_d_c, theta_true
+from ..contract import ABSURD
+from ..errors import ModelError
+from ..control.baselines import Controller, make_controller
+from ..control.arc import ARCController  # noqa: F401  (the batch path)
+from ..model.ops import ARRAY, SCALAR, Ops
+from ..model.backlash import model_error
+from ..model.backlash import gap_mask
+from ..model.plant import Plant
+from ..model.safety import ActuatorGuard
+from ..model.sensor import Sensor
+from ..scenario import Scenario
+
+DIVERGENCE_LIMIT = ABSURD
+"""|x_i| or |u| above this (or non-finite) counts as divergence."""
+
+_DIVERGENCE_ERRORS = (OverflowError, FloatingPointError, ZeroDivisionError, ValueError)
+
+
+@dataclass
+class SimResult:
+    """Sampled signals of a closed-loop run, one row per control period.
+
+    Attributes:
+        scenario: The scenario that was run.
+        t: Sample times (K,).
+        x: State at t (K, n) — or (K, n, N) for a batch.
+        xd: Reference and derivatives at t (K, n + 1).
+        u: Command (K,) [(K, N)].
+        s, u_a, u_s1, u_s2, envelope, eps_eff: Controller diagnostics.
+        theta: Estimates used for u (K, p + 2) [(K, p + 2, N)].
+        w, d_b, Delta: Plant truth: backlash output, model error, disturbance.
+        u_applied: The command that reached the backlash (u after the actuator limit of
+            the ``safety`` section).
+        in_gap: Whether w was inside the gap over the period.
+        phi: Regressor φ of (12) used for u (K, p + 2) [(K, p + 2, N)].
+        wall_time: Seconds the loop took.
+        extra: ``diverged_at`` / ``diverged_reason`` (see the module docstring), and for a
+            single run ``adapt_dt_clamped`` and ``theta_true``.
+    """
+
+    scenario: Scenario
+    t: np.ndarray
+    x: np.ndarray
+    xd: np.ndarray
+    u: np.ndarray
+    s: np.ndarray
+    u_a: np.ndarray
+    u_s1: np.ndarray
+    u_s2: np.ndarray
+    theta: np.ndarray
+    envelope: np.ndarray
+    eps_eff: np.ndarray
+    w: np.ndarray
+    d_b: np.ndarray
+    Delta: np.ndarray
+    in_gap: np.ndarray
+    u_applied: np.ndarray
+    phi: np.ndarray = field(default_factory=lambda: np.empty((0, 0)))
+    wall_time: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def error(self) -> np.ndarray:
+        """Tracking error y − y_d."""
+        return self.x[:, 0] - self.xd[:, 0]
+
+
+_SIGNALS = ('u', 'u_applied', 's', 'u_a', 'u_s1', 'u_s2', 'envelope', 'eps_eff', 'w', 'd_b', 'Delta')
+
+
+def _allocate(steps: int, n: int, q: int, shape: tuple[int, ...], period: float) -> dict[str, np.ndarray]:
+    rec = {k: np.empty((steps, *shape)) for k in _SIGNALS}
+    rec['x'] = np.empty((steps, n, *shape))
+    rec['theta'] = np.empty((steps, q, *shape))
+    rec['phi'] = np.empty((steps, q, *shape))
+    rec['in_gap'] = np.empty((steps, *shape), dtype=bool)
+    rec['xd'] = np.empty((steps, n + 1))
+    rec['t'] = np.arange(steps) * period
+    return rec
+
+
+def run_loop(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence[float]], steps: int,
+             period: float, ops: Ops, shape: tuple[int, ...],
+             sense: Callable[[Sequence[float]], Sequence[float]] | None = None,
+             progress: Callable[[int, int], None] | None = None,
+             limit: Callable[[Any], Any] | None = None) -> dict[str, Any]:
+    """Run ``steps`` control periods of the closed loop and record every signal.
+
+    Args:
+        ctrl: Controller (its back-end must be ``ops``).
+        plant: Plant (same back-end).
+        ref: Reference as a function of t, returning n + 1 values.
+        steps: Number of samples.
+        period: Control period T.
+        ops: Back-end.
+        shape: ``()`` for one plant, ``(N,)`` for a batch.
+
+        sense: Measurement of the state (:class:`~arc_servo.sensor.Sensor`); None: exact.
+            One plant only. The recorded ``x`` is then what the sensor reported (what
+            /servo/state carries) and ``x_true`` the plant's state.
+
+        progress: Called as ``progress(done, steps)`` every 500 samples (batch only).
+        limit: The actuator limit between controller and plant
+            (:meth:`~arc_servo.safety.ActuatorGuard.limit`); None: none. ``u`` records
+            the controller's command, ``u_applied`` what reached the backlash.
+
+    Returns:
+        Arrays of the recorded signals (see :class:`SimResult`), plus ``diverged_at`` and
+        ``diverged_reason`` (module docstring).
+    """
+    lim = limit if limit is not None else (lambda u: u)
+    if ops.name == 'scalar':
+        return _loop_scalar(ctrl, plant, ref, steps, period, sense, lim)
+    return _loop_array(ctrl, plant, ref, steps, period, shape, progress, lim)
+
+
+def _loop_scalar(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence[float]],
+                 steps: int, period: float,
+                 sense: Callable[[Sequence[float]], Sequence[float]] | None,
+                 limit: Callable[[Any], Any]) -> dict[str, Any]:
+    """One plant on floats: record per sample, stop at the first diverged sample."""
+    n, q = ctrl.n, len(ctrl.theta)
+    rec = _allocate(steps, n, q, (), period)
+    step, apply, advance = ctrl.step, plant.apply, plant.advance
+    r_u, r_s, r_ua, r_us1, r_us2 = rec['u'], rec['s'], rec['u_a'], rec['u_s1'], rec['u_s2']
+    r_env, r_eps, r_w, r_db, r_D = rec['envelope'], rec['eps_eff'], rec['w'], rec['d_b'], rec['Delta']
+    r_uap = rec['u_applied']
+    r_x, r_th, r_phi, r_gap, r_xd = rec['x'], rec['theta'], rec['phi'], rec['in_gap'], rec['xd']
+    lim = DIVERGENCE_LIMIT
+    done, diverged_at, reason = steps, None, None
+    r_xt = rec['x_true'] = np.empty_like(r_x) if sense is not None else r_x
+    for k in range(steps):
+        t = k * period
+        try:
+            x = plant.x
+            xd = ref(t)
+            if sense is not None:
+                r_xt[k] = x
+                x = sense(x)                    # the controller sees the measurement only
+            out = step(t, x, xd)
+            u = out.u
+            apply(limit(u))
+            r_uap[k] = plant.u
+            r_x[k] = x
+            r_xd[k] = xd
+            r_u[k] = u
+            r_s[k] = out.s
+            r_ua[k] = out.u_a
+            r_us1[k] = out.u_s1
+            r_us2[k] = out.u_s2
+            r_th[k] = out.theta
+            r_phi[k] = out.phi
+            r_env[k] = out.envelope
+            r_eps[k] = out.eps_eff
+            r_w[k] = plant.w
+            r_db[k] = plant.d_b
+            r_D[k] = plant.disturbance()
+            r_gap[k] = plant.in_gap()
+        except _DIVERGENCE_ERRORS as exc:       # sample k could not be computed
+            _reraise_if_not_math(exc)
+            done, diverged_at, reason = k, t, f'{type(exc).__name__}: {exc}'
+            break
+        if not abs(u) <= lim:
+            done, diverged_at, reason = k + 1, t, f'|u| = {abs(u):.3g} > {lim:g}'
+            break
+        for v in x:
+            if not abs(v) <= lim:
+                done, diverged_at, reason = k + 1, t, f'|x| = {abs(v):.3g} > {lim:g}'
+                break
+        if diverged_at is not None:
+            break
+        try:
+            advance(period)
+        except _DIVERGENCE_ERRORS as exc:       # the state of sample k + 1 could not be computed
+            _reraise_if_not_math(exc)
+            done, diverged_at, reason = k + 1, (k + 1) * period, f'{type(exc).__name__}: {exc}'
+            break
+    if done < steps:
+        rec = {key: (v[:done] if isinstance(v, np.ndarray) else v) for key, v in rec.items()}
+    rec['diverged_at'] = diverged_at
+    rec['diverged_reason'] = reason
+    return rec
+
+
+def _reraise_if_not_math(exc: Exception) -> None:
+    """A ValueError counts as divergence only when it is a math-domain error (sqrt(-1), sin(inf))."""
+    if isinstance(exc, ValueError) and 'math domain' not in str(exc):
+        raise exc
+
+
+def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]],
+                steps: int, period: float, shape: tuple[int, ...],
+                progress: Callable[[int, int], None] | None, limit: Callable[[Any], Any]) -> dict[str, Any]:
+    """N plants on arrays: same calls per sample; the truth signals are evaluated after the loop.
+
+    d_b, Δ and in_gap are elementwise functions of recorded signals (w, u, x, t), so they
+    are computed once on the whole (K, N) arrays with the same functions the plant uses
+    per sample (the values are the same, the per-sample array calls are saved).
+    """
+    n, q = ctrl.n, len(ctrl.theta)
+    rec = _allocate(steps, n, q, shape, period)
+    step, apply, advance = ctrl.step, plant.apply, plant.advance
+    r_u, r_s, r_ua, r_us1, r_us2 = rec['u'], rec['s'], rec['u_a'], rec['u_s1'], rec['u_s2']
+    r_env, r_eps, r_w = rec['envelope'], rec['eps_eff'], rec['w']
+    r_uap = rec['u_applied']
+    r_x, r_th, r_phi, r_xd = rec['x'], rec['theta'], rec['phi'], rec['xd']
+    done = steps
+    with np.errstate(all='ignore'):       # diverging plants become inf/NaN; found below
+        for k in range(steps):
+            t = k * period
+            x = plant.x
+            xd = ref(t)
+            out = step(t, x, xd)
+            apply(limit(out.u))
+            r_uap[k] = plant.u
+            rk = r_x[k]
+            for i in range(n):
+                rk[i] = x[i]
+            r_xd[k] = xd
+            r_u[k] = out.u
+            r_s[k] = out.s
+            r_ua[k] = out.u_a
+            r_us1[k] = out.u_s1
+            r_us2[k] = out.u_s2
+            r_th[k] = out.theta
+            r_phi[k] = out.phi
+            r_env[k] = out.envelope
+            r_eps[k] = out.eps_eff
+            r_w[k] = plant.w
+            if progress is not None and k % 500 == 499:
+                progress(k + 1, steps)
+            if k % 1024 == 1023 and not np.any(np.abs(out.u) <= DIVERGENCE_LIMIT):
+                done = k + 1                # every plant has diverged: nothing left to run
+                break
+            advance(period)
+        if done < steps:
+            for key, v in rec.items():
+                if key not in ('t', 'xd', 'in_gap') and v.dtype.kind == 'f':
+                    v[done:] = np.nan
+            rec['xd'][done:] = [ref(k * period) for k in range(done, steps)]
+        # plant truth, from the recorded signals (same functions as Plant.d_b, .disturbance, .in_gap)
+        u, w, X = rec['u_applied'], rec['w'], rec['x']
+        rec['d_b'][...] = model_error(w, u, plant.m)
+        tcol = rec['t'].reshape(-1, *([1] * len(shape)))
+        rec['Delta'][...] = plant.compiled.disturbance(tcol, *(X[:, i] for i in range(n)))
+        rec['in_gap'][...] = gap_mask(w, u, plant.m, plant.B_r, plant.B_l)
+        # divergence, per plant: first sample with a non-finite or absurd state or command
+        bad = ~(np.abs(rec['u']) <= DIVERGENCE_LIMIT)     # the controller's command
+        for i in range(n):
+            bad |= ~(np.abs(X[:, i]) <= DIVERGENCE_LIMIT)
+        any_bad = bad.any(axis=0)
+        first = np.argmax(bad, axis=0)
+        diverged_at = np.where(any_bad, rec['t'][first], np.nan)
+        if any_bad.any():
+            after = np.arange(steps)[:, None] > np.where(any_bad, first, steps)[None, :]
+            for key, v in rec.items():
+                if key in ('t', 'xd') or v.dtype.kind != 'f':
+                    continue
+                if v.ndim == 2:
+                    v[after] = np.nan
+                else:
+                    for i in range(v.shape[1]):
+                        v[:, i][after] = np.nan
+    rec['diverged_at'] = diverged_at
+    rec['diverged_reason'] = None if not any_bad.any() else (
+        f'{int(any_bad.sum())} of {any_bad.size} plants: non-finite or |x|, |u| > {DIVERGENCE_LIMIT:g}')
+    return rec
+
+
+def _reference(scenario: Scenario) -> Callable[[float], tuple[float, ...]]:
+    traj, n = scenario.trajectory, scenario.spec.order
+    return lambda t: traj.derivatives(t, n)
+
+
+def simulate(scenario: Scenario, duration: float | None = None) -> SimResult:
+    """Run one plant in closed loop at the controller's sampling period.
+
+    Args:
+        scenario: The experiment.
+        duration: Seconds to simulate (default: the scenario's ``run.duration``).
+
+    Returns:
+        The recorded run; truncated at a divergence, see ``extra['diverged_at']`` (module
+        docstring).
+    """
+    T = scenario.period
+    dur = scenario.run.duration if duration is None else duration
+    steps = int(round(dur / T))
+    ctrl = make_controller(scenario, SCALAR)
+    plant = Plant.from_params(scenario.spec, scenario.params, period=T, substeps=scenario.substeps)
+    t0 = time.perf_counter()
+    sense = None if scenario.sensor.ideal else Sensor(scenario.sensor)
+    rec = run_loop(ctrl, plant, _reference(scenario), steps, T, SCALAR, (), sense,
+                   limit=ActuatorGuard(scenario.safety).limit)
+    wall = time.perf_counter() - t0
+    diverged_at, reason = rec.pop('diverged_at'), rec.pop('diverged_reason')
+    x_true = rec.pop('x_true')
+    res = SimResult(scenario, wall_time=wall, **rec)
+    res.extra['x_true'] = x_true
+    res.extra['diverged_at'] = diverged_at
+    res.extra['diverged_reason'] = reason
+    res.extra['adapt_dt_clamped'] = ctrl.adapt_dt_clamped
+    p, bl = scenario.params, scenario.params.backlash
+    res.extra['theta_true'] = theta_true(p.a, p.b, bl.m, midpoint_d_c(p.b, bl.m, bl.B_r, bl.B_l))
+    return res
+
+
+@dataclass(frozen=True)
+class BatchParams:
+    """True parameters of N plants, one array entry each.
+
+    Attributes:
+        a: (p, N) array of a_i.
+        b: (N,) array.
+        m: (N,) backlash slopes.
+        B_r: (N,) right crossings.
+        B_l: (N,) left crossings.
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    m: np.ndarray
+    B_r: np.ndarray
+    B_l: np.ndarray
+
+    @property
+    def size(self) -> int:
+        """N."""
+        return int(self.b.shape[0])
+
+
+def draw_parameters(scenario: Scenario, count: int, rng: np.random.Generator) -> BatchParams:
+    """Draw plants uniformly from the boxes of Assumptions 1 and 4.
+
+    m, mB_r and mB_l are drawn in their own boxes (Assumption 4 bounds products), then
+    B_r = mB_r/m and B_l = mB_l/m.
+
+    Args:
+        scenario: Supplies the bounds.
+        count: N.
+        rng: Random generator (the caller owns the seed).
+
+    Returns:
+        The drawn parameters.
+    """
+    bd = scenario.bounds
+    bb = bd.backlash
+    a = np.stack([rng.uniform(iv.lo, iv.hi, count) for iv in bd.a]) if bd.a else np.empty((0, count))
+    b = rng.uniform(bd.b.lo, bd.b.hi, count)
+    m = rng.uniform(bb.m_min, bb.m_max, count)
+    mbr = rng.uniform(bb.mBr_min, bb.mBr_max, count)
+    mbl = rng.uniform(bb.mBl_min, bb.mBl_max, count)
+    return BatchParams(a, b, m, mbr / m, mbl / m)
+
+
+def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | None = None,
+                   progress: Callable[[int, int], None] | None = None) -> SimResult:
+    """Run N plants with the scenario's controller, initial state and reference.
+
+    Args:
+        scenario: Controller, structure, reference and initial conditions.
+        params: True parameters of the N plants.
+        duration: Seconds (default: the scenario's).
+
+        progress: Called as ``progress(done, steps)`` every 500 samples (a progress bar).
+
+    Returns:
+        Signals with a trailing plant axis of length N; ``extra['diverged_at']`` is (N,),
+        NaN for the plants that did not diverge (module docstring).
+    """
+    if scenario.controller_type != 'arc':
+        raise ModelError(f'the batch simulator runs controller.type arc only, got '
+                         f'{scenario.controller_type!r}; simulate() runs the baselines one plant at a time')
+    if not scenario.sensor.ideal:
+        raise ModelError('the batch simulator models an exact measurement; remove the sensor section '
+                         '(noise and quantization are simulated by simulate() and plant_sim)')
+    T = scenario.period
+    N = params.size
+    dur = scenario.run.duration if duration is None else duration
+    steps = int(round(dur / T))
+    p0 = scenario.params
+    lo, hi = params.m * (p0.u0 - params.B_r), params.m * (p0.u0 - params.B_l)
+    if not np.all((lo <= p0.w0) & (p0.w0 <= hi)):
+        bad = int(np.argmax(~((lo <= p0.w0) & (p0.w0 <= hi))))
+        raise ModelError(f'w(0)={p0.w0} lies outside the backlash band [{lo[bad]:.4g}, {hi[bad]:.4g}] '
+                         f'of plant {bad} at u(0)={p0.u0}')
+    ones = np.ones(N)
+    theta0 = tuple(th * ones for th in scenario.controller.theta0)
+    ctrl = make_controller(scenario, ARRAY)
+    ctrl.reset(theta0)
+    plant = Plant(scenario.spec.compile(ARRAY), tuple(params.a), params.b, params.m, params.B_r,
+                  params.B_l, tuple(v * ones for v in p0.x0), p0.w0 * ones, p0.u0 * ones,
+                  T / scenario.substeps)
+    t0 = time.perf_counter()
+    rec = run_loop(ctrl, plant, _reference(scenario), steps, T, ARRAY, (N,), progress=progress,
+                   limit=ActuatorGuard(scenario.safety, ARRAY).limit)
+    wall = time.perf_counter() - t0
+    diverged_at, reason = rec.pop('diverged_at'), rec.pop('diverged_reason')
+    res = SimResult(scenario, wall_time=wall, **rec)
+    res.extra['diverged_at'] = diverged_at
+    res.extra['diverged_reason'] = reason
+    return res
