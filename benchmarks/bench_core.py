@@ -21,21 +21,20 @@ labelled as such.
 
 from __future__ import annotations
 
+import argparse
 import os
+import platform
+import statistics
+import sys
+import time
 
 for _var in ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS', 'NUMEXPR_NUM_THREADS'):
     os.environ.setdefault(_var, '1')
 
-import argparse  # noqa: E402
-import platform  # noqa: E402
-import statistics  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
+import numpy as np  # noqa: E402 - after pinning the thread pools: NumPy reads them at import
 
-import numpy as np  # noqa: E402
-
-from arc_servo.scenario import load_scenario  # noqa: E402
-from arc_servo.sim.simulate import draw_parameters, simulate, simulate_batch  # noqa: E402
+from arc_servo.scenario import load_scenario  # noqa: E402 - imports NumPy
+from arc_servo.sim.simulate import draw_parameters, simulate, simulate_batch  # noqa: E402 - imports NumPy
 
 RTF_TARGET = 50.0
 PLANT_STEPS_TARGET = 1e7

@@ -11,6 +11,7 @@ The round trip ping → pong → ping is what plant_sim measures as state → co
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import time
 
@@ -22,7 +23,9 @@ from arc_servo_ros.common import QOS_CONTROL, QOS_LATEST, make_executor
 
 def main() -> int:
     role, duration = sys.argv[1], float(sys.argv[2])
-    rclpy.init()
+    stop: list[int] = []
+    rclpy.init(signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))    # the pong prints its CPU on the way out
     node = rclpy.create_node(f'echo_{role}')
     ex = make_executor()
     ex.add_node(node)
@@ -30,8 +33,14 @@ def main() -> int:
         pub = node.create_publisher(Float64MultiArray, '/bench/pong', QOS_CONTROL)
         node.create_subscription(Float64MultiArray, '/bench/ping', pub.publish, QOS_LATEST)
         end = time.monotonic() + duration + 15
-        while time.monotonic() < end:
+        c0 = w0 = None
+        while time.monotonic() < end and not stop:
             ex.spin_once(timeout_sec=0.05)
+            if c0 is None and node.count_publishers('/bench/ping'):
+                c0, w0 = time.process_time(), time.monotonic()
+        # the pong's CPU per second of its loop, for the benchmark's CPU table
+        print(json.dumps({'cpu_pong': (time.process_time() - c0) / max(time.monotonic() - w0, 1e-9)
+                          if c0 is not None else None}), flush=True)
         return 0
     pub = node.create_publisher(Float64MultiArray, '/bench/ping', QOS_CONTROL)
     st = {'k': 0, 'last_sent': -1.0, 'back': -2.0, 'on_time': 0, 'lat': [], 'ticks': 0}
@@ -67,7 +76,8 @@ def main() -> int:
     print(json.dumps({'ticks': st['ticks'], 'on_time_fraction': st['on_time'] / max(st['ticks'] - 1, 1),
                       'latency_median': lat[len(lat) // 2] if lat else None,
                       'latency_p99': lat[int(0.99 * len(lat))] if lat else None,
-                      'cpu_ping': time.process_time() - c0, 'wall': time.monotonic() - w0}))
+                      'cpu_ping': (time.process_time() - c0) / (time.monotonic() - w0),
+                      'wall': time.monotonic() - w0}))
     return 0
 
 

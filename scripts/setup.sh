@@ -16,8 +16,8 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( ($$ % 90) + 10 ))}"
 
 PIP_PACKAGES=(
-  ros-rclpy ros-std-msgs ros-rosgraph-msgs ros-rmw-fastrtps-cpp
-  numpy pyyaml "rosbags>=0.11" mcap mcap-ros2-support matplotlib pyserial pytest
+  ros-rclpy ros-std-msgs ros-rosgraph-msgs ros-diagnostic-msgs ros-lifecycle-msgs ros-sensor-msgs ros-rmw-fastrtps-cpp
+  numpy pyyaml "rosbags>=0.11" mcap mcap-ros2-support matplotlib pyserial "foxglove-sdk>=0.30" pytest
   colcon-core colcon-ros colcon-python-setup-py colcon-common-extensions
 )
 

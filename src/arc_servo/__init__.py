@@ -15,9 +15,11 @@ Subpackages, by job:
 - :mod:`arc_servo.analysis`: metrics, loop statistics, figures, comparisons, the baseline study, Monte Carlo.
 - :mod:`arc_servo.cli`: the ``arc-servo`` command, one module per group of subcommands.
 
-At the top: :mod:`~arc_servo.scenario` (YAML scenarios), :mod:`~arc_servo.contract` (the topic
-interface), :mod:`~arc_servo.errors` (the error classes), :mod:`~arc_servo.shm` (Fast DDS
-shared-memory clean-up).
+At the top: :mod:`~arc_servo.scenario` (YAML scenarios), :mod:`~arc_servo.limits` (the range
+and meaning of every scenario field), :mod:`~arc_servo.contract` (the topic interface),
+:mod:`~arc_servo.health` (the OK / WARN / ERROR rules of ``/diagnostics``),
+:mod:`~arc_servo.errors` (the error classes), :mod:`~arc_servo.shm` (Fast DDS shared-memory
+clean-up). The Theorem-1 envelope is :mod:`arc_servo.control.envelope`.
 """
 
 __version__ = '0.1.0'

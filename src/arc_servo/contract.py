@@ -29,11 +29,13 @@ Topics
     ``/servo/state``                   ``t,x1,...,x{n}``: measured plant state
     ``/servo/command``                 ``t,u,t_state``: control input u and the ``t`` of
                                        the state sample it was computed from
-    ``/servo/controller/diagnostics``  ``t,s,u_a,u_s1,u_s2,theta1,...,theta{p+2},envelope,stale``:
+    ``/servo/controller/diagnostics``  ``t,s,u_a,u_s1,u_s2,theta1,...,theta{p+2},envelope,eps_eff,stale``:
                                        error variable s, model compensation u_a, robust
                                        terms u_s1 and u_s2, parameter estimates
-                                       theta_hat_1 ... theta_hat_{p+2}, and the
-                                       guaranteed error envelope; stale-input flags
+                                       theta_hat_1 ... theta_hat_{p+2}, the
+                                       guaranteed error envelope (bound on |s|), the
+                                       epsilon with which (17) holds for the sample;
+                                       stale-input flags
     ``/servo/plant/truth``             ``t,u_applied,w,d_b,Delta``: input actually applied
                                        and the ground-truth disturbance / uncertainty
                                        terms of the plant model (simulation only; a
@@ -42,7 +44,8 @@ Topics
     ``/servo/plant/timing``            ``t,dt,on_time,fresh,latency,cmd_age,late_total,
                                        invalid_total,safe,watchdog_trips,limited_total``:
                                        cycle timing and safety layer of a realtime
-                                       plant side (:mod:`arc_servo.loopstats`), optional
+                                       plant side, optional
+                                       (:mod:`arc_servo.analysis.loopstats`)
     ``/servo/start``                   ``std_msgs/msg/Int64``, latched: t = 0 of the
                                        experiment in ROS-time nanoseconds
     ``/servo/done``                    ``std_msgs/msg/Int64``, latched: the plant side
@@ -52,8 +55,11 @@ Topics
 A hardware driver publishes ``/servo/state`` and subscribes to
 ``/servo/command``; everything else is produced by the arc-servo nodes.
 
-Rules a subscriber enforces (and a publisher must meet): the label and size as above,
-every value finite and at most :data:`ABSURD` in magnitude, t never decreasing.
+Rules a subscriber enforces (and a publisher must meet): the label and size as above
+(:class:`LayoutCheck`; a stride of 0, left unset, is accepted too), every value finite and
+at most :data:`ABSURD` in magnitude, t never decreasing. One exception: a controller that
+promises no Theorem-1 bound (no robust term, the baselines) publishes ``envelope`` NaN and
+``eps_eff`` inf.
 
 QoS: publishers offer reliable. Writers of recorded topics keep 5000 samples, so a recorder
 that is a few seconds behind can still be repaired. ``/servo/desired`` is transient-local
@@ -68,7 +74,7 @@ loop wants the newest sample, not a repaired old one.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from .errors import ContractError
 
@@ -92,6 +98,10 @@ STALE_DESIRED = 2
 (the reference was extrapolated further)."""
 TOPIC_TRUTH = '/servo/plant/truth'
 TOPIC_CLOCK = '/clock'
+TOPIC_ROS_DIAGNOSTICS = '/diagnostics'
+"""Where every loop node publishes its health once a second (ROS convention, as diagnostic_updater)."""
+DIAGNOSTICS_MSGTYPE = 'diagnostic_msgs/msg/DiagnosticArray'
+"""Message type of :data:`TOPIC_ROS_DIAGNOSTICS` (levels and rules: :mod:`arc_servo.health`)."""
 
 SEPARATOR = ','
 """Separator of the field names in ``layout.dim[0].label``."""
@@ -103,7 +113,7 @@ non-finite) value, and the simulator calls a run diverged past it."""
 TOPIC_PLANT_TIMING = '/servo/plant/timing'
 PLANT_TIMING_FIELDS = ('t', 'dt', 'on_time', 'fresh', 'latency', 'cmd_age', 'late_total', 'invalid_total',
                        'safe', 'watchdog_trips', 'limited_total')
-"""Cycle timing of a realtime plant_sim (see :mod:`arc_servo.loopstats`); not required of a driver."""
+"""Cycle timing of a realtime plant_sim (see :mod:`arc_servo.analysis.loopstats`); not required of a driver."""
 
 
 def _check_order(name: str, value: int, minimum: int) -> None:
@@ -163,9 +173,12 @@ def diagnostics_fields(p: int) -> tuple[str, ...]:
         p: Number of regressors.
 
     Returns:
-        ``('t', 's', 'u_a', 'u_s1', 'u_s2', 'theta1', ..., 'theta{p+2}', 'envelope', 'stale')``;
-        ``stale`` holds the flags :data:`STALE_STATE` | :data:`STALE_DESIRED` (0: fresh inputs;
-        otherwise the estimates were not adapted for this sample).
+        ``('t', 's', 'u_a', 'u_s1', 'u_s2', 'theta1', ..., 'theta{p+2}', 'envelope', 'eps_eff',
+        'stale')``; ``envelope`` is the Theorem-1 bound on |s| (NaN: none promised),
+        ``eps_eff`` the ε with which (17) holds for this sample (≥ the configured ε; inf: no
+        robust term); ``stale`` holds the flags :data:`STALE_STATE` | :data:`STALE_DESIRED`
+        (0: fresh inputs; otherwise the estimates were not adapted for this sample). Bags
+        recorded before ``eps_eff`` existed lack that field.
 
     Raises:
         ContractError: p is not a non-negative integer.
@@ -180,6 +193,7 @@ def diagnostics_fields(p: int) -> tuple[str, ...]:
         'u_s2',
         *(f'theta{i}' for i in range(1, p + 3)),
         'envelope',
+        'eps_eff',
         'stale',
     )
 
@@ -262,44 +276,110 @@ def parse_labels(label: str) -> tuple[str, ...]:
     return fields
 
 
+class LayoutCheck:
+    """The layout rule of one topic's field list, for checking every received message.
+
+    The conforming case costs one string comparison (the label as the contract spells it);
+    a label with other spacing (``'t, x1'``) is parsed and accepted when the names match.
+
+    Args:
+        expected: Field names the contract requires for the topic.
+
+    Attributes:
+        fields: The expected field names.
+        label: Their ``layout.dim[0].label``.
+        size: Their number.
+    """
+
+    __slots__ = ('fields', 'label', 'size')
+
+    def __init__(self, expected: Sequence[str]) -> None:
+        self.fields = tuple(expected)
+        self.label = SEPARATOR.join(self.fields)
+        self.size = len(self.fields)
+
+    def __call__(self, label: str | None, size: int, stride: int = 0, data_offset: int = 0) -> str | None:
+        """Why a received layout breaks the contract.
+
+        Args:
+            label: ``layout.dim[0].label``; None when the message has no dimension.
+            size: ``layout.dim[0].size``.
+            stride: ``layout.dim[0].stride`` (0, unset, is accepted).
+            data_offset: ``layout.data_offset``.
+
+        Returns:
+            The reason (``'layout size 4, expected 3'``), or None if the layout is the contract's.
+        """
+        if label is None:
+            return f'no layout dimension, expected labels {self.label!r}'
+        if label != self.label:                  # slow path: same names, other spacing?
+            try:
+                names = parse_labels(label)
+            except ContractError as exc:         # an empty name and the like
+                return f'bad layout label {label!r}: {exc}'
+            if names != self.fields:
+                return f'layout label {label!r}, expected {self.label!r} ({_difference(names, self.fields)})'
+        if size != self.size:
+            return f'layout size {size}, expected {self.size}'
+        if data_offset != 0:                     # the fields would start elsewhere: misread
+            return f'layout data_offset {data_offset}, expected 0'
+        if stride not in (0, self.size):         # 0: publishers that leave it unset
+            return f'layout stride {stride}, expected {self.size}'
+        return None
+
+    def message_error(self, msg: Any) -> str | None:
+        """:meth:`__call__` for a Float64MultiArray-like message (rclpy's or rosbags').
+
+        Args:
+            msg: Has ``layout.dim`` (items with ``label``, ``size``, ``stride``) and
+                ``layout.data_offset``.
+
+        Returns:
+            The reason, or None if the layout is the contract's.
+        """
+        layout = msg.layout
+        dims = layout.dim
+        if not dims:
+            return self(None, 0)
+        dim = dims[0]
+        return self(dim.label, dim.size, dim.stride, layout.data_offset)
+
+
+def _difference(labels: tuple[str, ...], expected: tuple[str, ...]) -> str:
+    missing = [x for x in expected if x not in labels]
+    extra = [x for x in labels if x not in expected]
+    detail = []
+    if missing:
+        detail.append(f'missing {missing}')
+    if extra:
+        detail.append(f'unexpected {extra}')
+    return '; '.join(detail) or 'wrong order'
+
+
 def validate_layout(
     topic: str,
     labels: Sequence[str],
     size: int,
     expected: Sequence[str],
+    *,
+    stride: int = 0,
+    data_offset: int = 0,
 ) -> None:
-    """Check a received layout against the contract.
+    """Check a received layout against the contract (:class:`LayoutCheck`, raising).
 
     Args:
         topic: Topic name, used in the error message.
         labels: Field names parsed from ``layout.dim[0].label``.
         size: ``layout.dim[0].size`` (or ``len(data)``).
         expected: Field names the contract requires for this topic.
+        stride: ``layout.dim[0].stride`` (0: unset).
+        data_offset: ``layout.data_offset``.
 
     Raises:
-        ContractError: Field names or size do not match.
+        ContractError: Field names, size, stride or offset do not match.
 
     """
-    labels = tuple(labels)
-    expected = tuple(expected)
-    if labels != expected:
-        missing = [x for x in expected if x not in labels]
-        extra = [x for x in labels if x not in expected]
-        detail = []
-        if missing:
-            detail.append(f'missing {missing}')
-        if extra:
-            detail.append(f'unexpected {extra}')
-        if not detail:
-            detail.append('wrong order')
-        msg = (
-            f'{topic}: fields {",".join(labels)!r} do not match the contract '
-            f'{",".join(expected)!r} ({"; ".join(detail)}).'
-        )
-        raise ContractError(msg)
-    if size != len(expected):
-        msg = (
-            f'{topic}: layout size {size} does not match the {len(expected)} '
-            f'contract fields {",".join(expected)!r}.'
-        )
+    reason = LayoutCheck(expected)(join_labels(labels), size, stride, data_offset)
+    if reason is not None:
+        msg = f'{topic}: {reason}.'
         raise ContractError(msg)

@@ -3,30 +3,31 @@
 A scenario has the sections ``plant`` (structure and true parameters: what the simulated
 plant is, unknown to the controller), ``bounds`` (what the controller may know:
 Assumptions 1, 2, 4 and the split (8)), ``controller`` (gains), ``trajectory`` and ``run``.
-Every field is checked; a bad file fails with a :class:`~arc_servo.errors.ScenarioError`
-naming the field. :meth:`Scenario.to_dict` gives the complete, normalised configuration
-(defaults filled in) that is stored in every bag, and :func:`load_scenario` accepts it back.
+Every field is checked (numeric ranges: :data:`arc_servo.limits.LIMITS`); a bad file fails
+with a :class:`~arc_servo.errors.ScenarioError` naming the field. :meth:`Scenario.to_dict` gives
+the complete, normalised configuration (defaults filled in) that is stored in every bag, and
+:func:`load_scenario` accepts it back.
 """
 
 from __future__ import annotations
 
 import copy
-import math
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
 import yaml
 
-from .model.backlash import BacklashBounds, BacklashParams
-from .control.baselines import (ANTIWINDUP_KINDS, CONTROLLER_TYPES, InverseConfig, PIDConfig, inverse_boxes,
-                        inverse_defaults)
-from .model.bounds import Interval, ParameterBounds, theta_true
-from .control.arc import ControllerConfig
+from .control.arc import ControllerConfig, gain_cap
+from .control.baselines import ANTIWINDUP_KINDS, InverseConfig, PIDConfig, inverse_boxes, inverse_defaults
+from .control.factory import CONTROLLER_TYPES
+from .control.robust import ROBUST_KINDS
 from .errors import ScenarioError
+from .limits import value_error
+from .model.backlash import BacklashBounds, BacklashParams
+from .model.bounds import Interval, ParameterBounds, theta_true
 from .model.plant import PlantParams, PlantSpec
-from .control.robust import ROBUST_KINDS, delay_gain_limit
 from .model.safety import SafetyConfig, parse_safety
 from .model.sensor import SensorConfig, parse_sensor
 from .model.trajectory import Trajectory, make_trajectory
@@ -34,39 +35,42 @@ from .model.trajectory import Trajectory, make_trajectory
 _MISSING = object()
 SECTIONS = ('name', 'description', 'plant', 'sensor', 'safety', 'bounds', 'controller', 'pid', 'inverse',
             'trajectory', 'run')
+DEFAULT_DURATION = 20.0
+"""``run.duration`` when a scenario has none (s)."""
+DEFAULT_TRANSIENT = 2.0
+"""``run.transient`` when a scenario has none: the metrics window starts at t = 2 s."""
+# defaults of the optional controller keys: those of the dataclass
+_CONTROLLER_DEFAULTS = {f.name: f.default for f in fields(ControllerConfig) if f.default is not MISSING}
 
 
-def _num(sec: Mapping[str, Any], key: str, field: str, default: Any = _MISSING, *,
-         positive: bool = False, nonneg: bool = False) -> float:
+def _value(sec: Mapping[str, Any], key: str, field: str, default: Any) -> Any:
+    """The field ``field.key`` as given, checked by :func:`~arc_servo.limits.value_error`.
+
+    A number, finite and within its range; an integer where the field takes integers only.
+    """
     v = sec.get(key, default)
     name = f'{field}.{key}'
     if v is _MISSING:
         raise ScenarioError(name, 'required field is missing')
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ScenarioError(name, f'expected a number, got {type(v).__name__} {v!r}')
-    if not math.isfinite(v):
-        raise ScenarioError(name, f'must be finite, got {v}')
-    if positive and not v > 0:
-        raise ScenarioError(name, f'must be > 0, got {v}')
-    if nonneg and v < 0:
-        raise ScenarioError(name, f'must be >= 0, got {v}')
-    return float(v)
-
-
-def _int(sec: Mapping[str, Any], key: str, field: str, default: Any = _MISSING, *, lo: int = 0) -> int:
-    v = sec.get(key, default)
-    name = f'{field}.{key}'
-    if v is _MISSING:
-        raise ScenarioError(name, 'required field is missing')
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise ScenarioError(name, f'expected an integer, got {type(v).__name__} {v!r}')
-    if v < lo:
-        raise ScenarioError(name, f'must be >= {lo}, got {v}')
+    err = value_error(name, v)
+    if err is not None:
+        raise ScenarioError(name, err)
     return v
+
+
+def _num(sec: Mapping[str, Any], key: str, field: str, default: Any = _MISSING) -> float:
+    """A number, finite and within its range (arc_servo.limits), of the field ``field.key``."""
+    return float(_value(sec, key, field, default))
+
+
+def _int(sec: Mapping[str, Any], key: str, field: str, default: Any = _MISSING) -> int:
+    """An integer within its range (arc_servo.limits)."""
+    return _value(sec, key, field, default)
 
 
 def _nums(sec: Mapping[str, Any], key: str, field: str, length: int | None,
           default: Any = _MISSING) -> tuple[float, ...]:
+    """A list of numbers, each finite and within the field's range (arc_servo.limits)."""
     v = sec.get(key, default)
     name = f'{field}.{key}'
     if v is _MISSING:
@@ -76,10 +80,9 @@ def _nums(sec: Mapping[str, Any], key: str, field: str, length: int | None,
     if length is not None and len(v) != length:
         raise ScenarioError(name, f'expected {length} values, got {len(v)}')
     for i, x in enumerate(v):
-        if isinstance(x, bool) or not isinstance(x, (int, float)):
-            raise ScenarioError(f'{name}[{i}]', f'expected a number, got {type(x).__name__} {x!r}')
-        if not math.isfinite(x):
-            raise ScenarioError(f'{name}[{i}]', f'must be finite, got {x}')
+        err = value_error(name, x)
+        if err is not None:
+            raise ScenarioError(f'{name}[{i}]', err)
     return tuple(float(x) for x in v)
 
 
@@ -112,8 +115,8 @@ class RunSettings:
         transient: Start of the steady-state metrics window (s).
     """
 
-    duration: float
-    transient: float
+    duration: float = DEFAULT_DURATION
+    transient: float = DEFAULT_TRANSIENT
 
 
 @dataclass(frozen=True)
@@ -133,11 +136,11 @@ class Scenario:
         raw: The normalised configuration (see :meth:`to_dict`).
         sensor: Measurement model (ideal unless the scenario has a ``sensor`` section).
         controller_type: ``controller.type``: ``arc`` (default), ``pid`` or ``inverse``
-            (:mod:`arc_servo.baselines`).
+            (:mod:`arc_servo.control.baselines`).
         pid: Gains of the PID baseline (section ``pid``; defaults when type is ``pid``).
         inverse: Settings of the smooth-inverse baseline (section ``inverse``).
         safety: Actuator limit and watchdog of the plant side (section ``safety``,
-            :mod:`arc_servo.safety`).
+            :mod:`arc_servo.model.safety`).
     """
 
     name: str
@@ -210,7 +213,7 @@ def parse_plant_spec(pl: Mapping[str, Any], *, with_disturbance: bool = True) ->
     Raises:
         ScenarioError: A missing or bad field.
     """
-    n = _int(pl, 'order', 'plant', lo=1)
+    n = _int(pl, 'order', 'plant')
     regs = pl.get('regressors')
     if not isinstance(regs, (list, tuple)) or not all(isinstance(r, str) for r in regs):
         raise ScenarioError('plant.regressors', 'expected a list of formula strings')
@@ -235,15 +238,13 @@ def parse_plant_truth(pl: Mapping[str, Any], spec: PlantSpec) -> tuple[PlantPara
     """
     n, p = spec.order, spec.p
     a = _nums(pl, 'a', 'plant', p)
-    b = _num(pl, 'b', 'plant', positive=True)
+    b = _num(pl, 'b', 'plant')
     if not isinstance(pl.get('backlash'), Mapping):
         raise ScenarioError('plant.backlash', 'required mapping with m, B_r, B_l')
     bsec = _section(pl, 'backlash', {'m', 'B_r', 'B_l'}, 'plant')
-    m = _num(bsec, 'm', 'plant.backlash', positive=True)
-    B_r = _num(bsec, 'B_r', 'plant.backlash', positive=True)
+    m = _num(bsec, 'm', 'plant.backlash')
+    B_r = _num(bsec, 'B_r', 'plant.backlash')
     B_l = _num(bsec, 'B_l', 'plant.backlash')
-    if B_l >= 0:
-        raise ScenarioError('plant.backlash.B_l', f'must be < 0 (Assumption 3: m B_l < 0), got {B_l}')
     backlash = BacklashParams(m, B_r, B_l)
     x0 = _nums(pl, 'x0', 'plant', n)
     u0 = _num(pl, 'u0', 'plant', 0.0)
@@ -251,7 +252,7 @@ def parse_plant_truth(pl: Mapping[str, Any], spec: PlantSpec) -> tuple[PlantPara
     if not backlash.lower(u0) <= w0 <= backlash.upper(u0):
         raise ScenarioError('plant.w0', f'w(0)={w0} must lie in [{backlash.lower(u0)}, '
                             f'{backlash.upper(u0)}] (between the lines at u(0)={u0})')
-    substeps = _int(pl, 'substeps', 'plant', 4, lo=1)
+    substeps = _int(pl, 'substeps', 'plant', 4)
     return PlantParams(a, b, backlash, x0, w0, u0), substeps
 
 
@@ -270,23 +271,13 @@ def parse_bounds(bd: Mapping[str, Any], p: int) -> ParameterBounds:
     """
     a_min, a_max = _nums(bd, 'a_min', 'bounds', p), _nums(bd, 'a_max', 'bounds', p)
     a_iv = tuple(_range(lo, hi, f'bounds.a_min[{i}]', f'bounds.a_max[{i}]')
-                 for i, (lo, hi) in enumerate(zip(a_min, a_max)))
-    b_min = _num(bd, 'b_min', 'bounds')
-    if b_min <= 0:
-        raise ScenarioError('bounds.b_min', f'must be > 0 (Assumption 1), got {b_min}')
-    b_iv = _range(b_min, _num(bd, 'b_max', 'bounds'), 'bounds.b_min', 'bounds.b_max')
+                 for i, (lo, hi) in enumerate(zip(a_min, a_max, strict=True)))
+    b_iv = _range(_num(bd, 'b_min', 'bounds'), _num(bd, 'b_max', 'bounds'), 'bounds.b_min', 'bounds.b_max')
     vals = {k: _num(bd, k, 'bounds') for k in ('m_min', 'm_max', 'mBr_min', 'mBr_max', 'mBl_min', 'mBl_max')}
-    if vals['m_min'] <= 0:
-        raise ScenarioError('bounds.m_min', f'must be > 0 (Assumption 4), got {vals["m_min"]}')
-    if vals['mBr_min'] <= 0:
-        raise ScenarioError('bounds.mBr_min', f'must be > 0 (Assumption 4), got {vals["mBr_min"]}')
-    if vals['mBl_max'] >= 0:
-        raise ScenarioError('bounds.mBl_max', f'must be < 0 (Assumption 4), got {vals["mBl_max"]}')
     for q in ('m', 'mBr', 'mBl'):
         _range(vals[f'{q}_min'], vals[f'{q}_max'], f'bounds.{q}_min', f'bounds.{q}_max')
-    return ParameterBounds(a_iv, b_iv, BacklashBounds(**vals), _num(bd, 'B0', 'bounds', nonneg=True),
-                           _num(bd, 'delta_d', 'bounds', nonneg=True),
-                           _num(bd, 'delta_Delta', 'bounds', nonneg=True))
+    return ParameterBounds(a_iv, b_iv, BacklashBounds(**vals), _num(bd, 'B0', 'bounds'),
+                           _num(bd, 'delta_d', 'bounds'), _num(bd, 'delta_Delta', 'bounds'))
 
 
 def parse_controller(ct: Mapping[str, Any], bounds: ParameterBounds) -> ControllerConfig:
@@ -305,45 +296,40 @@ def parse_controller(ct: Mapping[str, Any], bounds: ParameterBounds) -> Controll
     q = bounds.p + 2
     g = ct.get('gamma', _MISSING)
     if isinstance(g, (int, float)) and not isinstance(g, bool):
-        gamma = (_num(ct, 'gamma', 'controller', positive=True),) * q
+        gamma = (_num(ct, 'gamma', 'controller'),) * q
     else:
         gamma = _nums(ct, 'gamma', 'controller', q)
-        for i, gi in enumerate(gamma):
-            if gi <= 0:
-                raise ScenarioError(f'controller.gamma[{i}]', f'must be > 0, got {gi}')
     th = ct.get('theta0', _MISSING)
     if isinstance(th, Mapping):
         extra = set(th) - {'m_hat', 'b_hat', 'a_hat', 'd_c_hat'}
         if extra:
             raise ScenarioError(f'controller.theta0.{sorted(extra)[0]}', 'unknown key')
         a_hat = _nums(th, 'a_hat', 'controller.theta0', bounds.p)
-        theta0 = theta_true(a_hat, _num(th, 'b_hat', 'controller.theta0', positive=True),
-                            _num(th, 'm_hat', 'controller.theta0', positive=True),
+        theta0 = theta_true(a_hat, _num(th, 'b_hat', 'controller.theta0'),
+                            _num(th, 'm_hat', 'controller.theta0'),
                             _num(th, 'd_c_hat', 'controller.theta0', 0.0))
     else:
         theta0 = _nums(ct, 'theta0', 'controller', q)
-    for i, (t0, iv) in enumerate(zip(theta0, bounds.theta_bounds())):
+    for i, (t0, iv) in enumerate(zip(theta0, bounds.theta_bounds(), strict=True)):
         if t0 not in iv:
             raise ScenarioError(f'controller.theta0[{i}]', f'{t0:.6g} outside Omega [{iv.lo:.6g}, {iv.hi:.6g}]')
-    robust = ct.get('robust', 'sampled')
+    d = _CONTROLLER_DEFAULTS
+    robust = ct.get('robust', d['robust'])
     if robust not in ROBUST_KINDS:
         raise ScenarioError('controller.robust', f'must be one of {ROBUST_KINDS}, got {robust!r}')
-    margin = _num(ct, 'gain_margin', 'controller', 0.5, positive=True)
-    if margin > 1:
-        raise ScenarioError('controller.gain_margin', f'must be in (0, 1], got {margin}')
+    # every field is checked against its range here, so ControllerConfig's own check passes
     cfg = ControllerConfig(
-        period=_num(ct, 'period', 'controller', positive=True),
-        lam=_num(ct, 'lambda', 'controller', positive=True),
-        k_s1=_num(ct, 'k_s1', 'controller', positive=True),
-        epsilon=_num(ct, 'epsilon', 'controller', positive=True),
+        period=_num(ct, 'period', 'controller'),
+        lam=_num(ct, 'lambda', 'controller'),
+        k_s1=_num(ct, 'k_s1', 'controller'),
+        epsilon=_num(ct, 'epsilon', 'controller'),
         gamma=gamma, theta0=theta0, robust=robust,
-        loop_delay=_int(ct, 'loop_delay', 'controller', 1),
-        gain_margin=margin,
-        max_adapt_dt=_num(ct, 'max_adapt_dt', 'controller', 0.005, positive=True))
-    if robust == 'sampled':
-        k_cap = margin * delay_gain_limit(cfg.loop_delay) / (cfg.period * bounds.mb.hi)
-        if k_cap <= cfg.k_s1:
-            raise ScenarioError('controller.k_s1', f'{cfg.k_s1} exceeds the sampled-loop gain cap {k_cap:.4g}')
+        loop_delay=_int(ct, 'loop_delay', 'controller', d['loop_delay']),
+        gain_margin=_num(ct, 'gain_margin', 'controller', d['gain_margin']),
+        max_adapt_dt=_num(ct, 'max_adapt_dt', 'controller', d['max_adapt_dt']))
+    k_cap = gain_cap(cfg, bounds.mb.hi)
+    if k_cap <= cfg.k_s1:
+        raise ScenarioError('controller.k_s1', f'{cfg.k_s1} exceeds the sampled-loop gain cap {k_cap:.4g}')
     return cfg
 
 
@@ -366,13 +352,10 @@ def parse_pid(sec: Mapping[str, Any] | None) -> PIDConfig:
     aw = sec.get('antiwindup', d.antiwindup)
     if aw not in ANTIWINDUP_KINDS:
         raise ScenarioError('pid.antiwindup', f'must be one of {ANTIWINDUP_KINDS}, got {aw!r}')
-    return PIDConfig(kp=_num(sec, 'kp', 'pid', d.kp, positive=True),
-                     ki=_num(sec, 'ki', 'pid', d.ki, nonneg=True),
-                     kd=_num(sec, 'kd', 'pid', d.kd, nonneg=True),
-                     i_clamp=_num(sec, 'i_clamp', 'pid', d.i_clamp, positive=True),
-                     u_max=_num(sec, 'u_max', 'pid', d.u_max, positive=True),
-                     antiwindup=aw,
-                     tracking_time=_num(sec, 'tracking_time', 'pid', d.tracking_time, nonneg=True))
+    return PIDConfig(kp=_num(sec, 'kp', 'pid', d.kp), ki=_num(sec, 'ki', 'pid', d.ki),
+                     kd=_num(sec, 'kd', 'pid', d.kd), i_clamp=_num(sec, 'i_clamp', 'pid', d.i_clamp),
+                     u_max=_num(sec, 'u_max', 'pid', d.u_max), antiwindup=aw,
+                     tracking_time=_num(sec, 'tracking_time', 'pid', d.tracking_time))
 
 
 def parse_inverse(sec: Mapping[str, Any] | None, bounds: ParameterBounds) -> InverseConfig:
@@ -386,15 +369,12 @@ def parse_inverse(sec: Mapping[str, Any] | None, bounds: ParameterBounds) -> Inv
     p = bounds.p
     g = sec.get('gamma', d['gamma'])
     if isinstance(g, (int, float)) and not isinstance(g, bool):
-        gamma = (_num(sec, 'gamma', 'inverse', positive=True),) * (p + 3)
+        gamma = (_num(sec, 'gamma', 'inverse'),) * (p + 3)
     else:
         gamma = _nums(sec, 'gamma', 'inverse', p + 3, d['gamma'])
-        for i, gi in enumerate(gamma):
-            if gi <= 0:
-                raise ScenarioError(f'inverse.gamma[{i}]', f'must be > 0, got {gi}')
     a_hat0 = _nums(sec, 'a_hat0', 'inverse', p, d['a_hat0'])
     box = inverse_boxes(bounds)
-    for i, (v, iv) in enumerate(zip(a_hat0, box)):
+    for i, (v, iv) in enumerate(zip(a_hat0, box[:p], strict=True)):
         if v not in iv:
             raise ScenarioError(f'inverse.a_hat0[{i}]', f'{v} outside the bounds [{iv.lo}, {iv.hi}]')
     est = {}
@@ -405,8 +385,8 @@ def parse_inverse(sec: Mapping[str, Any] | None, bounds: ParameterBounds) -> Inv
             raise ScenarioError(f'inverse.{key}', f'{v} outside its box [{iv.lo:.6g}, {iv.hi:.6g}] '
                                 '(interval products of the bounds)')
         est[key] = v
-    return InverseConfig(k=_num(sec, 'k', 'inverse', d['k'], positive=True),
-                         kappa=_num(sec, 'kappa', 'inverse', d['kappa'], positive=True),
+    return InverseConfig(k=_num(sec, 'k', 'inverse', d['k']),
+                         kappa=_num(sec, 'kappa', 'inverse', d['kappa']),
                          gamma=gamma, a_hat0=a_hat0, **est)
 
 
@@ -439,7 +419,7 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
         raise ScenarioError('plant.u0', f'|{params.u0}| exceeds safety.u_limit {safety.u_limit}')
     bounds = parse_bounds(_section(raw, 'bounds', BOUNDS_KEYS), spec.p)
     # The truth must satisfy what the controller is told (Assumptions 1 and 4).
-    for i, (ai, iv) in enumerate(zip(params.a, bounds.a)):
+    for i, (ai, iv) in enumerate(zip(params.a, bounds.a, strict=True)):
         if ai not in iv:
             raise ScenarioError(f'plant.a[{i}]', f'true value {ai} outside bounds [{iv.lo}, {iv.hi}]')
     if params.b not in bounds.b:
@@ -460,8 +440,8 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
         raise ScenarioError('trajectory', 'expected a mapping')
     make_trajectory(tr)
     rn = _section(raw, 'run', {'duration', 'transient'}) if 'run' in raw else {}
-    run = RunSettings(_num(rn, 'duration', 'run', 20.0, positive=True),
-                      _num(rn, 'transient', 'run', 2.0, nonneg=True))
+    run = RunSettings(_num(rn, 'duration', 'run', DEFAULT_DURATION),
+                      _num(rn, 'transient', 'run', DEFAULT_TRANSIENT))
     bb = bounds.backlash
     norm = {
         'name': name, 'description': desc,

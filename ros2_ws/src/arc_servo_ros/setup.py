@@ -1,3 +1,5 @@
+"""Python package of the ROS 2 nodes (built by colcon; the library itself is src/arc_servo)."""
+
 from glob import glob
 
 from setuptools import find_packages, setup
@@ -11,7 +13,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/config", glob("config/*.yaml") + glob("config/*.xml")),
+        ("share/" + package_name + "/config", glob("config/*.yaml") + glob("config/*.xml") + glob("config/*.json")),
         # The scenario files live with the library (one copy); installed here too, so
         # `ros2 pkg prefix`-style users find them under share/.
         ("share/" + package_name + "/scenarios", glob("../../../src/arc_servo/scenarios/*.yaml")),
@@ -31,6 +33,9 @@ setup(
             "recorder = arc_servo_ros.recorder:main",
             "bag_player = arc_servo_ros.bag_player:main",
             "servo_driver = arc_servo_ros.servo_driver:main",
+            "ros2_control_bridge = arc_servo_ros.ros2_control_bridge:main",
+            "graph = arc_servo_ros.compose:main",
+            "live = arc_servo_ros.live:main",
         ],
     },
 )

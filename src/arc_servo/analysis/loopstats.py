@@ -10,7 +10,7 @@ watchdog_trips, limited_total``:
   cycle (it is then applied here, one period after its state);
 * ``fresh``: 1 when a new command was latched in this cycle;
 * ``latency``: arrival time − t_state of the latched command (state → command at the plant);
-* ``safe``: 1 while the watchdog applies the safe command (:mod:`arc_servo.safety`);
+* ``safe``: 1 while the watchdog applies the safe command (:mod:`arc_servo.model.safety`);
   ``watchdog_trips`` and ``limited_total`` count trips and clamped commands so far.
 
 These are turned into the numbers the run reports next to its tracking metrics.
@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 
 from ..bag import BagData
-from ..contract import (TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_PLANT_TIMING, TOPIC_STATE,
-                       TOPIC_TRUTH)
+from ..contract import TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_PLANT_TIMING, TOPIC_STATE, TOPIC_TRUTH
+
+__all__ = ['STALL_THRESHOLD', 'loop_stats', 'missed_cycles']
 
 STALL_THRESHOLD = 0.002     # s: a cycle this late counts as a stall of the process
 
@@ -37,6 +38,11 @@ def _total(counter: np.ndarray) -> int:
     """Total of a running counter that restarts from 0 when its node is respawned."""
     steps = np.diff(counter, prepend=0.0)
     return int(np.sum(np.where(steps >= 0, steps, counter)))      # a drop: a new count from 0
+
+
+def missed_cycles(dt: np.ndarray, period: float) -> int:
+    """Cycles the plant did not run on time, from its cycle lengths: Σ max(round(dt/T) − 1, 0)."""
+    return int(np.sum(np.maximum(np.round(dt / period) - 1, 0)))
 
 
 def loop_stats(bag: BagData, period: float) -> dict[str, Any]:
@@ -85,7 +91,7 @@ def loop_stats(bag: BagData, period: float) -> dict[str, Any]:
         'late_commands': int(np.sum(on_time < 0.5)),
         'latency': {'median': _q(lat, 0.5), 'p99': _q(lat, 0.99),
                     'max': float(lat.max()) if len(lat) else None, 'samples': int(len(lat))},
-        'missed_cycles': int(np.sum(np.maximum(np.round(dt / period) - 1, 0))),
+        'missed_cycles': missed_cycles(dt, period),
         'stalls': {'count': int(np.sum(dt > STALL_THRESHOLD)),
                    'longest': float(dt.max()) if len(dt) else None,
                    'threshold': STALL_THRESHOLD},

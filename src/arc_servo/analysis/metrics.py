@@ -1,7 +1,7 @@
 """Performance metrics of a closed-loop run, the same for an offline run and a recorded bag.
 
 Everything is computed by one function, :func:`compute_metrics`, from a :class:`RunSeries`
-of plain arrays. :func:`metrics_from_result` (an offline :class:`~arc_servo.simulate.SimResult`)
+of plain arrays. :func:`metrics_from_result` (an offline :class:`~arc_servo.sim.simulate.SimResult`)
 and :func:`metrics_from_bag` (a bag read back with :func:`~arc_servo.bag.read_bag`) only
 build that series, so a run and its bag give identical numbers.
 
@@ -18,29 +18,42 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
+from ..bag.metadata import WALL_TIME_KEY
+from ..contract import TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_STATE, TOPIC_TRUTH
+from ..errors import ArcServoError, BagError
 from ..model.backlash import gap_mask
 from ..model.bounds import midpoint_d_c, theta_true
-from ..contract import TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_STATE, TOPIC_TRUTH
-from ..errors import BagError
+from ..model.divergence import DIVERGENCE_LIMIT
+from ..scenario import DEFAULT_TRANSIENT, parse_bounds
+from ..sim.result_bag import divergence_from_custom_data
 
 if TYPE_CHECKING:
     from ..bag import BagData
     from ..sim.simulate import SimResult
 
-WALL_TIME_KEY = 'arc_servo.wall_time'
-"""custom_data key of the wall time (s) an offline run took (written by :mod:`arc_servo.simbag`)."""
+__all__ = [
+    'BOUND_TOL', 'GAP_TOL', 'METRIC_KEYS', 'RunSeries', 'compute_metrics', 'divergence', 'in_gap', 'mb_range',
+    'metrics_from_bag', 'metrics_from_result', 'outcome_notes', 'paper_envelope', 'series_from_bag',
+    'series_from_result', 'theta_at_bound', 'theta_true_from_config', 'transient',
+]
+
 
 GAP_TOL = 1e-12
-"""Tolerance of the 'strictly inside the gap' test, as in :meth:`arc_servo.plant.Plant.in_gap`."""
+"""Tolerance of the 'strictly inside the gap' test, as in :meth:`arc_servo.model.plant.Plant.in_gap`."""
 
 METRIC_KEYS = (
     'window', 'samples', 'samples_window', 'duration', 'period', 'robust',
     'e_max_abs', 'e_rms', 'u_max_abs', 'u_max_abs_window', 'du_rms_window', 's_max_abs_window',
     'envelope_frac_inside', 'envelope_frac_inside_window',
     'paper19_epsilon', 'paper19_frac_inside', 'paper19_frac_inside_window',
-    'gap_fraction', 'u_limited_fraction', 'theta_final', 'theta_true', 'wall_time', 'real_time_factor',
+    'envelope_violated', 'gap_fraction', 'u_limited_fraction', 'theta_at_bound_fraction',
+    'theta_at_bound_fractions', 'theta_final', 'theta_true', 'diverged', 'diverged_at', 'diverged_reason',
+    'wall_time', 'real_time_factor',
 )
 """Keys of the dict :func:`compute_metrics` returns (documented in its docstring)."""
+
+BOUND_TOL = 1e-12
+"""Relative tolerance of 'ϑ̂_i sits at a bound of Ω' (the projection clips to the bound exactly)."""
 
 
 @dataclass
@@ -61,6 +74,10 @@ class RunSeries:
         w: Backlash output (truth), or ``None``.
         theta_true: True ϑ of (12), or ``None``.
         wall_time: Seconds the run took, or ``None``.
+        eps_eff: ε with which (17) held per sample (K,), or ``None`` (a bag recorded before
+            the diagnostics had the field).
+        extra: ``diverged_at`` / ``diverged_reason`` when the producer knows them (an
+            offline run, a bag of one); otherwise :func:`divergence` finds them in the data.
     """
 
     config: Mapping[str, Any]
@@ -76,6 +93,7 @@ class RunSeries:
     w: np.ndarray | None = None
     theta_true: Sequence[float] | None = None
     wall_time: float | None = None
+    eps_eff: np.ndarray | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -91,7 +109,7 @@ class RunSeries:
 
 def transient(config: Mapping[str, Any]) -> float:
     """Start of the metrics window (``run.transient``, default 2 s as in the scenario loader)."""
-    return float(config.get('run', {}).get('transient', 2.0))
+    return float(config.get('run', {}).get('transient', DEFAULT_TRANSIENT))
 
 
 def theta_true_from_config(config: Mapping[str, Any]) -> tuple[float, ...]:
@@ -184,6 +202,93 @@ def _inside(s: np.ndarray, env: np.ndarray) -> np.ndarray | None:
         return np.abs(s) <= env   # NaN |s| or NaN envelope counts as outside
 
 
+def divergence(run: RunSeries) -> tuple[float | None, str | None]:
+    """When and why the run diverged, by the rule of :mod:`arc_servo.model.divergence`.
+
+    The producer's word counts first (``run.extra['diverged_at']``: the simulator also
+    stops on a sample it could not compute, which leaves no trace in the data); otherwise
+    the first sample whose command or state is non-finite or beyond
+    :data:`~arc_servo.model.divergence.DIVERGENCE_LIMIT`.
+
+    Args:
+        run: The run.
+
+    Returns:
+        (t of the first diverged sample, reason), or (None, None).
+    """
+    if 'diverged_at' in run.extra:
+        at = run.extra['diverged_at']
+        return (None, None) if at is None else (float(at), run.extra.get('diverged_reason'))
+    lim = DIVERGENCE_LIMIT
+    with np.errstate(invalid='ignore'):
+        bad = ~(np.abs(run.u) <= lim)
+        if run.x is not None:
+            bad |= ~np.all(np.abs(run.x) <= lim, axis=1)
+        else:
+            bad |= ~(np.abs(run.y) <= lim)
+    if not bad.any():
+        return None, None
+    k = int(np.argmax(bad))
+    u = float(run.u[k])
+    what = f'|u| = {abs(u):.3g}' if not abs(u) <= lim else 'the state'
+    return float(run.t[k]), f'{what} non-finite or > {lim:g}'
+
+
+def theta_at_bound(run: RunSeries) -> np.ndarray | None:
+    """Per sample and estimate, whether ϑ̂_i sits on a bound of Ω (to :data:`BOUND_TOL`) or beyond it.
+
+    The ARC's projection (9) never leaves Ω; the estimates a baseline maps to ϑ may.
+
+    Args:
+        run: The run (Ω from its configuration's ``bounds``).
+
+    Returns:
+        (K, p + 2) booleans, or None if the configuration's bounds cannot be read or the
+        estimates are not the ARC's (all NaN: the PID baseline).
+    """
+    if run.theta.size == 0 or np.all(np.isnan(run.theta)):
+        return None
+    try:
+        bounds = parse_bounds(run.config['bounds'], run.theta.shape[1] - 2)
+    except (ArcServoError, KeyError, TypeError):
+        return None
+    box = bounds.theta_bounds()
+    cols = []
+    for i, iv in enumerate(box):
+        th = run.theta[:, i]
+        tol_lo, tol_hi = BOUND_TOL * max(1.0, abs(iv.lo)), BOUND_TOL * max(1.0, abs(iv.hi))
+        cols.append((th <= iv.lo + tol_lo) | (th >= iv.hi - tol_hi))
+    return np.column_stack(cols)
+
+
+def outcome_notes(m: Mapping[str, Any]) -> list[str]:
+    """What a reader must not miss about a run, from its metrics: divergence, saturation, a violated envelope.
+
+    One wording for the summary lines of the CLI and the notes on the figures. (How often
+    ϑ̂ sits at a bound of Ω is reported, not flagged: the projection (9) is meant to act.)
+
+    Args:
+        m: Output of :func:`compute_metrics`.
+
+    Returns:
+        Short notes such as ``'DIVERGED at t = 0.001 s'``,
+        ``'u saturated 98.8 % of the time (beyond safety.u_limit, clamped)'``,
+        ``'ENVELOPE VIOLATED: |s| <= envelope in only 6.94 % of the samples'``; empty for a
+        clean run.
+    """
+    def pct(v: float) -> str:
+        return f'{100 * v:.3g} %'
+
+    notes = []
+    if m.get('diverged'):
+        notes.append(f"DIVERGED at t = {m['diverged_at']:g} s")
+    if m.get('u_limited_fraction'):
+        notes.append(f"u saturated {pct(m['u_limited_fraction'])} of the time (beyond safety.u_limit, clamped)")
+    if m.get('envelope_violated'):
+        notes.append(f"ENVELOPE VIOLATED: |s| <= envelope in only {pct(m['envelope_frac_inside'])} of the samples")
+    return notes
+
+
 def compute_metrics(run: RunSeries) -> dict[str, Any]:
     """Compute the metrics of one run (the single implementation behind both adapters).
 
@@ -205,7 +310,13 @@ def compute_metrics(run: RunSeries) -> dict[str, Any]:
     - ``u_limited_fraction``: fraction of commands beyond the actuator limit
       ``safety.u_limit`` (clamped by the plant side; ``None`` if the configuration has no
       ``safety`` section).
+    - ``envelope_violated``: whether any sample lies outside the controller's envelope
+      (``None`` without one): Theorem 1's bound did not hold for this run.
+    - ``theta_at_bound_fraction``: fraction of samples with at least one ϑ̂_i on a bound of
+      Ω; ``theta_at_bound_fractions``: the same per estimate (``None`` without ARC estimates).
     - ``theta_final``: last ϑ̂; ``theta_true``: true ϑ when known, else ``None``.
+    - ``diverged`` (bool), ``diverged_at`` (t of the first diverged sample, or ``None``),
+      ``diverged_reason``: see :func:`divergence`.
     - ``wall_time``, ``real_time_factor`` (duration / wall time): ``None`` when unknown.
 
     Args:
@@ -222,6 +333,8 @@ def compute_metrics(run: RunSeries) -> dict[str, Any]:
     for name in ('y', 'yd', 'u', 's', 'envelope', 'theta'):
         if len(getattr(run, name)) != K:
             raise BagError(f'metrics: {name} has {len(getattr(run, name))} samples, t has {K}')
+    if run.eps_eff is not None and len(run.eps_eff) != K:
+        raise BagError(f'metrics: eps_eff has {len(run.eps_eff)} samples, t has {K}')
     ct = cfg['controller']
     T = float(ct['period'])
     t0 = transient(cfg)
@@ -234,6 +347,8 @@ def compute_metrics(run: RunSeries) -> dict[str, Any]:
     eps = float(ct['epsilon'])
     paper = paper_envelope(run.t, float(s[0]), float(ct['k_s1']), eps, mb_range(cfg)) if K else run.t
     inside19 = _inside(s, paper)
+    at_bound = theta_at_bound(run) if K else None
+    diverged_at, diverged_reason = divergence(run)
     gap = None
     if run.has_truth:
         assert run.u_applied is not None and run.w is not None
@@ -260,11 +375,17 @@ def compute_metrics(run: RunSeries) -> dict[str, Any]:
         'paper19_epsilon': eps,
         'paper19_frac_inside': None if inside19 is None else _frac(inside19),
         'paper19_frac_inside_window': None if inside19 is None else _frac(inside19[win]),
+        'envelope_violated': None if inside is None else bool(not np.all(inside)),
         'gap_fraction': gap,
         'u_limited_fraction': (_frac(np.abs(u) > float(cfg['safety']['u_limit'])) if 'safety' in cfg and K
                                else None),
+        'theta_at_bound_fraction': None if at_bound is None else _frac(at_bound.any(axis=1)),
+        'theta_at_bound_fractions': None if at_bound is None else [float(v) for v in at_bound.mean(axis=0)],
         'theta_final': [_num(v) for v in run.theta[-1]] if K else None,
         'theta_true': None if run.theta_true is None else [float(v) for v in run.theta_true],
+        'diverged': diverged_at is not None,
+        'diverged_at': diverged_at,
+        'diverged_reason': diverged_reason,
         'wall_time': None if wall is None else float(wall),
         'real_time_factor': duration / wall if wall else None,
     }
@@ -274,7 +395,7 @@ def series_from_result(res: SimResult) -> RunSeries:
     """Arrays of an offline single-plant run.
 
     Args:
-        res: Result of :func:`~arc_servo.simulate.simulate`.
+        res: Result of :func:`~arc_servo.sim.simulate.simulate`.
 
     Returns:
         The run series (truth included).
@@ -289,7 +410,9 @@ def series_from_result(res: SimResult) -> RunSeries:
     return RunSeries(cfg, res.t, res.x[:, 0], res.xd[:, 0], res.u, res.s, res.envelope, res.theta,
                      x=res.x, u_applied=res.u_applied, w=res.w,
                      theta_true=theta_true_from_config(cfg) if th_true is None else th_true,
-                     wall_time=res.wall_time)
+                     wall_time=res.wall_time, eps_eff=res.eps_eff,
+                     extra={'diverged_at': res.extra.get('diverged_at'),
+                            'diverged_reason': res.extra.get('diverged_reason')})
 
 
 def _aligned(t: np.ndarray, series_t: np.ndarray, topic: str) -> np.ndarray | slice:
@@ -360,9 +483,12 @@ def series_from_bag(bag: BagData) -> RunSeries:
         u_app, w = tr['u_applied'][i_tr], tr['w'][i_tr]
         th_true = theta_true_from_config(cfg)
     wall = bag.custom_data.get(WALL_TIME_KEY)
+    # read by name: bags recorded before the diagnostics carried eps_eff have no such field
+    eps_eff = di['eps_eff'][i_di] if 'eps_eff' in di.fields else None
     return RunSeries(cfg, t, st['x1'][keep], yd, co['u'][i_co], di['s'][i_di],
                      di['envelope'][i_di], theta, x=x, u_applied=u_app, w=w, theta_true=th_true,
-                     wall_time=None if wall is None else float(wall))
+                     wall_time=None if wall is None else float(wall), eps_eff=eps_eff,
+                     extra=divergence_from_custom_data(bag.custom_data))
 
 
 def metrics_from_result(res: SimResult) -> dict[str, Any]:

@@ -1,19 +1,19 @@
 """Monte Carlo over the uncertainty box: many plants, one controller, the batch simulator.
 
 :func:`run_montecarlo` draws N plants uniformly from the boxes of Assumptions 1 and 4
-(:func:`~arc_servo.simulate.draw_parameters` with ``np.random.default_rng(seed)``), runs
-them through :func:`~arc_servo.simulate.simulate_batch` — the controller, backlash and RK4
+(:func:`~arc_servo.sim.simulate.draw_parameters` with ``np.random.default_rng(seed)``), runs
+them through :func:`~arc_servo.sim.simulate.simulate_batch` — the controller, backlash and RK4
 code of a single run and of the nodes, on arrays — and reduces the (K, N) signals to one
 row of metrics per plant (:func:`plant_metrics`):
 
 - ``e_max_abs``, ``e_rms``: max |e| and RMS e of e = x1 − y_d in the window
-  t ≥ ``run.transient`` (the definitions of :func:`arc_servo.metrics.compute_metrics`);
+  t ≥ ``run.transient`` (the definitions of :func:`arc_servo.analysis.metrics.compute_metrics`);
 - ``u_max_abs``: max |u| over the whole run; ``du_rms_window``: chatter, the RMS of
   u_k − u_{k−1} inside the window;
 - ``envelope_violation_frac`` (all samples) and ``envelope_violation_frac_window``: the
   fraction of samples with |s| above the controller's Theorem-1 envelope (19) as it reports
   it (``SimResult.envelope``: ε_eff, both ends of the mb box); a NaN |s| or envelope counts
-  as a violation, as in :mod:`arc_servo.metrics`. ``envelope_ratio_max``: the largest
+  as a violation, as in :mod:`arc_servo.analysis.metrics`. ``envelope_ratio_max``: the largest
   |s|/envelope from the second sample on (the envelope starts at |s(0)|, ratio 1 by
   construction); ≤ 1: never violated, and how close it came. NaN when the controller
   promises no envelope (``robust: none``);
@@ -29,25 +29,32 @@ the scenario with that plant's a, b and backlash and ``run.duration`` of the Mon
 named ``<name>_mc<seed>_<index>``. Each is validated with
 :func:`~arc_servo.scenario.load_scenario`; ``arc-servo simulate --scenario FILE`` (and
 ``arc-servo run --scenario FILE``) re-runs it, and the single run reproduces the batch
-column (same code, same floating-point operations up to NumPy's vs math's last bit).
+column (same code, same floating-point operations up to NumPy's vs math's last bit);
+:func:`verify_worst` checks that.
+
+This module computes; :mod:`arc_servo.analysis.montecarlo_report` writes the results
+(``arc-servo montecarlo``: summary table, per-plant CSV, worst-case scenario files,
+histograms).
 """
 
 from __future__ import annotations
 
-import csv
 import math
-import sys
 import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Callable, Mapping, TextIO
+from typing import Any, Callable
 
 import numpy as np
-import yaml
 
 from ..errors import ModelError
 from ..scenario import Scenario, load_scenario
-from ..sim.simulate import BatchParams, SimResult, draw_parameters, simulate_batch
+from ..sim.simulate import BatchParams, SimResult, draw_parameters, simulate, simulate_batch
+from .metrics import metrics_from_result
+
+__all__ = [
+    'DEFAULT_N', 'DEFAULT_WORST', 'METRIC_NAMES', 'QUANTILES', 'VERIFY_TOL', 'MonteCarloResult', 'PlantMetrics',
+    'WorstCase', 'case_config', 'plant_metrics', 'run_montecarlo', 'select_worst', 'verify_worst',
+]
 
 QUANTILES: tuple[tuple[str, float], ...] = (('min', 0.0), ('p5', 0.05), ('median', 0.5),
                                             ('p95', 0.95), ('max', 1.0))
@@ -237,8 +244,8 @@ def plant_metrics(res: SimResult, transient: float) -> PlantMetrics:
     """Reduce a batch result to per-plant metrics, vectorised over the (K, N) arrays.
 
     Args:
-        res: Result of :func:`~arc_servo.simulate.simulate_batch` (a single run of
-            :func:`~arc_servo.simulate.simulate` is taken as N = 1).
+        res: Result of :func:`~arc_servo.sim.simulate.simulate_batch` (a single run of
+            :func:`~arc_servo.sim.simulate.simulate` is taken as N = 1).
         transient: Start of the metrics window (s).
 
     Returns:
@@ -424,169 +431,6 @@ def run_montecarlo(scenario: Scenario, n: int = DEFAULT_N, seed: int = 1, durati
                             {'diverged_reason': reason})
 
 
-# --------------------------------------------------------------------------
-# output files
-
-SUMMARY_FILE = 'summary.json'
-PER_PLANT_FILE = 'per_plant.csv'
-HISTOGRAM_FILE = 'histograms.png'
-WORST_DIR = 'worst'
-
-
-def write_per_plant_csv(result: MonteCarloResult, path: Path | str) -> Path:
-    """Write one CSV row per plant (:meth:`MonteCarloResult.rows`; floats at full precision).
-
-    Args:
-        result: The Monte Carlo result.
-        path: File to write.
-
-    Returns:
-        The path.
-    """
-    path = Path(path)
-    rows = result.rows()
-    with path.open('w', newline='') as fh:
-        wr = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        wr.writeheader()
-        for row in rows:
-            wr.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in row.items()})
-    return path
-
-
-def write_worst_cases(result: MonteCarloResult, directory: Path | str) -> list[Path]:
-    """Write each worst case as ``directory/<name>.yaml`` (loadable by ``--scenario FILE``).
-
-    Args:
-        result: The Monte Carlo result.
-        directory: Created if missing.
-
-    Returns:
-        The files written.
-    """
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    out = []
-    for case in result.worst:
-        path = directory / f'{case.name}.yaml'
-        # yaml writes floats with repr, so the file gives back the same doubles
-        path.write_text(yaml.safe_dump(case.config, sort_keys=False, allow_unicode=True, width=100))
-        out.append(path)
-    return out
-
-
-def write_histograms(result: MonteCarloResult, path: Path | str) -> Path:
-    """Draw histograms of max |e|, RMS e, the envelope-violation fraction and max |s|/envelope (Agg).
-
-    Args:
-        result: The Monte Carlo result.
-        path: PNG file to write.
-
-    Returns:
-        The path.
-    """
-    import matplotlib  # noqa: PLC0415 - keep matplotlib off the import path of the library
-
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt  # noqa: PLC0415
-
-    mt = result.metrics
-    ok = ~mt.diverged
-    fig, grid = plt.subplots(2, 2, figsize=(11, 7.5))
-    axes = grid.ravel()
-    note = f'{int(ok.sum())} of {result.n} plants' + (f' ({int(mt.diverged.sum())} diverged, not shown)'
-                                                        if mt.diverged.any() else '')
-    for ax, name, label in ((axes[0], 'e_max_abs', 'max |e| (t ≥ transient)'),
-                            (axes[1], 'e_rms', 'RMS e (t ≥ transient)')):
-        vals = mt.column(name)[ok]
-        vals = vals[np.isfinite(vals)]
-        if vals.size:
-            lo, hi = float(vals.min()), float(vals.max())
-            if lo > 0 and hi / lo > 20:       # wide spread: log bins
-                bins: Any = np.geomspace(lo, hi, 41)
-                ax.set_xscale('log')
-            else:
-                bins = 40
-            ax.hist(vals, bins=bins, color='tab:blue')
-        ax.set_xlabel(label)
-        ax.set_ylabel('plants')
-        ax.set_title(note, fontsize=9)
-    for ax in axes[2:]:
-        ax.set_ylabel('plants')
-    if mt.has_envelope:
-        frac = mt.envelope_violation_frac
-        frac = frac[np.isfinite(frac)]
-        axes[2].hist(frac, bins=40, range=(0.0, max(float(frac.max(initial=0.0)), 0.01)), color='tab:red')
-        axes[2].set_title(f'{int((frac > 0).sum())} of {result.n} plants ever above the envelope', fontsize=9)
-        ratio = mt.envelope_ratio_max[ok]
-        ratio = ratio[np.isfinite(ratio)]
-        axes[3].hist(ratio, bins=40, color='tab:purple')
-        axes[3].axvline(1.0, color='k', ls='--', lw=1)
-        axes[3].set_title('max |s| / envelope after the first sample (> 1: violated)', fontsize=9)
-    else:
-        for ax in axes[2:]:
-            ax.text(0.5, 0.5, 'no envelope (robust: none)', ha='center', va='center', transform=ax.transAxes)
-    axes[2].set_xlabel('fraction of samples with |s| > Theorem-1 envelope')
-    axes[3].set_xlabel('max |s| / envelope')
-    fig.suptitle(f'Monte Carlo: {result.scenario.name}, N = {result.n}, seed {result.seed}, '
-                 f'{result.duration:g} s', fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def summary_table(summary: Mapping[str, Any]) -> list[str]:
-    """Lines of a plain-text table of :meth:`MonteCarloResult.summary`.
-
-    Args:
-        summary: The summary dict.
-
-    Returns:
-        Lines, without newlines.
-    """
-    def fmt(v: Any) -> str:
-        return 'n/a' if v is None else f'{v:.4g}'
-
-    head = f'{"metric":<32}' + ''.join(f'{q:>12}' for q, _ in QUANTILES)
-    lines = [f"{summary['scenario']}: {summary['n']} plants x {summary['duration']:g} s, seed {summary['seed']}, "
-             f"window {summary['window']}; quantiles over {summary['quantiles_over']}", head, '-' * len(head)]
-    for name, qs in summary['quantiles'].items():
-        lines.append(f'{name:<32}' + ''.join(f'{fmt(qs[q]):>12}' for q, _ in QUANTILES))
-    ev = summary['envelope_violated']
-    lines.append(f"plants with |s| > envelope at some sample: {'n/a' if ev is None else ev} "
-                 f"(in the window: {'n/a' if ev is None else summary['envelope_violated_window']}); "
-                 f"diverged: {summary['diverged']}")
-    lines.append(f"batch wall time {summary['wall_time']:.2f} s, {fmt(summary['plant_steps_per_s'])} plant-steps/s")
-    return lines
-
-
-
-def progress_bar(period: float, stream: TextIO | None = None, width: int = 30) -> Callable[[int, int], None]:
-    """A plain-text progress bar for the ``progress(done, steps)`` callback of the batch loop.
-
-    It rewrites one line, ``\\r[#########.....................]  30% 6.0/20 s``; the caller
-    ends the line when the run is over.
-
-    Args:
-        period: Control period T (s), to show simulated seconds.
-        stream: Where to write (default: ``sys.stderr`` at call time).
-        width: Characters of the bar.
-
-    Returns:
-        The callback.
-    """
-    def show(done: int, steps: int) -> None:
-        out = sys.stderr if stream is None else stream
-        frac = done / steps if steps else 1.0
-        full = int(round(width * frac))
-        out.write(f'\r[{"#" * full}{"." * (width - full)}] {frac * 100:3.0f}% '
-                  f'{done * period:.1f}/{steps * period:g} s')
-        out.flush()
-
-    return show
-
-
 VERIFY_TOL = 1e-9
 """Largest accepted |max|e| single − max|e| batch| in :func:`verify_worst`."""
 
@@ -603,9 +447,6 @@ def verify_worst(result: MonteCarloResult, tol: float = VERIFY_TOL) -> list[dict
         ``diverged`` (the single run), ``ok`` (max |e| within ``tol``; for a plant that
         diverged in the batch: the single run diverges too).
     """
-    from .metrics import metrics_from_result  # noqa: PLC0415
-    from ..sim.simulate import simulate  # noqa: PLC0415
-
     checks = []
     for case in result.worst:
         single = simulate(case.scenario)

@@ -1,8 +1,10 @@
-"""Side-by-side comparison of several runs: a Markdown metrics table and overlaid plots.
+"""The side-by-side comparison of bags behind ``arc-servo analyze BAG BAG …``.
 
-Every run is a :class:`~arc_servo.metrics.RunSeries` with its metrics, so offline, node
-graph and hardware bags compare alike (a bag without plant truth simply has no gap
-fraction).
+A Markdown metrics table and overlaid plots of several runs. Every run is a
+:class:`~arc_servo.analysis.metrics.RunSeries` with its metrics, so offline, node graph
+and hardware bags compare alike (a bag without plant truth simply has no gap fraction).
+(The baseline study of ``arc-servo compare`` is :mod:`arc_servo.analysis.study`; it shares
+:data:`TABLE_COLUMNS` and :func:`format_cell`.)
 """
 
 from __future__ import annotations
@@ -14,8 +16,18 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from .metrics import RunSeries
+from .plotting import pyplot
 
-# (metrics key, column title, format)
+__all__ = [
+    'COMPARISON_FILE', 'COMPARISON_PLOT', 'TABLE_COLUMNS', 'Run', 'format_cell', 'metrics_table', 'write_comparison',
+]
+
+COMPARISON_FILE = 'comparison.md'
+"""The metrics table (:func:`write_comparison`)."""
+
+COMPARISON_PLOT = 'comparison.png'
+"""The overlaid plots (:func:`write_comparison`)."""
+
 TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ('e_max_abs', 'max \\|e\\|', '.3e'),
     ('e_rms', 'RMS e', '.3e'),
@@ -25,6 +37,7 @@ TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ('envelope_frac_inside_window', 'in envelope', '.3f'),
     ('gap_fraction', 'in gap', '.3f'),
 )
+"""(metrics key, column title, format) of the table's columns."""
 
 
 @dataclass(frozen=True)
@@ -34,7 +47,7 @@ class Run:
     Attributes:
         label: Name in the table and legends.
         series: Its signals.
-        metrics: Its metrics (:func:`~arc_servo.metrics.compute_metrics`).
+        metrics: Its metrics (:func:`~arc_servo.analysis.metrics.compute_metrics`).
         source: What produced it (``simulate``, ``node_graph``, …).
     """
 
@@ -44,7 +57,16 @@ class Run:
     source: str = ''
 
 
-def _cell(v: Any, fmt: str) -> str:
+def format_cell(v: Any, fmt: str) -> str:
+    """One table cell: ``format(v, fmt)``, or ``—`` for a missing (None) value.
+
+    Args:
+        v: The value (None when a metric could not be computed).
+        fmt: Format specification, e.g. ``.3e``.
+
+    Returns:
+        The cell text.
+    """
     return '—' if v is None else format(v, fmt)
 
 
@@ -55,28 +77,29 @@ def metrics_table(runs: Sequence[Run]) -> str:
     for r in runs:
         m = r.metrics
         cells = [r.label, str(r.series.config.get('name', '')), r.source or '—', m['window']['rule'],
-                 *(_cell(m.get(key), fmt) for key, _, fmt in TABLE_COLUMNS)]
+                 *(format_cell(m.get(key), fmt) for key, _, fmt in TABLE_COLUMNS)]
         lines.append('| ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines) + '\n'
 
 
-def write_comparison(runs: Sequence[Run], outdir: Path | str) -> list[Path]:
-    """Write ``comparison.md`` and overlaid plots of e, u and |s| into ``outdir``.
+def write_comparison(runs: Sequence[Run], outdir: Path | str, figures: bool = True) -> list[Path]:
+    """Write :data:`COMPARISON_FILE` and (optionally) overlaid plots of e, u and |s| into ``outdir``.
 
     Args:
         runs: The runs, at least one.
         outdir: Directory (created if missing).
+        figures: Also draw :data:`COMPARISON_PLOT`.
 
     Returns:
         The files written.
     """
-    from .figures import _pyplot  # noqa: PLC0415 - matplotlib only when plotting
-
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
-    out = [outdir / 'comparison.md']
+    out = [outdir / COMPARISON_FILE]
     out[0].write_text('# Comparison\n\n' + metrics_table(runs))
-    plt = _pyplot()
+    if not figures:
+        return out
+    plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     for r in runs:
         s, win = r.series, r.series.window
@@ -90,7 +113,7 @@ def write_comparison(runs: Sequence[Run], outdir: Path | str) -> list[Path]:
         ax.grid(alpha=0.3)
     axes[0].legend(loc='upper right', fontsize=8)
     fig.tight_layout()
-    path = outdir / 'comparison.png'
+    path = outdir / COMPARISON_PLOT
     fig.savefig(path, dpi=110)
     plt.close(fig)
     out.append(path)

@@ -1,43 +1,56 @@
-"""The comparison study behind ``arc-servo compare``: ARC against three baselines.
+"""The baseline study behind ``arc-servo compare``: ARC against three baselines.
 
 Cases: every controller of :data:`CONTROLLERS` (the ARC law and the baselines of
-:mod:`arc_servo.baselines`) × every noise setting of :data:`NOISE_SETTINGS` × every
+:mod:`arc_servo.control.baselines`) × every noise setting of :data:`NOISE_SETTINGS` × every
 engine of :data:`ENGINES`:
 
-* ``offline``: :func:`arc_servo.simulate.simulate`, the run written as a bag with
-  :func:`arc_servo.simbag.write_result_bag`;
-* ``lockstep``: the ROS 2 node graph in lockstep mode through
-  :func:`arc_servo_ros.launcher.launch` (imported lazily: the offline half of the study
-  needs no ROS).
+* ``offline``: :func:`arc_servo.sim.simulate.simulate`, the run written as a bag with
+  :func:`arc_servo.sim.result_bag.write_result_bag`;
+* ``lockstep``: the ROS 2 node graph in lockstep mode, through a :class:`LockstepRunner`
+  the caller hands to :func:`run_study`. This library does not import ROS: the CLI, which
+  starts node graphs, provides the runner (:func:`arc_servo.cli.graph.lockstep_runner`).
 
-Each case's metrics come from the :class:`~arc_servo.metrics.RunSeries` of its run, with
-the definitions of :func:`arc_servo.metrics.compute_metrics` (window t ≥ ``run.transient``)
-plus the RMS of u in the window (control effort). The offline and lockstep runs of one
-controller and noise setting must agree: :func:`agreement` reports the largest sample
-difference of u and y between them (the node graph runs the same library calls in the
-same order, so it is 0 when all is well).
+Each case's metrics come from the :class:`~arc_servo.analysis.metrics.RunSeries` of its
+run, with the definitions of :func:`arc_servo.analysis.metrics.compute_metrics` (window
+t ≥ ``run.transient``) plus the RMS of u in the window (control effort). The offline and
+lockstep runs of one controller and noise setting must agree: :func:`agreement` reports
+the largest sample difference of u and y between them (the node graph runs the same
+library calls in the same order, so it is 0 when all is well).
 
 The noise setting ``on`` (:func:`noise_sensor`) is the sensor the project documents in
 README.md and uses in its graph tests: a 4096-count encoder on x1 (q₁ = 2π/4096 rad),
 white noise σ₁ = 10⁻⁴ rad on x1 and σ₂ = 10⁻² rad/s on x2, seed 3; docs/comparison.md
 gives the reasons.
+
+This module runs the cases; :mod:`arc_servo.analysis.study_report` writes the tables,
+figures, ``summary.json`` and the generated part of docs/comparison.md. (The side-by-side
+comparison of bags, ``arc-servo analyze``, is :mod:`arc_servo.analysis.sidebyside`.)
 """
 
 from __future__ import annotations
 
-import json
 import math
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-from .sidebyside import TABLE_COLUMNS, _cell
+from ..bag import read_bag
 from ..errors import ArcServoError
-from .metrics import RunSeries, compute_metrics
 from ..scenario import Scenario, load_scenario
+from ..sim.result_bag import write_result_bag
+from ..sim.simulate import simulate
+from .metrics import RunSeries, compute_metrics, series_from_bag, series_from_result
+from .sidebyside import TABLE_COLUMNS
+
+__all__ = [
+    'AGREEMENT_TOL', 'COLUMNS', 'CONTROLLERS', 'ENCODER_COUNTS', 'ENGINES', 'NOISE_SEED', 'NOISE_SETTINGS', 'NOISE_STD',
+    'Case', 'CaseResult', 'LockstepRunError', 'LockstepRunner', 'LockstepUsageError', 'StudyError', 'StudyResult',
+    'agreement', 'agreement_ok', 'bag_path', 'case_metrics', 'case_scenario', 'cases', 'noise_sensor',
+    'run_lockstep_case', 'run_offline_case', 'run_study',
+]
 
 CONTROLLERS: dict[str, dict[str, Any]] = {
     'arc': {'controller': {'type': 'arc'}},
@@ -54,26 +67,60 @@ NOISE_STD = (1e-4, 1e-2)
 """σ of the white noise on x1 (rad) and x2 (rad/s) in the noisy setting."""
 
 NOISE_SEED = 3
+"""Seed of the sensor noise in the noisy setting."""
 
 NOISE_SETTINGS = ('off', 'on')
-ENGINES = ('offline', 'lockstep')
+"""Noise settings: exact measurement, or :func:`noise_sensor`."""
 
-SUMMARY_FILE = 'summary.json'
-TABLE_FILE = 'comparison.md'
-DOCS_BEGIN = '<!-- arc-servo compare: table begin -->'
-DOCS_END = '<!-- arc-servo compare: table end -->'
-"""Markers in docs/comparison.md between which ``--docs`` replaces the generated part."""
+ENGINES = ('offline', 'lockstep')
+"""Engines: the offline simulator, the node graph in lockstep mode (a :class:`LockstepRunner`)."""
 
 _SHARED = {key: (key, title, fmt) for key, title, fmt in TABLE_COLUMNS}
 COLUMNS: tuple[tuple[str, str, str], ...] = (
     _SHARED['e_max_abs'], _SHARED['e_rms'], _SHARED['u_max_abs_window'], ('u_rms_window', 'RMS u', '.4g'),
     _SHARED['du_rms_window'], ('u_max_abs', 'peak \\|u\\| (all t)', '.4g'),
 )
-"""(metrics key, column title, format) of the results table; titles shared with :mod:`arc_servo.compare`."""
+"""(metrics key, column title, format) of the results table; titles shared with :mod:`arc_servo.analysis.sidebyside`."""
+
+AGREEMENT_TOL = 1e-9
+"""Largest offline/lockstep sample difference of u and y that :func:`agreement_ok` accepts."""
 
 
 class StudyError(ArcServoError):
     """The study cannot run: no ROS for the lockstep half, bags in the way, bad options."""
+
+
+class LockstepUsageError(StudyError):
+    """A :class:`LockstepRunner` refused the case before starting anything: the study is misconfigured."""
+
+
+class LockstepRunError(StudyError):
+    """A :class:`LockstepRunner` started the run, but it did not finish: a result of the case.
+
+    A node died, or the graph stopped on an unusable command (an unstable law); the bag
+    may be incomplete. :func:`run_lockstep_case` records it as a diverged case.
+    """
+
+
+class LockstepRunner(Protocol):
+    """The ``lockstep`` engine: runs one scenario on the node graph in lockstep mode into a bag.
+
+    :func:`arc_servo.cli.graph.lockstep_runner` returns the one of the ROS 2 workspace
+    (``arc_servo_ros.launcher``); tests may pass their own.
+    """
+
+    def __call__(self, scenario: Scenario, bag: Path, *, progress: bool = False) -> None:
+        """Run ``scenario`` for ``scenario.run.duration`` simulated seconds, recorded to ``bag``.
+
+        Args:
+            scenario: The case's scenario (:func:`case_scenario`).
+            bag: Bag folder to create (it does not exist; its parent does).
+            progress: Let the engine print its progress.
+
+        Raises:
+            LockstepUsageError: The engine refused the case; nothing ran.
+            LockstepRunError: The run started but did not finish.
+        """
 
 
 @dataclass(frozen=True)
@@ -188,7 +235,7 @@ def case_scenario(base: Scenario, controller: str, noise: str, duration: float) 
 
 
 def case_metrics(series: RunSeries) -> dict[str, Any]:
-    """Metrics of one case: :func:`~arc_servo.metrics.compute_metrics` plus ``u_rms_window``.
+    """Metrics of one case: :func:`~arc_servo.analysis.metrics.compute_metrics` plus ``u_rms_window``.
 
     Args:
         series: The run.
@@ -224,10 +271,6 @@ def run_offline_case(case: Case, scenario: Scenario, bag: Path) -> CaseResult:
     Raises:
         BagError: The bag cannot be written.
     """
-    from .metrics import series_from_result  # noqa: PLC0415
-    from ..sim.result_bag import write_result_bag  # noqa: PLC0415
-    from ..sim.simulate import simulate  # noqa: PLC0415
-
     res = simulate(scenario)
     write_result_bag(res, bag)
     series = series_from_result(res)
@@ -236,45 +279,32 @@ def run_offline_case(case: Case, scenario: Scenario, bag: Path) -> CaseResult:
     return CaseResult(case, bag, series, case_metrics(series), at is not None, note)
 
 
-def _launcher() -> Any:
-    try:
-        from arc_servo_ros import launcher  # noqa: PLC0415
-    except ImportError as exc:
-        raise StudyError(f'the lockstep half of the study needs the ROS 2 workspace ({exc}); '
-                         'run `source scripts/env.sh` (after scripts/setup.sh), or pass --no-lockstep') from None
-    return launcher
-
-
-def run_lockstep_case(case: Case, scenario: Scenario, bag: Path, progress: bool = False) -> CaseResult:
-    """Run one case on the node graph in lockstep mode (separate processes) and read its bag.
+def run_lockstep_case(case: Case, scenario: Scenario, bag: Path, runner: LockstepRunner,
+                      progress: bool = False) -> CaseResult:
+    """Run one case on the node graph in lockstep mode (``runner``) and read its bag.
 
     Args:
         case: The case (engine ``lockstep``).
         scenario: Its scenario (:func:`case_scenario`).
         bag: Bag folder to create (must not exist).
-        progress: Let the launcher print progress.
+        runner: The lockstep engine.
+        progress: Let the engine print its progress.
 
     Returns:
-        The result. A graph that stops on an unusable command (an unstable law) gives
-        ``diverged`` with the launcher's message as ``note`` and no series.
+        The result. A run that did not finish (:class:`LockstepRunError`, e.g. a graph that
+        stops on an unusable command of an unstable law) gives ``diverged`` with the
+        engine's message as ``note`` and no series.
 
     Raises:
-        StudyError: ROS is not available, or the launcher refused the case (a usage error).
+        StudyError: The engine refused the case (:class:`LockstepUsageError`: a usage error).
         BagError: The bag cannot be read.
     """
-    from ..bag import read_bag  # noqa: PLC0415
-    from .metrics import series_from_bag  # noqa: PLC0415
-    from ..shm import clean_shm  # noqa: PLC0415
-
-    launcher = _launcher()
     try:
-        launcher.launch(scenario, mode='lockstep', duration=scenario.run.duration, bag=bag, progress=progress)
-    except launcher.UsageError as exc:       # not a result of the case: the study is misconfigured
+        runner(scenario, bag, progress=progress)
+    except LockstepUsageError as exc:       # not a result of the case: the study is misconfigured
         raise StudyError(f'case {case}: {exc}') from None
-    except launcher.LaunchError as exc:
+    except LockstepRunError as exc:
         return CaseResult(case, bag, None, {}, True, ' '.join(str(exc).split())[:300])
-    finally:
-        clean_shm()
     series = series_from_bag(read_bag(bag))
     steps = int(round(scenario.run.duration / scenario.period))
     div = _diverged(series, steps)
@@ -312,8 +342,8 @@ def bag_path(out: Path, case: Case) -> Path:
 
 def run_study(scenario: Scenario | str = 'paper', duration: float = 20.0, out: Path | str = 'bags/compare', *,
               controllers: Sequence[str] = tuple(CONTROLLERS), noises: Sequence[str] = NOISE_SETTINGS,
-              lockstep: bool = True, force: bool = False, progress: Callable[[str], None] | None = None,
-              graph_progress: bool = False) -> StudyResult:
+              lockstep: LockstepRunner | None = None, force: bool = False,
+              progress: Callable[[CaseResult], None] | None = None, graph_progress: bool = False) -> StudyResult:
     """Run every case and compare the engines.
 
     Args:
@@ -322,25 +352,26 @@ def run_study(scenario: Scenario | str = 'paper', duration: float = 20.0, out: P
         out: Output folder; each case's bag goes to :func:`bag_path`.
         controllers: Which controllers (default all four).
         noises: Which noise settings (default both).
-        lockstep: Also run the node graph (needs ROS).
+        lockstep: The lockstep engine (:func:`arc_servo.cli.graph.lockstep_runner`), or None
+            for the offline half only.
         force: Replace bags of an earlier study in ``out``.
-        progress: Called with one line per finished case.
-        graph_progress: Let the launcher print its progress bar.
+        progress: Called with each finished case
+            (:func:`arc_servo.analysis.study_report.progress_line` formats one).
+        graph_progress: Let the lockstep engine print its progress bar.
 
     Returns:
-        The results, with the offline/lockstep agreement when ``lockstep``.
+        The results, with the offline/lockstep agreement when ``lockstep`` is given.
 
     Raises:
-        StudyError: duration ≤ 0, unknown names, bags in the way without ``force``, no ROS.
+        StudyError: duration ≤ 0, unknown names, bags in the way without ``force``, a case
+            the lockstep engine refused.
         ArcServoError: A bad scenario, a bag that cannot be written or read.
     """
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
         raise StudyError(f'duration must be a number > 0, got {duration!r}')
     base = load_scenario(scenario) if not isinstance(scenario, Scenario) else scenario
     out = Path(out)
-    todo = cases(controllers, noises, ENGINES if lockstep else ('offline',))
-    if lockstep:
-        _launcher()      # fail before the first run, not after the offline half
+    todo = cases(controllers, noises, ENGINES if lockstep is not None else ('offline',))
     for case in todo:
         path = bag_path(out, case)
         if path.exists():
@@ -355,21 +386,14 @@ def run_study(scenario: Scenario | str = 'paper', duration: float = 20.0, out: P
         if case.engine == 'offline':
             r = run_offline_case(case, sc, path)
         else:
-            r = run_lockstep_case(case, sc, path, graph_progress)
+            assert lockstep is not None
+            r = run_lockstep_case(case, sc, path, lockstep, graph_progress)
         study.results.append(r)
         if progress is not None:
-            progress(_progress_line(r))
-    if lockstep:
+            progress(r)
+    if lockstep is not None:
         study.agreement = agreement(study)
     return study
-
-
-def _progress_line(r: CaseResult) -> str:
-    m = r.metrics
-    if not m:
-        return f'{r.case.label}: no result ({r.note})'
-    return (f'{r.case.label}: max|e| {_cell(m.get("e_max_abs"), ".3e")}, RMS e {_cell(m.get("e_rms"), ".3e")}, '
-            f'chatter {_cell(m.get("du_rms_window"), ".4g")}' + (' DIVERGED' if r.diverged else '') + f' -> {r.bag}')
 
 
 def agreement(study: StudyResult) -> list[dict[str, Any]]:
@@ -411,197 +435,7 @@ def agreement(study: StudyResult) -> list[dict[str, Any]]:
     return out
 
 
-def results_table(study: StudyResult) -> str:
-    """Markdown table, one row per case (noise setting, controller, engine).
-
-    Args:
-        study: The results.
-
-    Returns:
-        The table, ending in a newline.
-    """
-    head = ['noise', 'controller', 'engine', *(t for _, t, _ in COLUMNS), 'diverged']
-    lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
-    for r in study.results:
-        c, m = r.case, r.metrics
-        div = ('yes' + (f' ({r.note})' if r.note else '')) if r.diverged else 'no'
-        cells = [c.noise, c.controller, c.engine, *(_cell(m.get(k), f) for k, _, f in COLUMNS), div]
-        lines.append('| ' + ' | '.join(cells) + ' |')
-    return '\n'.join(lines) + '\n'
-
-
-def agreement_table(study: StudyResult) -> str:
-    """Markdown table of :attr:`StudyResult.agreement` (empty string when there is none)."""
-    if not study.agreement:
-        return ''
-    head = ['noise', 'controller', 'samples (offline, lockstep)', 'max \\|Δu\\|', 'max \\|Δy\\|',
-            'max \\|Δ metric\\|']
-    lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
-    for a in study.agreement:
-        n = '—' if a['samples'] is None else f'{a["samples"][0]}, {a["samples"][1]}'
-        lines.append('| ' + ' | '.join([a['noise'], a['controller'], n, _cell(a['max_abs_du'], '.3g'),
-                                         _cell(a['max_abs_dy'], '.3g'),
-                                         _cell(a['max_abs_metric_diff'], '.3g')]) + ' |')
-    return '\n'.join(lines) + '\n'
-
-
-def report_markdown(study: StudyResult, figures: Sequence[Path] = (), figure_dir: Path | None = None) -> str:
-    """The generated part of the report: settings, the results table, the agreement table, figures.
-
-    Args:
-        study: The results.
-        figures: Figure files to link.
-        figure_dir: Links are relative to this folder (default: the figures' own names).
-
-    Returns:
-        Markdown text.
-    """
-    nz = noise_sensor(2)
-    lines = [f'Scenario `{study.scenario}`, {study.duration:g} s per case, metrics window '
-             f't ≥ {study.transient:g} s (max \\|u\\|, RMS u and chatter in the window; "peak \\|u\\|" over '
-             f'the whole run, initial transient included). Noise `on`: encoder of {ENCODER_COUNTS} counts '
-             f'(q₁ = {nz["quantization"][0]:.4g} rad) and white noise σ = {NOISE_STD[0]:g} rad on x1, '
-             f'{NOISE_STD[1]:g} rad/s on x2, seed {NOISE_SEED}.', '', results_table(study)]
-    if study.agreement:
-        lines += ['Offline vs lockstep node graph (largest difference over all samples):', '',
-                  agreement_table(study)]
-    for f in figures:
-        rel = f.name if figure_dir is None else _relpath(f, figure_dir)
-        lines += [f'![{f.stem}]({rel})', '']
-    return '\n'.join(lines).rstrip('\n') + '\n'
-
-
-def _relpath(path: Path, start: Path) -> str:
-    import os  # noqa: PLC0415
-
-    return os.path.relpath(path, start)
-
-
-def write_figures(study: StudyResult, outdir: Path | str, prefix: str = 'compare_',
-                  engine: str = 'offline') -> list[Path]:
-    """Overlay figures of e and u, one file per noise setting: ``<prefix>noise_<noise>.png``.
-
-    Rows: e in the window; u in the window; u over the last 0.5 s (chatter visible).
-
-    Args:
-        study: The results.
-        outdir: Folder (created if missing).
-        prefix: File name prefix.
-        engine: Which engine's runs to plot (offline and lockstep agree).
-
-    Returns:
-        The files written.
-    """
-    from .figures import _pyplot  # noqa: PLC0415 - matplotlib only when plotting
-
-    outdir = Path(outdir)
-    outdir.mkdir(parents=True, exist_ok=True)
-    plt = _pyplot()
-    files = []
-    for noise in dict.fromkeys(r.case.noise for r in study.results):
-        runs = [r for r in study.results if r.case.noise == noise and r.case.engine == engine and r.series is not None]
-        if not runs:
-            continue
-        fig, axes = plt.subplots(3, 1, figsize=(9, 9))
-        for r in runs:
-            s = r.series
-            assert s is not None
-            win = s.window
-            axes[0].plot(s.t[win], (s.y - s.yd)[win], lw=0.7, label=r.case.controller)
-            axes[1].plot(s.t[win], s.u[win], lw=0.7, label=r.case.controller)
-            last = s.t >= s.t[-1] - 0.5 if len(s.t) else win
-            axes[2].plot(s.t[last], s.u[last], lw=0.8, label=r.case.controller)
-        axes[0].set(ylabel='e = y − y_d (rad)', title=f'{study.scenario}: noise {noise}, {engine}')
-        axes[1].set(ylabel='u (window)')
-        axes[2].set(ylabel='u (last 0.5 s)', xlabel='t (s)')
-        for ax in axes:
-            ax.grid(alpha=0.3)
-        axes[0].legend(loc='upper right', fontsize=8, ncol=len(runs))
-        fig.tight_layout()
-        path = outdir / f'{prefix}noise_{noise}.png'
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        files.append(path)
-    return files
-
-
-def summary(study: StudyResult) -> dict[str, Any]:
-    """JSON-serialisable summary: settings, per-case metrics (table columns), agreement."""
-    keys = [k for k, _, _ in COLUMNS]
-    return {
-        'scenario': study.scenario, 'duration': study.duration, 'transient': study.transient,
-        'noise_on': noise_sensor(2),
-        'cases': [{'controller': r.case.controller, 'noise': r.case.noise, 'engine': r.case.engine,
-                   'bag': str(r.bag), 'diverged': r.diverged, 'note': r.note,
-                   **{k: r.metrics.get(k) for k in keys}} for r in study.results],
-        'agreement': study.agreement,
-    }
-
-
-def write_outputs(study: StudyResult, out: Path | str, figures: bool = True) -> list[Path]:
-    """Write ``summary.json``, ``comparison.md`` and (optionally) the figures into ``out``.
-
-    Args:
-        study: The results.
-        out: Folder.
-        figures: Draw the overlay figures.
-
-    Returns:
-        The files written.
-    """
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    figs = write_figures(study, out) if figures else []
-    (out / SUMMARY_FILE).write_text(json.dumps(summary(study), indent=2) + '\n')
-    (out / TABLE_FILE).write_text('# Comparison study\n\n' + report_markdown(study, figs, out))
-    return [out / SUMMARY_FILE, out / TABLE_FILE, *figs]
-
-
-def update_docs(study: StudyResult, doc: Path | str, figure_dir: Path | str, command: str = '') -> list[Path]:
-    """Write the figures to ``figure_dir`` and the generated part into ``doc``.
-
-    The generated part replaces what lies between :data:`DOCS_BEGIN` and :data:`DOCS_END`
-    in ``doc``, so the hand-written discussion around it survives a regeneration; a
-    missing file (or one without the markers) gets a title, the command and the
-    generated part (appended after the existing text).
-
-    Args:
-        study: The results.
-        doc: The Markdown file (docs/comparison.md).
-        figure_dir: Where the figures go (docs/figures); ``compare_*.png``.
-        command: The command that regenerates the file (shown in a new file).
-
-    Returns:
-        The files written.
-    """
-    doc, figure_dir = Path(doc), Path(figure_dir)
-    figs = write_figures(study, figure_dir)
-    block = f'{DOCS_BEGIN}\n{report_markdown(study, figs, doc.parent)}{DOCS_END}'
-    text = doc.read_text() if doc.exists() else ''
-    if DOCS_BEGIN in text and DOCS_END in text:
-        head, rest = text.split(DOCS_BEGIN, 1)
-        tail = rest.split(DOCS_END, 1)[1]
-        text = head + block + tail
-    elif text:
-        text = text.rstrip('\n') + '\n\n' + block + '\n'
-    else:
-        text = ('# Comparison with baselines\n\n' + (f'Regenerate: `{command}`\n\n' if command else '')
-                + block + '\n')
-    doc.parent.mkdir(parents=True, exist_ok=True)
-    doc.write_text(text)
-    return [doc, *figs]
-
-
-def describe(study: StudyResult) -> list[str]:
-    """Console lines: the table and the agreement check."""
-    lines = results_table(study).splitlines()
-    if study.agreement:
-        lines += ['', *agreement_table(study).splitlines()]
-    return lines
-
-
-def agreement_ok(study: StudyResult, tol: float = 1e-9) -> bool:
+def agreement_ok(study: StudyResult, tol: float = AGREEMENT_TOL) -> bool:
     """Whether every offline/lockstep pair agrees sample for sample within ``tol``."""
     return all(a['same_times'] and a['max_abs_du'] is not None and a['max_abs_du'] <= tol
                and a['max_abs_dy'] is not None and a['max_abs_dy'] <= tol for a in study.agreement)
-

@@ -16,14 +16,11 @@ bytes, which rclpy (Fast CDR) leaves uninitialized while we write zeros.
 
 """
 
-from .codec import CDR_LE, MultiArrayCodec, decode_multiarray, encode_clock, encode_multiarray, get_codec, get_store
-from .metadata import (CONFIG_KEY, SIDECAR_FILE, SOURCE_KEY, STATUS_KEY, VERSION_KEY, make_custom_data,
-                       package_version)
-from .reader import BagData, TopicSeries, read_bag, read_with_mcap
-from .writer import BagWriter
+# each module names its public API in its __all__; the package re-exports them (PEP 8's use of import *)
+from . import codec, metadata, reader, writer
+from .codec import *  # noqa: F403
+from .metadata import *  # noqa: F403
+from .reader import *  # noqa: F403
+from .writer import *  # noqa: F403
 
-__all__ = [
-    'CDR_LE', 'CONFIG_KEY', 'SIDECAR_FILE', 'SOURCE_KEY', 'STATUS_KEY', 'VERSION_KEY', 'BagData', 'BagWriter',
-    'MultiArrayCodec', 'TopicSeries', 'decode_multiarray', 'encode_clock', 'encode_multiarray', 'get_codec',
-    'get_store', 'make_custom_data', 'package_version', 'read_bag', 'read_with_mcap',
-]
+__all__ = [*codec.__all__, *metadata.__all__, *reader.__all__, *writer.__all__]

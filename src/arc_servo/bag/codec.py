@@ -27,6 +27,10 @@ if TYPE_CHECKING:
     from numpy.typing import NDArray
     from rosbags.typesys.store import Typestore
 
+__all__ = [
+    'CDR_LE', 'MultiArrayCodec', 'decode_multiarray', 'encode_clock', 'encode_multiarray', 'get_codec', 'get_store',
+]
+
 
 CDR_LE = b'\x00\x01\x00\x00'
 """CDR encapsulation header, little endian."""
@@ -177,18 +181,7 @@ def _cached_codec(labels: tuple[str, ...]) -> MultiArrayCodec:
 
 
 def get_codec(labels: Sequence[str]) -> MultiArrayCodec:
-    """Return the cached codec of a label list.
-
-    Args:
-        labels: Field names.
-
-    Returns:
-        Codec.
-
-    Raises:
-        ContractError: Invalid field name.
-
-    """
+    """Return the codec of a label list: :meth:`MultiArrayCodec.build`'s, built once per list (same errors)."""
     return _cached_codec(tuple(labels))
 
 

@@ -16,6 +16,11 @@ if TYPE_CHECKING:
     from collections.abc import Mapping
     from typing import Any
 
+__all__ = [
+    'CONFIG_KEY', 'SIDECAR_FILE', 'SOURCE_KEY', 'STATUS_KEY', 'VERSION_KEY', 'WALL_TIME_KEY', 'make_custom_data',
+    'package_version',
+]
+
 
 
 CONFIG_KEY = 'arc_servo.config'
@@ -30,15 +35,25 @@ SOURCE_KEY = 'arc_servo.source'
 STATUS_KEY = 'arc_servo.status'
 """custom_data key set by :class:`BagWriter`: ``'complete'`` or ``'aborted: ...'``."""
 
+WALL_TIME_KEY = 'arc_servo.wall_time'
+"""custom_data key of the wall time (s) an offline run took (written by :mod:`arc_servo.sim.result_bag`)."""
+
 SIDECAR_FILE = 'arc_servo_custom_data.json'
 """File in the bag folder with the custom_data and topics, written by :class:`BagWriter` at open.
 
 JSON ``{"custom_data": {key: value}, "topics": {name: msgtype}}``, replaced atomically
 whenever it changes (open, :meth:`BagWriter.set_custom_data`, :meth:`BagWriter.add_topic`,
-close). See :meth:`BagWriter.open` for why it exists; :mod:`arc_servo.repair` reads it.
+close). See :meth:`BagWriter.open` for why it exists; :mod:`arc_servo.bag.repair` reads it.
 """
 
+
 def package_version() -> str:
+    """The installed arc-servo version, stored in every bag's custom_data.
+
+    Returns:
+        The distribution's version; without an installed distribution (a source tree on
+        the path) the package's ``__version__``, else ``'0+unknown'``.
+    """
     try:
         return metadata.version('arc-servo')
     except metadata.PackageNotFoundError:

@@ -11,10 +11,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from rosbags.rosbag2 import Reader, ReaderError
+from rosbags.serde import SerdeError
 
 from ..contract import MSGTYPE
 from ..errors import BagError, ContractError
-from .codec import decode_multiarray, get_codec
+from .codec import decode_multiarray, get_codec, get_store
 from .metadata import CONFIG_KEY
 
 if TYPE_CHECKING:
@@ -22,6 +23,8 @@ if TYPE_CHECKING:
     from typing import Any
 
     from numpy.typing import NDArray
+
+__all__ = ['BagData', 'TopicSeries', 'read_bag', 'read_messages', 'read_with_mcap']
 
 
 # --------------------------------------------------------------------------
@@ -212,6 +215,36 @@ def read_bag(path: Path | str, *, topics: Iterable[str] | None = None) -> BagDat
     return BagData(path, custom, config, series, dict(counts), msgtypes)
 
 
+def read_messages(path: Path | str, topic: str) -> list[tuple[int, Any]]:
+    """Every message of one topic of any type the rosbags typestore knows, decoded.
+
+    For the topics :func:`read_bag` only counts (``/diagnostics``, ``/clock``).
+
+    Args:
+        path: Bag directory.
+        topic: Topic name.
+
+    Returns:
+        (log time ns, message object) in log-time order; empty if the bag has no such topic.
+
+    Raises:
+        BagError: Not a readable bag, or a message that does not decode.
+
+    """
+    store = get_store()
+    out: list[tuple[int, Any]] = []
+    try:
+        with Reader(Path(path)) as reader:
+            conns = [c for c in reader.connections if c.topic == topic]
+            if conns:
+                for conn, stamp, raw in reader.messages(connections=conns):
+                    out.append((stamp, store.deserialize_cdr(raw, conn.msgtype)))
+    except (ReaderError, OSError, KeyError, ValueError, SerdeError, struct.error) as exc:
+        msg = f'Cannot read {topic} of bag {path}: {exc}'
+        raise BagError(msg) from exc
+    return out
+
+
 def read_with_mcap(path: Path | str, *, allow_truncated: bool = False) -> dict[str, int]:
     """Decode every message with the ``mcap`` library and count per topic.
 
@@ -229,9 +262,9 @@ def read_with_mcap(path: Path | str, *, allow_truncated: bool = False) -> dict[s
         BagError: No .mcap file, or a message cannot be read or decoded.
 
     """
-    from mcap.exceptions import EndOfFile, McapError  # noqa: PLC0415
-    from mcap.reader import NonSeekingReader, make_reader  # noqa: PLC0415
-    from mcap_ros2.decoder import DecoderFactory  # noqa: PLC0415
+    from mcap.exceptions import EndOfFile, McapError  # noqa: PLC0415 - lazy: mcap only for this cross-check reader
+    from mcap.reader import NonSeekingReader, make_reader  # noqa: PLC0415 - lazy: mcap only for this cross-check reader
+    from mcap_ros2.decoder import DecoderFactory  # noqa: PLC0415 - lazy: mcap only for this cross-check reader
 
     path = Path(path)
     files = sorted(path.glob('*.mcap')) if path.is_dir() else [path]

@@ -39,10 +39,10 @@ import yaml
 from rosbags.rosbag2 import Reader, ReaderError
 from rosbags.rosbag2.metadata import parse_qos
 
+from ..errors import BagError
 from .codec import get_store
 from .metadata import SIDECAR_FILE, STATUS_KEY
 from .writer import BagWriter
-from ..errors import BagError
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -272,8 +272,8 @@ def _stream_records(raw: io.RawIOBase | BinaryIO, *, skip_magic: bool) -> Iterat
     Raises:
         BagError: A record cannot be parsed although it is complete.
     """
-    from mcap.exceptions import EndOfFile, McapError  # noqa: PLC0415
-    from mcap.stream_reader import StreamReader  # noqa: PLC0415
+    from mcap.exceptions import EndOfFile, McapError  # noqa: PLC0415 - lazy: mcap only to scan a file record by record
+    from mcap.stream_reader import StreamReader  # noqa: PLC0415 - lazy: mcap only to scan a file record by record
 
     reader = StreamReader(raw, skip_magic=skip_magic)  # type: ignore[arg-type]
     try:
@@ -342,7 +342,7 @@ def _scan_file(file: Path, index: int, rec: _Recovered, writer: BagWriter | None
     Raises:
         BagError: Not an MCAP file.
     """
-    from mcap.records import Channel, Message, Metadata, Schema  # noqa: PLC0415
+    from mcap.records import Channel, Message, Metadata, Schema  # noqa: PLC0415 - lazy: mcap only to scan a file record by record
 
     size = file.stat().st_size
     rec.file_bytes += size
@@ -611,7 +611,8 @@ def repair_bag(path: Path | str, *, out: Path | str | None = None) -> RepairRepo
                             {k: v.count for k, v in info.topics.items()}, info.start_ns, info.end_ns,
                             info.file_bytes, 0)
     if not info.topics:
-        msg = f'{path}: nothing to recover (no topic in the MCAP file and no {SIDECAR_FILE}): {"; ".join(info.problems)}'
+        msg = (f'{path}: nothing to recover (no topic in the MCAP file and no {SIDECAR_FILE}): '
+               f'{"; ".join(info.problems)}')
         raise BagError(msg)
     if out is not None:
         target = Path(out)

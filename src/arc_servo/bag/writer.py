@@ -25,6 +25,8 @@ if TYPE_CHECKING:
     from numpy.typing import NDArray
     from rosbags.interfaces import Connection, Qos
 
+__all__ = ['BagWriter']
+
 
 # --------------------------------------------------------------------------
 # Writer
@@ -324,7 +326,7 @@ class BagWriter:
         footer or ``metadata.yaml`` though (the custom_data is in
         :data:`SIDECAR_FILE`), so it must be read linearly, e.g. with
         ``read_with_mcap(path, allow_truncated=True)``, or be repaired with
-        ``arc-servo bag repair`` (:func:`arc_servo.repair.repair_bag`). Without
+        ``arc-servo bag repair`` (:func:`arc_servo.bag.repair.repair_bag`). Without
         ``flush()``, a SIGKILL loses up to the last ~1 MiB of messages. ``fsync=True`` also survives an OS
         crash or power loss. Each flush adds a chunk (~100 bytes overhead on
         disk and of index in memory), so flush periodically (e.g. every

@@ -1,9 +1,11 @@
 """The ``arc-servo`` command line.
 
 Subcommands are registered in :data:`SUBCOMMANDS` (name → :class:`Subcommand`); adding one
-(``run``, ``analyze``, ``bag`` …) means writing an ``add_arguments`` and a ``run`` function
-and one entry there, nothing else. Every handler returns an exit code; a library error
-(:class:`~arc_servo.errors.ArcServoError`) is printed as one line on stderr and gives 2.
+(``run``, ``analyze``, ``bag`` …) means writing an ``add_arguments`` and a ``run`` function,
+one entry in its module's ``COMMANDS`` and its name in the list there, nothing else. Every
+handler returns an exit code, or raises :class:`CommandError` (printed as ``arc-servo COMMAND:
+message``, its code returned); a library error (:class:`~arc_servo.errors.ArcServoError`) is
+printed as one line on stderr and gives 2.
 
 Examples::
 
@@ -20,25 +22,16 @@ import sys
 from typing import Sequence
 
 from ..errors import ArcServoError
-from . import bags, device, graph, offline, scenarios, study
-from .common import PROG, Subcommand
+from . import bags, device, graph, introspect, offline, scenarios, study
+from .common import PROG, CommandError, Subcommand
 
-__all__ = ['SUBCOMMANDS', 'Subcommand', 'build_parser', 'main']
+__all__ = ['SUBCOMMANDS', 'CommandError', 'Subcommand', 'build_parser', 'main']
 
-SUBCOMMANDS: dict[str, Subcommand] = {
-    'simulate': offline.COMMANDS['simulate'],
-    'run': graph.COMMANDS['run'],
-    'analyze': bags.COMMANDS['analyze'],
-    'replay': graph.COMMANDS['replay'],
-    'bag': bags.COMMANDS['bag'],
-    'params': graph.COMMANDS['params'],
-    'start': graph.COMMANDS['start'],
-    'device': device.COMMANDS['device'],
-    'scenarios': scenarios.COMMANDS['scenarios'],
-    'scenario': scenarios.COMMANDS['scenario'],
-    'montecarlo': offline.COMMANDS['montecarlo'],
-    'compare': study.COMMANDS['compare'],
-}
+_MODULE_COMMANDS = {**offline.COMMANDS, **graph.COMMANDS, **bags.COMMANDS, **device.COMMANDS,
+                    **scenarios.COMMANDS, **study.COMMANDS, **introspect.COMMANDS}
+SUBCOMMANDS: dict[str, Subcommand] = {name: _MODULE_COMMANDS[name] for name in (   # in the order of --help
+    'simulate', 'run', 'analyze', 'replay', 'bag', 'params', 'start', 'device', 'scenarios', 'scenario',
+    'montecarlo', 'compare', 'topic', 'node', 'param', 'lifecycle')}
 """Extension point: subcommand name → definition (``run``, ``analyze``, ``bag`` go here)."""
 
 
@@ -61,7 +54,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         argv: Arguments without the program name (default: ``sys.argv[1:]``).
 
     Returns:
-        Exit code: 0 success, 2 usage or library error.
+        Exit code: 0 success, 2 usage or library error, or the handler's (a
+        :class:`CommandError`'s) code.
     """
     parser = build_parser()
     try:
@@ -73,6 +67,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:      # Ctrl-C: the launcher has stopped its nodes on the way out
         print(f'{PROG}: interrupted', file=sys.stderr)
         return 130
+    except CommandError as exc:
+        print(f'{PROG} {args.command}: {exc.message}', file=sys.stderr)
+        return exc.code
     except ArcServoError as exc:
         msg = ' '.join(str(exc).split())
         print(f'{PROG}: error: {msg}', file=sys.stderr)

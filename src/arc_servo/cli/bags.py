@@ -1,4 +1,8 @@
-"""``arc-servo analyze`` and ``arc-servo bag info|repair``: bags after the run."""
+"""``arc-servo analyze`` and ``arc-servo bag info|repair``: bags after the run.
+
+``analyze`` with several bags adds the side-by-side comparison of
+:mod:`arc_servo.analysis.sidebyside`.
+"""
 
 from __future__ import annotations
 
@@ -6,12 +10,14 @@ import argparse
 import json
 from pathlib import Path
 
+from ..contract import TOPIC_PLANT_TIMING, TOPIC_STATE
 from ..errors import BagError, ContractError, ScenarioError
 from .common import METRICS_FILE, Subcommand, loop_lines, summary_lines
 
 
 def _add_analyze(p: argparse.ArgumentParser) -> None:
-    p.add_argument('bags', nargs='+', type=Path, metavar='BAG', help='rosbag2 folders (offline, graph or hardware runs)')
+    p.add_argument('bags', nargs='+', type=Path, metavar='BAG',
+                   help='rosbag2 folders (offline, graph or hardware runs)')
     p.add_argument('--out', type=Path, default=None, metavar='DIR',
                    help='where to write (default: each bag\'s own folder; the comparison of several '
                         'bags goes to DIR, default ./comparison)')
@@ -21,30 +27,33 @@ def _add_analyze(p: argparse.ArgumentParser) -> None:
 
 def run_analyze(args: argparse.Namespace) -> int:
     """``arc-servo analyze BAG [BAG…]``: metrics.json and figures from bags alone, and a comparison."""
-    from ..analysis.loopstats import loop_stats  # noqa: PLC0415
-    from ..analysis.metrics import compute_metrics, series_from_bag  # noqa: PLC0415
-    from ..analysis.sidebyside import Run, metrics_table, write_comparison  # noqa: PLC0415
-    from ..bag import SOURCE_KEY, read_bag  # noqa: PLC0415
-    from ..contract import TOPIC_PLANT_TIMING  # noqa: PLC0415
+    from ..analysis.health_report import diagnostics_lines, diagnostics_summary  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..analysis.loopstats import loop_stats  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..analysis.metrics import compute_metrics, series_from_bag  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..analysis.sidebyside import COMPARISON_FILE, Run, metrics_table, write_comparison  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..bag import SOURCE_KEY, read_bag  # noqa: PLC0415 - lazy: only this subcommand needs it
 
     labels = args.labels or [b.name for b in args.bags]
     if len(labels) != len(args.bags):
         raise ScenarioError('--labels', f'{len(labels)} labels for {len(args.bags)} bags')
     runs = []
-    for bag_path, label in zip(args.bags, labels):
+    for bag_path, label in zip(args.bags, labels, strict=True):
         data = read_bag(bag_path)
         series = series_from_bag(data)
         metrics = compute_metrics(series)
         if TOPIC_PLANT_TIMING in data.topics and len(data.topics[TOPIC_PLANT_TIMING]) > 1:
             metrics['loop'] = loop_stats(data, float(series.config['controller']['period']))
+        diagnostics = diagnostics_summary(bag_path)     # None: an offline bag, or one from before /diagnostics
+        if diagnostics is not None:
+            metrics['diagnostics'] = diagnostics
         outdir = bag_path if args.out is None else (args.out / label if len(args.bags) > 1 else args.out)
         outdir.mkdir(parents=True, exist_ok=True)
         (outdir / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + '\n')
         figs = []
         if not args.no_figures:
-            from ..analysis.figures import plot_series  # noqa: PLC0415
+            from ..analysis.figures import plot_series  # noqa: PLC0415 - lazy: matplotlib only for figures
 
-            figs = plot_series(series, outdir)
+            figs = plot_series(series, outdir, metrics=metrics)
         print(f'{label}: {bag_path} ({data.custom_data.get(SOURCE_KEY, "unknown source")}, '
               f'{"with" if series.has_truth else "no"} plant truth) -> {outdir / METRICS_FILE}'
               + (f', {len(figs)} figures' if figs else ''))
@@ -53,15 +62,13 @@ def run_analyze(args: argparse.Namespace) -> int:
         if 'loop' in metrics:
             for line in loop_lines(metrics['loop']):
                 print(line)
+        for line in diagnostics_lines(diagnostics):
+            print(line)
         runs.append(Run(label, series, metrics, data.custom_data.get(SOURCE_KEY, '')))
     if len(runs) > 1:
         outdir = args.out or Path('comparison')
-        if args.no_figures:
-            outdir.mkdir(parents=True, exist_ok=True)
-            (outdir / 'comparison.md').write_text('# Comparison\n\n' + metrics_table(runs))
-        else:
-            write_comparison(runs, outdir)
-        print(f'comparison of {len(runs)} runs -> {outdir / "comparison.md"}')
+        write_comparison(runs, outdir, figures=not args.no_figures)
+        print(f'comparison of {len(runs)} runs -> {outdir / COMPARISON_FILE}')
         print(metrics_table(runs), end='')
     return 0
 
@@ -93,9 +100,8 @@ def run_bag(args: argparse.Namespace) -> int:
     Raises:
         BagError: No bag folder, no MCAP file, nothing recoverable, ``--out`` exists.
     """
-    from ..bag import read_bag  # noqa: PLC0415
-    from ..bag.repair import TopicInfo, bag_info, repair_bag  # noqa: PLC0415
-    from ..contract import TOPIC_STATE  # noqa: PLC0415
+    from ..bag import read_bag  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..bag.repair import TopicInfo, bag_info, repair_bag  # noqa: PLC0415 - lazy: only this subcommand needs it
 
     if args.action == 'info':
         info = bag_info(args.bag)

@@ -14,6 +14,10 @@ PROG = 'arc-servo'
 BAG_DIR = 'bag'
 """Name of the rosbag2 directory inside ``--out``."""
 METRICS_FILE = 'metrics.json'
+EXIT_DIVERGED = 3
+"""Exit code of a run whose closed loop diverged (its record up to the blow-up is written)."""
+EXIT_ENVELOPE_VIOLATED = 4
+"""Exit code of ``simulate`` when the run completed but |s| left the controller's Theorem-1 envelope."""
 
 
 @dataclass(frozen=True)
@@ -29,6 +33,23 @@ class Subcommand:
     help: str
     add_arguments: Callable[[argparse.ArgumentParser], None]
     run: Callable[[argparse.Namespace], int]
+
+
+class CommandError(Exception):
+    """A subcommand ends with an exit code and a message.
+
+    :func:`arc_servo.cli.main` prints it on stderr as ``arc-servo COMMAND: message`` and
+    returns the code; a handler raises it from a helper instead of printing and returning.
+
+    Attributes:
+        code: Exit code (2: nothing was done, e.g. ROS is not available; 1: it failed).
+        message: What went wrong, without the program and subcommand name.
+    """
+
+    def __init__(self, code: int, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
 
 
 # --------------------------------------------------------------------------
@@ -83,6 +104,7 @@ def parse_set(items: Sequence[str]) -> dict[str, Any]:
 
 
 def merge(base: Any, upd: Any) -> Any:
+    """``upd`` merged into ``base`` at every depth (mappings merge, anything else replaces)."""
     if isinstance(base, dict) and isinstance(upd, Mapping):
         out = dict(base)
         for k, v in upd.items():
@@ -122,33 +144,44 @@ def apply_overrides(scenario: Any, overrides: Mapping[str, Any]) -> Any:
 
 
 def fmt(v: Any, spec: str = '.4g') -> str:
+    """``v`` formatted with ``spec``, or ``n/a`` for None."""
     return 'n/a' if v is None else format(v, spec)
 
 
 def summary_lines(m: Mapping[str, Any]) -> list[str]:
-    """Short human-readable summary of a metrics dict (:func:`arc_servo.metrics.compute_metrics`)."""
+    """Short human-readable summary of a metrics dict (:func:`arc_servo.analysis.metrics.compute_metrics`).
+
+    A run that diverged, saturated or left its Theorem-1 envelope ends with one ``WARNING:``
+    line each (:func:`~arc_servo.analysis.metrics.outcome_notes`), and the envelope line is
+    flagged ``ENVELOPE VIOLATED``.
+    """
+    from ..analysis.metrics import outcome_notes  # noqa: PLC0415 - lazy: keeps numpy off the CLI's start-up
+
     w = m['window']
     lines = [f"window {w['rule']}: {m['samples_window']} of {m['samples']} samples"
-             + ('' if m['samples_window'] else ' (empty: duration <= run.transient)')]
+             + ('' if m['samples_window'] else ' (empty: the run diverged before it)' if m.get('diverged')
+                else ' (empty: duration <= run.transient)')]
     lines.append(f"  max|e| {fmt(m['e_max_abs'])}   rms e {fmt(m['e_rms'])}   "
                  f"max|s| {fmt(m['s_max_abs_window'])}")
     lines.append(f"  max|u| {fmt(m['u_max_abs'])} (window {fmt(m['u_max_abs_window'])})   "
                  f"chatter rms du {fmt(m['du_rms_window'])}")
     lines.append(f"  |s| <= envelope: {fmt(m['envelope_frac_inside'], '.3f')} "
                  f"(window {fmt(m['envelope_frac_inside_window'], '.3f')});   "
-                 f"<= (19) with eps={m['paper19_epsilon']:g}: {fmt(m['paper19_frac_inside'], '.3f')}")
+                 f"<= (19) with eps={m['paper19_epsilon']:g}: {fmt(m['paper19_frac_inside'], '.3f')}"
+                 + ('   ENVELOPE VIOLATED' if m.get('envelope_violated') else ''))
+    each = m.get('theta_at_bound_fractions')
+    lines.append(f"  theta_hat at a bound of Omega: {fmt(m.get('theta_at_bound_fraction'), '.3f')}"
+                 + ('' if not each else ' (per estimate ' + ', '.join(f'{v:.3f}' for v in each) + ')'))
     lines.append(f"  in backlash gap: {fmt(m['gap_fraction'], '.3f')}   "
                  f"wall {fmt(m['wall_time'], '.3f')} s   real-time factor {fmt(m['real_time_factor'], '.1f')}")
-    if m.get('u_limited_fraction'):
-        lines.append(f"  WARNING: {m['u_limited_fraction']:.3f} of the commands exceeded the actuator limit "
-                     '(safety.u_limit) and were clamped')
+    lines.extend(f'  WARNING: {note}' for note in outcome_notes(m))
     return lines
 
 
 
 
 def domain_id(text: str) -> int:
-    """argparse type of ``--domain-id``: 0–101 (the range Fast DDS supports on Linux)."""
+    """Argparse type of ``--domain-id``: 0–101 (the range Fast DDS supports on Linux)."""
     try:
         v = int(text)
     except ValueError:
@@ -177,12 +210,15 @@ def parse_node_params(items: Sequence[str]) -> dict[str, dict[str, Any]]:
 
 
 def loop_lines(loop: dict[str, Any]) -> list[str]:
-    """Human-readable lines of :func:`~arc_servo.loopstats.loop_stats`."""
+    """Human-readable lines of :func:`~arc_servo.analysis.loopstats.loop_stats`."""
     lines = ['  rates (Hz): ' + ', '.join(f'{k.rsplit("/", 1)[-1]} {v:.1f}' for k, v in loop['rates'].items()
                                       if v is not None)]
     if 'on_time_fraction' in loop:
         lat = loop['latency']
-        ms = (lambda v: f'{v * 1e3:.3f} ms' if v is not None else 'n/a')
+
+        def ms(v: float | None) -> str:
+            return f'{v * 1e3:.3f} ms' if v is not None else 'n/a'
+
         lines.append(f'  on time: {loop["on_time_fraction"]:.4f} of cycles; late commands {loop["late_commands"]}, '
                      f'missed cycles {loop["missed_cycles"]}, invalid commands {loop["invalid_commands"]}')
         lines.append(f'  state->command latency: median {ms(lat["median"])}, p99 {ms(lat["p99"])}, '

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import signal
 
+from ..hardware.device import DEFAULT_LINK, DeviceConfig, VirtualServo
 from .common import PROG, Subcommand, apply_overrides, parse_set
 
 
 def _add_device(p: argparse.ArgumentParser) -> None:
-    from ..hardware.device import DEFAULT_LINK  # noqa: PLC0415
-
     p.add_argument('--scenario', default='paper', metavar='NAME|PATH', help='built-in name or YAML file')
     p.add_argument('--link', default=DEFAULT_LINK, metavar='PATH',
                    help=f'symlink to the pseudo-terminal, the "serial port" (default {DEFAULT_LINK})')
@@ -26,6 +26,11 @@ def _add_device(p: argparse.ArgumentParser) -> None:
                    help='override a scenario entry, e.g. plant.backlash.m=1.0 (repeatable)')
 
 
+def _given_or(value: float | None, default: float) -> float:
+    """An option's value, or the scenario's when the option was not given."""
+    return default if value is None else value
+
+
 def run_device(args: argparse.Namespace) -> int:
     """``arc-servo device``: the simulated plant as a serial servo drive behind a pseudo-terminal.
 
@@ -38,16 +43,12 @@ def run_device(args: argparse.Namespace) -> int:
     Raises:
         ArcServoError: Invalid scenario, override or option; no pseudo-terminal or link.
     """
-    import signal  # noqa: PLC0415
-
-    from ..hardware.device import DeviceConfig, VirtualServo  # noqa: PLC0415
-    from ..scenario import load_scenario  # noqa: PLC0415
+    from ..scenario import load_scenario  # noqa: PLC0415 - lazy: only this subcommand needs it
 
     scenario = apply_overrides(load_scenario(args.scenario), parse_set(args.overrides))
     sf = scenario.safety
-    pick = (lambda v, default: default if v is None else v)  # noqa: E731
-    config = DeviceConfig(link=args.link, u_limit=pick(args.u_limit, sf.u_limit),
-                          watchdog=pick(args.watchdog, sf.watchdog), safe_u=pick(args.safe_u, sf.safe_u),
+    config = DeviceConfig(link=args.link, u_limit=_given_or(args.u_limit, sf.u_limit),
+                          watchdog=_given_or(args.watchdog, sf.watchdog), safe_u=_given_or(args.safe_u, sf.safe_u),
                           duration=args.duration)
     servo = VirtualServo(scenario, config)
     old = {sig: signal.signal(sig, lambda *_: servo.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}

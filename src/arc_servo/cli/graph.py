@@ -7,15 +7,23 @@ CLI works without ROS); it also hands the lockstep engine to ``arc-servo compare
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import sys
+import time
+from contextlib import contextmanager
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING, Iterator
 
+from ..contract import TOPIC_STATE
 from ..errors import ArcServoError
+from ..shm import clean_shm
 from .common import (
     METRICS_FILE,
     PROG,
+    CommandError,
     Subcommand,
     apply_overrides,
     domain_id,
@@ -26,6 +34,90 @@ from .common import (
     summary_lines,
 )
 
+if TYPE_CHECKING:
+    from ..analysis.study import LockstepRunner
+    from ..scenario import Scenario
+
+ROS_HINT = 'source scripts/env.sh'
+"""How to make the ROS workspace available (the end of the message when it is not)."""
+
+
+def ros_module(name: str, hint: str = ROS_HINT) -> ModuleType:
+    """Import a module of the ROS package, or end the subcommand with exit code 2.
+
+    Args:
+        name: Module (``arc_servo_ros.launcher``).
+        hint: What to do about it, ending the error message.
+
+    Returns:
+        The module.
+
+    Raises:
+        CommandError: Code 2: the colcon overlay is not sourced (or not built).
+    """
+    try:
+        return importlib.import_module(name)
+    except ImportError as exc:
+        raise CommandError(2, f'the ROS workspace is not available ({exc}); {hint}') from None
+
+
+@contextmanager
+def launcher_errors() -> Iterator[None]:
+    """Around a graph run or replay: its errors as exit codes, and no shared memory left behind.
+
+    Raises:
+        CommandError: Code 2 for a :class:`~arc_servo_ros.launcher.UsageError` (nothing was
+            started), 1 for a :class:`~arc_servo_ros.launcher.LaunchError` (a node died, or
+            the run did not finish).
+    """
+    launcher = ros_module('arc_servo_ros.launcher')
+    try:
+        yield
+    except launcher.UsageError as exc:
+        raise CommandError(2, str(exc)) from None
+    except launcher.LaunchError as exc:
+        raise CommandError(1, str(exc)) from None
+    finally:
+        clean_shm()
+
+
+def _add_live(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--live', nargs='?', const='', default=None, metavar='[HOST:]PORT',
+                   help='serve the loop\'s signals to Foxglove on a WebSocket, ws://HOST:PORT (default '
+                        '127.0.0.1:8765: this machine only, unless you name a host); a process of its own, '
+                        'see "Watching a run live" in the README')
+    p.add_argument('--live-rate', type=float, default=None, metavar='HZ',
+                   help='with --live: messages per second and channel (default 50; 0: every sample)')
+
+
+_ROS2_CONTROL_OPTIONS: dict[str, tuple[type, str, str]] = {
+    'joint': (str, 'NAME', 'the joint to drive, as named in the JointState messages (required)'),
+    'state_topic': (str, 'TOPIC', 'sensor_msgs/JointState topic of the robot (default /joint_states)'),
+    'command_topic': (str, 'TOPIC', 'Float64MultiArray command topic of its forward command controller '
+                      '(default /effort_controller/commands)'),
+    'joints_in_command': (int, 'N', 'values in one command: the joints of that controller (default 1)'),
+    'joint_index': (int, 'I', 'the joint\'s slot in the command, 0-based (default 0; the other slots are sent as 0)'),
+}
+"""``Ros2ControlSetup`` field → type, metavar, help of its option (``--state-topic`` …; not given: the setup's)."""
+
+
+def _add_ros2_control(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group('--plant ros2_control (README "Running against ros2_control hardware"; '
+                             'defaults: Ros2ControlSetup of arc_servo_ros.ros2_control_io)')
+    for name, (kind, metavar, text) in _ROS2_CONTROL_OPTIONS.items():
+        g.add_argument('--' + name.replace('_', '-'), type=kind, default=None, metavar=metavar, help=text)
+    g.add_argument('--sim', action='store_true',
+                   help='plant_sim plays the robot (JointState out, command array in); without it the robot\'s '
+                        'ros2_control must run on this machine, on --domain-id')
+
+
+def _ros2_control(args: argparse.Namespace) -> object | None:
+    """The ``Ros2ControlSetup`` of the options (None: no option given and another plant)."""
+    given = {k: getattr(args, k) for k in _ROS2_CONTROL_OPTIONS if getattr(args, k) is not None}
+    if args.plant != 'ros2_control' and not given and not args.sim:
+        return None
+    return ros_module('arc_servo_ros.ros2_control_io').Ros2ControlSetup(**given, simulated=args.sim)
+
 
 def _add_run(p: argparse.ArgumentParser) -> None:
     p.add_argument('--mode', choices=('realtime', 'lockstep'), default='realtime',
@@ -34,10 +126,12 @@ def _add_run(p: argparse.ArgumentParser) -> None:
     p.add_argument('--duration', type=float, default=None, metavar='S', help='seconds (default: the scenario)')
     p.add_argument('--bag', type=Path, default=None, metavar='DIR',
                    help='bag folder to create (default: bags/<scenario>_<mode>_<time>)')
-    p.add_argument('--plant', choices=('sim', 'driver'), default='sim',
-                   help='plant-side node: sim (plant_sim) or driver (servo_driver: a serial drive on --port, '
-                        'e.g. the virtual drive of `arc-servo device`; realtime only)')
+    p.add_argument('--plant', choices=('sim', 'driver', 'ros2_control'), default='sim',
+                   help='plant-side node: sim (plant_sim), driver (servo_driver: a serial drive on --port, '
+                        'e.g. the virtual drive of `arc-servo device`; realtime only) or ros2_control '
+                        '(ros2_control_bridge: one --joint of a ros2_control robot; realtime only)')
     p.add_argument('--port', default=None, metavar='DEV', help='serial device of the drive (--plant driver)')
+    _add_ros2_control(p)
     p.add_argument('--respawn', action='append', default=[], metavar='NODE',
                    help='restart this node if it dies during the run (repeatable), as launch_ros respawn')
     p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
@@ -52,47 +146,35 @@ def _add_run(p: argparse.ArgumentParser) -> None:
     p.add_argument('--stall-timeout', type=float, default=None, metavar='S',
                    help='lockstep only: end the run as stalled after S wall seconds without progress '
                         '(default: LOCKSTEP_STALL of arc_servo_ros.launcher, 30 s)')
+    p.add_argument('--compose', action='store_true',
+                   help='plant_sim, arc_controller and trajectory as nodes of one process on one executor, '
+                        'as a component container runs them (the recorder stays separate)')
     p.add_argument('--no-figures', action='store_true', help='skip the figures')
     p.add_argument('--quiet', action='store_true', help='no progress output')
+    _add_live(p)
 
 
 def run_graph(args: argparse.Namespace) -> int:
     """``arc-servo run``: the node graph as separate processes, recorded to an MCAP bag."""
-    import time as _time  # noqa: PLC0415
+    from ..analysis.loopstats import loop_stats  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..analysis.metrics import metrics_from_bag  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..bag import read_bag  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..scenario import load_scenario  # noqa: PLC0415 - lazy: only this subcommand needs it
 
-    from ..analysis.loopstats import loop_stats  # noqa: PLC0415
-    from ..analysis.metrics import metrics_from_bag  # noqa: PLC0415
-    from ..bag import read_bag  # noqa: PLC0415
-    from ..scenario import load_scenario  # noqa: PLC0415
-    from ..shm import clean_shm  # noqa: PLC0415
-
-    try:
-        from arc_servo_ros.launcher import LaunchError, UsageError, launch  # noqa: PLC0415
-    except ImportError as exc:
-        print(f'{PROG} run: the ROS workspace is not available ({exc}); '
-              'run `source scripts/env.sh` (after scripts/setup.sh) first', file=sys.stderr)
-        return 2
+    launcher = ros_module('arc_servo_ros.launcher', f'run `{ROS_HINT}` (after scripts/setup.sh) first')
     overrides = parse_set(args.overrides)
     if args.duration is not None:
         overrides = merge(overrides, {'run': {'duration': args.duration}})
     scenario = apply_overrides(load_scenario(args.scenario), overrides)
     duration = scenario.run.duration
-    bag = args.bag or Path('bags') / f'{scenario.name}_{args.mode}_{_time.strftime("%Y%m%d-%H%M%S")}'
-    try:
-        result = launch(scenario, mode=args.mode, duration=duration, bag=bag, plant=args.plant,
-                        progress=not args.quiet, rt_priority=args.rt_priority,
-                        node_params=parse_node_params(args.node_params), port=args.port,
-                        respawn=args.respawn, domain=args.domain_id, stall_timeout=args.stall_timeout)
-    except UsageError as exc:          # nothing started
-        print(f'{PROG} run: {exc}', file=sys.stderr)
-        return 2
-    except LaunchError as exc:         # a node died, or the run did not finish
-        print(f'{PROG} run: {exc}', file=sys.stderr)
-        return 1
-    finally:
-        clean_shm()
-    from ..contract import TOPIC_STATE  # noqa: PLC0415
-
+    bag = args.bag or Path('bags') / f'{scenario.name}_{args.mode}_{time.strftime("%Y%m%d-%H%M%S")}'
+    with launcher_errors():
+        result = launcher.launch(scenario, mode=args.mode, duration=duration, bag=bag, plant=args.plant,
+                                 progress=not args.quiet, rt_priority=args.rt_priority,
+                                 node_params=parse_node_params(args.node_params), port=args.port,
+                                 respawn=args.respawn, domain=args.domain_id, stall_timeout=args.stall_timeout,
+                        compose=args.compose, live=args.live, live_rate=args.live_rate,
+                                 ros2_control=_ros2_control(args))
     try:
         data = read_bag(result.bag)
         metrics = metrics_from_bag(data) if len(data.topics.get(TOPIC_STATE, ())) else None
@@ -101,7 +183,8 @@ def run_graph(args: argparse.Namespace) -> int:
         return 1
     if metrics is None:
         print(f'{PROG} run: no /servo/state was recorded: the plant side ({args.plant}) never produced a '
-              f'state{" (is the drive on " + str(args.port) + "?)" if args.plant == "driver" else ""}; '
+              f'state{" (is the drive on " + str(args.port) + "?)" if args.plant == "driver" else ""}'
+              f'{" (does the robot publish JointState of --joint?)" if args.plant == "ros2_control" else ""}; '
               f'see {result.bag / "logs"}', file=sys.stderr)
         return 1
     metrics['wall_time'] = result.wall_time
@@ -111,16 +194,19 @@ def run_graph(args: argparse.Namespace) -> int:
     lost = data.custom_data.get('arc_servo.recorder_lost')
     metrics['recorder_lost'] = None if lost is None else int(lost)
     metrics['restarts'] = result.restarts
+    from ..analysis.health_report import diagnostics_lines, diagnostics_summary  # noqa: PLC0415 - lazy: as the other analysis imports
+
+    metrics['diagnostics'] = diagnostics_summary(result.bag)
     (result.bag / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + '\n')
     figs = []
     if not args.no_figures:
-        from ..analysis.figures import write_figures  # noqa: PLC0415
+        from ..analysis.figures import write_figures  # noqa: PLC0415 - lazy: matplotlib only for figures
 
         figs = write_figures(data, result.bag)
     print(f'{scenario.name}: node graph, {args.mode}, {duration:g} s in {result.wall_time:.1f} s wall -> {result.bag}')
     for line in summary_lines(metrics):
         print(line)
-    for line in loop_lines(metrics['loop']):
+    for line in loop_lines(metrics['loop']) + diagnostics_lines(metrics['diagnostics']):
         print(line)
     for name, count in result.restarts.items():
         print(f'  WARNING: {name} died and was respawned {count} time(s)')
@@ -138,21 +224,18 @@ def _add_params(p: argparse.ArgumentParser) -> None:
     p.add_argument('--duration', type=float, default=None, metavar='S')
     p.add_argument('--bag', type=Path, default=Path('bags/manual'), metavar='DIR', help='bag folder for the recorder')
     p.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE')
-    p.add_argument('--plant', choices=('sim', 'driver'), default='sim',
-                   help='plant-side node: plant_sim, or servo_driver (with --port)')
+    p.add_argument('--plant', choices=('sim', 'driver', 'ros2_control'), default='sim',
+                   help='plant-side node: plant_sim, servo_driver (with --port) or ros2_control_bridge (with --joint)')
     p.add_argument('--port', default=None, metavar='DEV', help='serial device of the drive (--plant driver)')
+    _add_ros2_control(p)
     p.add_argument('--out', type=Path, required=True, metavar='FILE', help='params file to write')
 
 
 def run_params(args: argparse.Namespace) -> int:
     """``arc-servo params``: write the ``--params-file`` of every node for a scenario."""
-    from ..scenario import load_scenario  # noqa: PLC0415
+    from ..scenario import load_scenario  # noqa: PLC0415 - lazy: only this subcommand needs it
 
-    try:
-        from arc_servo_ros.launcher import node_parameters, write_params_file  # noqa: PLC0415
-    except ImportError as exc:
-        print(f'{PROG} params: the ROS workspace is not available ({exc}); source scripts/env.sh', file=sys.stderr)
-        return 2
+    params_file = ros_module('arc_servo_ros.params_file')
     overrides = parse_set(args.overrides)
     if args.duration is not None:
         overrides = merge(overrides, {'run': {'duration': args.duration}})
@@ -160,8 +243,17 @@ def run_params(args: argparse.Namespace) -> int:
     if args.plant == 'driver' and not args.port:
         print(f'{PROG} params: --plant driver needs --port (the drive\'s serial device)', file=sys.stderr)
         return 2
-    params = node_parameters(sc, args.mode, sc.run.duration, args.bag, 'manual', plant=args.plant, port=args.port)
-    write_params_file(params, args.out)
+    hw = _ros2_control(args)
+    if hw is not None:
+        launcher = ros_module('arc_servo_ros.launcher')
+        try:
+            hw = launcher.ros2_control_usage(args.plant, hw, args.mode, None, need_domain=False)
+        except launcher.UsageError as exc:
+            print(f'{PROG} params: {exc}', file=sys.stderr)
+            return 2
+    params = params_file.node_parameters(sc, args.mode, sc.run.duration, args.bag, 'manual', plant=args.plant,
+                                         port=args.port, ros2_control=hw)
+    params_file.write_params_file(params, args.out)
     print(f'wrote {args.out} (nodes: {", ".join(params)})')
     return 0
 
@@ -181,16 +273,12 @@ def _add_start(p: argparse.ArgumentParser) -> None:
 
 def run_start(args: argparse.Namespace) -> int:
     """``arc-servo start``: publish the latched start stamp (t = 0) for nodes started by hand."""
-    try:
-        from arc_servo_ros.launcher import publish_start  # noqa: PLC0415
-    except ImportError as exc:
-        print(f'{PROG} start: the ROS workspace is not available ({exc}); source scripts/env.sh', file=sys.stderr)
-        return 2
+    monitor = ros_module('arc_servo_ros.monitor')
     if args.expect < 0 or not args.timeout > 0 or not args.delay >= 0 or not args.wait >= 0:   # NaN too
         print(f'{PROG} start: --expect, --delay and --wait must be >= 0, --timeout > 0', file=sys.stderr)
         return 2
     domain = os.environ.get('ROS_DOMAIN_ID', '0')
-    published, n = publish_start(args.delay, args.wait, args.expect, args.timeout)
+    published, n = monitor.publish_start(args.delay, args.wait, args.expect, args.timeout)
     if not published or n == 0:
         what = (f'only {n} of {args.expect} node(s) listened within {args.timeout:g} s: nothing published'
                 if not published else 'no node got it')
@@ -222,29 +310,17 @@ def _add_replay(p: argparse.ArgumentParser) -> None:
                    help='ROS_DOMAIN_ID to play on (default: a fresh one); with --no-controller, start your '
                         'controller on it (localhost discovery)')
     p.add_argument('--quiet', action='store_true', help='no progress output')
+    _add_live(p)
 
 
 def run_replay(args: argparse.Namespace) -> int:
     """``arc-servo replay BAG``: a fresh arc_controller against the recorded state and reference."""
-    from ..shm import clean_shm  # noqa: PLC0415
-
-    try:
-        from arc_servo_ros.launcher import LaunchError, UsageError, replay  # noqa: PLC0415
-    except ImportError as exc:
-        print(f'{PROG} replay: the ROS workspace is not available ({exc}); source scripts/env.sh', file=sys.stderr)
-        return 2
-    try:
-        report = replay(args.bag, mode=args.mode, rate=args.rate, loop=args.loop, start_offset=args.start,
-                        clock=args.clock, check=args.check, remaps=args.remap,
-                        controller=not args.no_controller, progress=not args.quiet, domain=args.domain_id)
-    except UsageError as exc:          # nothing started
-        print(f'{PROG} replay: {exc}', file=sys.stderr)
-        return 2
-    except LaunchError as exc:         # a node died, or the run did not finish
-        print(f'{PROG} replay: {exc}', file=sys.stderr)
-        return 1
-    finally:
-        clean_shm()
+    replay = ros_module('arc_servo_ros.replay')
+    with launcher_errors():
+        report = replay.replay(args.bag, mode=args.mode, rate=args.rate, loop=args.loop, start_offset=args.start,
+                               clock=args.clock, check=args.check, remaps=args.remap,
+                               controller=not args.no_controller, progress=not args.quiet, domain=args.domain_id,
+                               live=args.live, live_rate=args.live_rate)
     print(f'replayed {report["states_sent"]} states of {args.bag} ({args.mode}); '
           f'{report["commands"]} commands came back')
     if args.check:
@@ -269,3 +345,43 @@ COMMANDS: dict[str, Subcommand] = {
     'start': Subcommand('publish the start stamp t = 0 for nodes started by hand', _add_start, run_start),
 }
 """The subcommands of this module (registered in :data:`arc_servo.cli.SUBCOMMANDS`)."""
+
+
+# --------------------------------------------------------------------------
+# the lockstep engine of `arc-servo compare` (the module stays importable without ROS)
+
+
+def lockstep_runner() -> LockstepRunner:
+    """The ``lockstep`` engine of the baseline study: one scenario on the node graph, lockstep mode.
+
+    It wraps :func:`arc_servo_ros.launcher.launch` for
+    :func:`arc_servo.analysis.study.run_study`, which does not import ROS itself.
+
+    Returns:
+        A :class:`~arc_servo.analysis.study.LockstepRunner`: the launcher's ``UsageError``
+        (nothing started) becomes a ``LockstepUsageError``, its ``LaunchError`` (a node died,
+        the run did not finish) a ``LockstepRunError``; Fast DDS shared memory is cleaned
+        after every run.
+
+    Raises:
+        StudyError: The ROS 2 workspace is not available; raised here, so a study fails
+            before its offline half rather than after it.
+    """
+    from ..analysis.study import LockstepRunError, LockstepUsageError, StudyError  # noqa: PLC0415 - lazy: only `compare`
+    try:
+        from arc_servo_ros import launcher  # noqa: PLC0415 - lazy: needs the ROS overlay, the CLI does not
+    except ImportError as exc:
+        raise StudyError(f'the lockstep half of the study needs the ROS 2 workspace ({exc}); '
+                         'run `source scripts/env.sh` (after scripts/setup.sh), or pass --no-lockstep') from None
+
+    def run(scenario: Scenario, bag: Path, *, progress: bool = False) -> None:
+        try:
+            launcher.launch(scenario, mode='lockstep', duration=scenario.run.duration, bag=bag, progress=progress)
+        except launcher.UsageError as exc:
+            raise LockstepUsageError(str(exc)) from None
+        except launcher.LaunchError as exc:
+            raise LockstepRunError(str(exc)) from None
+        finally:
+            clean_shm()
+
+    return run

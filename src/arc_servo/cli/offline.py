@@ -12,6 +12,8 @@ from ..control.robust import ROBUST_KINDS
 from ..errors import ArcServoError, BagError
 from .common import (
     BAG_DIR,
+    EXIT_DIVERGED,
+    EXIT_ENVELOPE_VIOLATED,
     METRICS_FILE,
     PROG,
     Subcommand,
@@ -51,15 +53,18 @@ def run_simulate(args: argparse.Namespace) -> int:
         args: Parsed options.
 
     Returns:
-        Exit code 0.
+        Exit code 0; :data:`~arc_servo.cli.common.EXIT_DIVERGED` (3) if the loop diverged;
+        :data:`~arc_servo.cli.common.EXIT_ENVELOPE_VIOLATED` (4) if it ran to the end but |s|
+        left the controller's Theorem-1 envelope. Bag, metrics and figures are written in
+        every case.
 
     Raises:
         ArcServoError: Invalid scenario or override, output bag exists, writing fails.
     """
-    from ..analysis.metrics import metrics_from_result  # noqa: PLC0415
-    from ..scenario import load_scenario  # noqa: PLC0415
-    from ..sim.result_bag import write_result_bag  # noqa: PLC0415
-    from ..sim.simulate import simulate  # noqa: PLC0415
+    from ..analysis.metrics import metrics_from_result  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..scenario import load_scenario  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..sim.result_bag import write_result_bag  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..sim.simulate import simulate  # noqa: PLC0415 - lazy: only this subcommand needs it
 
     overrides = parse_set(args.overrides)
     if args.robust is not None:
@@ -80,11 +85,10 @@ def run_simulate(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     write_result_bag(res, bag_path)
     metrics = metrics_from_result(res)
-    metrics['diverged_at'] = res.extra.get('diverged_at')
     (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + '\n')
     figs = []
     if not args.no_figures:
-        from ..analysis.figures import write_figures  # noqa: PLC0415
+        from ..analysis.figures import write_figures  # noqa: PLC0415 - lazy: matplotlib only for figures
 
         figs = write_figures(res, out)
     print(f'{scenario.name}: {metrics["duration"]:g} s, robust={metrics["robust"]} -> {out}')
@@ -95,7 +99,13 @@ def run_simulate(args: argparse.Namespace) -> int:
         # The literal (18) at T = 1 ms, for instance: the record up to the blow-up is kept.
         print(f'{PROG} simulate: the closed loop DIVERGED at t = {res.extra["diverged_at"]:g} s '
               f'({res.extra["diverged_reason"]}); see docs/robust_term.md', file=sys.stderr)
-        return 3
+        return EXIT_DIVERGED
+    if metrics['envelope_violated']:
+        # The run is complete, but the controller's own guarantee failed (the literal (18)
+        # against the actuator limit, for instance): not a result to pass on as a success.
+        print(f'{PROG} simulate: ENVELOPE VIOLATED: |s| <= the Theorem-1 envelope in only '
+              f'{metrics["envelope_frac_inside"]:.3f} of the samples; see docs/robust_term.md', file=sys.stderr)
+        return EXIT_ENVELOPE_VIOLATED
     return 0
 
 
@@ -134,36 +144,37 @@ def run_montecarlo(args: argparse.Namespace) -> int:
     Raises:
         ArcServoError: Invalid scenario, override or option, results already in DIR.
     """
-    from ..analysis import montecarlo as mc  # noqa: PLC0415
-    from ..scenario import load_scenario  # noqa: PLC0415
+    from ..analysis import montecarlo as mc  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..analysis import montecarlo_report as mcr  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..scenario import load_scenario  # noqa: PLC0415 - lazy: only this subcommand needs it
 
     scenario = apply_overrides(load_scenario(args.scenario), parse_set(args.overrides))
     out: Path = args.out
-    if (out / mc.SUMMARY_FILE).exists() and not args.force:
-        raise ArcServoError(f'{out / mc.SUMMARY_FILE} exists already; choose another --out or pass --force')
-    bar = None if args.quiet else mc.progress_bar(scenario.period)
+    if (out / mcr.SUMMARY_FILE).exists() and not args.force:
+        raise ArcServoError(f'{out / mcr.SUMMARY_FILE} exists already; choose another --out or pass --force')
+    bar = None if args.quiet else mcr.progress_bar(scenario.period)
     try:
         result = mc.run_montecarlo(scenario, args.n, args.seed, args.duration, args.worst, progress=bar)
     finally:
         if bar is not None:
             sys.stderr.write('\n')
     out.mkdir(parents=True, exist_ok=True)
-    worst_dir = out / mc.WORST_DIR
+    worst_dir = out / mcr.WORST_DIR
     if args.force and worst_dir.is_dir():
         for old in worst_dir.glob('*.yaml'):     # files of the earlier run
             old.unlink()
     summary = result.summary()
-    files = mc.write_worst_cases(result, worst_dir)
+    files = mcr.write_worst_cases(result, worst_dir)
     summary['worst_files'] = [str(f) for f in files]
     status = 0
     if args.verify:
         summary['verify'] = mc.verify_worst(result)
         status = 0 if all(chk['ok'] for chk in summary['verify']) else 1
-    (out / mc.SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + '\n')
-    mc.write_per_plant_csv(result, out / mc.PER_PLANT_FILE)
+    (out / mcr.SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + '\n')
+    mcr.write_per_plant_csv(result, out / mcr.PER_PLANT_FILE)
     if not args.no_figures:
-        mc.write_histograms(result, out / mc.HISTOGRAM_FILE)
-    for line in mc.summary_table(summary):
+        mcr.write_histograms(result, out / mcr.HISTOGRAM_FILE)
+    for line in mcr.summary_table(summary):
         print(line)
     for case in result.worst:
         tag = 'DIVERGED' if case.diverged else f'max|e| {case.e_max_abs:.4g}'
@@ -173,8 +184,8 @@ def run_montecarlo(args: argparse.Namespace) -> int:
         d = chk['abs_diff']
         print(f"  verify {chk['name']}: single run max|e| {fmt(chk['single_e_max_abs'])}, "
               f"|diff| {fmt(d, '.3g')} -> {'OK' if chk['ok'] else 'MISMATCH'}")
-    print(f'wrote {out / mc.SUMMARY_FILE}, {out / mc.PER_PLANT_FILE}'
-          + ('' if args.no_figures else f', {out / mc.HISTOGRAM_FILE}') + f', {len(files)} files in {worst_dir}')
+    print(f'wrote {out / mcr.SUMMARY_FILE}, {out / mcr.PER_PLANT_FILE}'
+          + ('' if args.no_figures else f', {out / mcr.HISTOGRAM_FILE}') + f', {len(files)} files in {worst_dir}')
     return status
 
 

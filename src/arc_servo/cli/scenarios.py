@@ -19,7 +19,7 @@ def _add_scenarios(p: argparse.ArgumentParser) -> None:
 
 def run_scenarios(args: argparse.Namespace) -> int:
     """``arc-servo scenarios``: list the built-in scenarios with their descriptions."""
-    from ..scenario import builtin_scenarios, load_scenario  # noqa: PLC0415
+    from ..scenario import builtin_scenarios, load_scenario  # noqa: PLC0415 - lazy: only this subcommand needs it
 
     del args
     for name in builtin_scenarios():
@@ -36,7 +36,7 @@ def _add_scenario(p: argparse.ArgumentParser) -> None:
 
 def run_scenario(args: argparse.Namespace) -> int:
     """``arc-servo scenario show NAME``: print the normalised YAML."""
-    from ..scenario import load_scenario  # noqa: PLC0415
+    from ..scenario import load_scenario  # noqa: PLC0415 - lazy: only this subcommand needs it
 
     cfg = load_scenario(args.name).to_dict()
     sys.stdout.write(yaml.safe_dump(cfg, sort_keys=False, allow_unicode=True, width=100))

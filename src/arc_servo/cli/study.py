@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from .common import PROG, Subcommand, apply_overrides, parse_set
+from .graph import lockstep_runner
 
 
 def _add_compare(p: argparse.ArgumentParser) -> None:
@@ -34,27 +35,29 @@ def run_compare(args: argparse.Namespace) -> int:
         args: Parsed options.
 
     Returns:
-        Exit code 0; 1 if offline and lockstep disagree (above 1e-9) for some controller.
+        Exit code 0; 1 if offline and lockstep disagree (above ``AGREEMENT_TOL``, 1e-9) for some controller.
 
     Raises:
         ArcServoError: Invalid scenario or option, bags in the way, no ROS for the lockstep half.
     """
-    from ..analysis import study as st  # noqa: PLC0415
-    from ..scenario import load_scenario  # noqa: PLC0415
+    from ..analysis import study as st  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..analysis import study_report as rep  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..scenario import load_scenario  # noqa: PLC0415 - lazy: only this subcommand needs it
 
     base = apply_overrides(load_scenario(args.scenario), parse_set(args.overrides))
     if args.duration <= base.run.transient:
         print(f'{PROG} compare: warning: --duration {args.duration:g} s <= run.transient = {base.run.transient:g} s: '
               'the metrics window is empty (lower it with --set run.transient=...)', file=sys.stderr)
-    say = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
-    result = st.run_study(base, args.duration, args.out, lockstep=not args.no_lockstep, force=args.force,
-                          progress=say)
-    files = st.write_outputs(result, args.out, figures=not args.no_figures)
+    # the lockstep engine checks for ROS here, before the offline half runs
+    lockstep = None if args.no_lockstep else lockstep_runner()
+    say = None if args.quiet else (lambda r: print(rep.progress_line(r), file=sys.stderr, flush=True))
+    result = st.run_study(base, args.duration, args.out, lockstep=lockstep, force=args.force, progress=say)
+    files = rep.write_outputs(result, args.out, figures=not args.no_figures)
     if args.docs:
         cmd = f'{PROG} compare --scenario {args.scenario} --duration {args.duration:g} --docs' \
             + (' --no-lockstep' if args.no_lockstep else '')
-        files += st.update_docs(result, Path('docs') / 'comparison.md', Path('docs') / 'figures', cmd)
-    for line in st.describe(result):
+        files += rep.update_docs(result, Path('docs') / 'comparison.md', Path('docs') / 'figures', cmd)
+    for line in rep.describe(result):
         print(line)
     print('wrote ' + ', '.join(str(f) for f in files))
     if result.agreement and not st.agreement_ok(result):

@@ -7,12 +7,17 @@ At each sample k the controller
    become one huge step): ϑ̂_k = clip(ϑ̂_{k−1} + Δt Γ φ_{k−1} s_{k−1}, Ω);
 2. forms s = Λᵀ X_e (10) and φ = [Λ_vᵀ X_e − x_d⁽ⁿ⁾, Y_1, …, Y_p, 1] (12);
 3. returns u = u_a + u_s1 + u_s2 with u_a = −ϑ̂ᵀφ, u_s1 = −k_s1 s (13)–(14) and u_s2 from
-   :mod:`arc_servo.robust`.
+   :mod:`arc_servo.control.robust`.
 
-The diagnostics carry the ϑ̂ used for u (before its update) and the Theorem-1 envelope
-(19) with the ε the robust term guarantees (``ε_eff``), started from the first sample's s.
-Because mb is unknown, the envelope is evaluated at both ends of [(mb)_min, (mb)_max] and
-the larger is reported.
+Steps 1 and 2 are the functions :func:`adaptation_interval` and :func:`sliding_variable`, which
+the baselines (:mod:`arc_servo.control.baselines`) share, and :func:`gain_cap` is the cap of
+the ``sampled`` robust term that the scenario validation checks k_s1 against.
+
+The diagnostics carry the ϑ̂ used for u (before its update), the ε the robust term
+guarantees for this sample (``ε_eff``) and the Theorem-1 envelope (19) with it, started from
+the first sample's s. Because mb is unknown and ε_eff varies, the envelope propagates the
+worst case of each step over [(mb)_min, (mb)_max] (:mod:`arc_servo.control.envelope`), so it
+bounds |s| for every mb of the box.
 """
 
 from __future__ import annotations
@@ -21,12 +26,23 @@ import math
 from dataclasses import dataclass
 from typing import Any, Sequence
 
-from ..model.bounds import ParameterBounds
 from ..errors import ModelError
+from ..limits import value_error
+from ..model.bounds import ParameterBounds
 from ..model.ops import SCALAR, Ops
 from ..model.plant import PlantSpec
+from .envelope import Theorem1Envelope
 from .projection import projected_step
 from .robust import RobustTerm, delay_gain_limit
+
+__all__ = [
+    'ARCController', 'ControllerConfig', 'ControlOutput', 'adaptation_interval', 'gain_cap', 'lambda_coefficients',
+    'sliding_variable',
+]
+
+# attribute -> scenario key of the ControllerConfig fields with a range (arc_servo.limits)
+_SCENARIO_KEYS = {'period': 'period', 'lam': 'lambda', 'k_s1': 'k_s1', 'epsilon': 'epsilon',
+                  'loop_delay': 'loop_delay', 'gain_margin': 'gain_margin', 'max_adapt_dt': 'max_adapt_dt'}
 
 
 @dataclass(frozen=True)
@@ -44,6 +60,9 @@ class ControllerConfig:
         loop_delay: Samples of delay the ``sampled`` gain cap allows for.
         gain_margin: Fraction c ∈ (0, 1] of the sampled-loop stability limit used.
         max_adapt_dt: Longest interval one adaptation step integrates over (s).
+
+    Raises:
+        ModelError: A value outside its range (:data:`arc_servo.limits.LIMITS`).
     """
 
     period: float
@@ -58,14 +77,12 @@ class ControllerConfig:
     max_adapt_dt: float = 0.005
 
     def __post_init__(self) -> None:
-        for key in ('period', 'lam', 'k_s1', 'epsilon', 'max_adapt_dt'):
-            v = getattr(self, key)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ModelError(f'{key} must be a finite number > 0, got {v!r}')
-        if not 0 < self.gain_margin <= 1:
-            raise ModelError(f'gain_margin must be in (0, 1], got {self.gain_margin}')
-        if any(not (math.isfinite(g) and g > 0) for g in self.gamma):
-            raise ModelError('gamma entries must be finite and > 0')
+        checks = [(key, getattr(self, attr)) for attr, key in _SCENARIO_KEYS.items()]
+        checks.extend(('gamma', g) for g in self.gamma)
+        for key, v in checks:
+            err = value_error(f'controller.{key}', v)
+            if err is not None:
+                raise ModelError(f'controller.{key}: {err}')
 
 
 @dataclass
@@ -79,8 +96,9 @@ class ControlOutput:
         u_s1: −k_s1 s.
         u_s2: Robust term.
         theta: ϑ̂ used for this u.
-        envelope: Theorem-1 bound on |s| at this sample.
-        eps_eff: ε with which (17) holds for this sample.
+        envelope: Theorem-1 bound on |s| at this sample, for every mb of the box (NaN: none
+            promised).
+        eps_eff: ε with which (17) holds for this sample (inf: no robust term, no finite ε).
         phi: Regressor φ of (12), p + 2 entries (the one used for u and for the next
             adaptation step).
 
@@ -102,6 +120,61 @@ class ControlOutput:
 def lambda_coefficients(n: int, lam: float) -> tuple[float, ...]:
     """Λ of (10): coefficient of x_e⁽ⁱ⁾ in (d/dt + λ)ⁿ⁻¹ x_e, i = 0 … n−1."""
     return tuple(math.comb(n - 1, i) * lam ** (n - 1 - i) for i in range(n))
+
+
+def sliding_variable(Lam: Sequence[float], x: Sequence[Any], xd: Sequence[Any]) -> tuple[Any, Any]:
+    """s = Λᵀ X_e (10) and φ₀ = Λ_vᵀ X_e − x_d⁽ⁿ⁾, the first entry of φ in (12).
+
+    Args:
+        Lam: Λ (n entries, :func:`lambda_coefficients`).
+        x: State (at least n components).
+        xd: Reference [y_d, …, y_d⁽ⁿ⁾] (n + 1 components).
+
+    Returns:
+        (s, φ₀), floats or arrays as the inputs are.
+    """
+    n = len(Lam)
+    e = [x[i] - xd[i] for i in range(n)]
+    s = Lam[n - 1] * e[n - 1]
+    v = -xd[n]
+    for i in range(n - 1):
+        s = s + Lam[i] * e[i]
+        v = v + Lam[i] * e[i + 1]          # Λ_vᵀ X_e: Λ shifted by one derivative
+    return s, v
+
+
+def adaptation_interval(t: float, t_prev: float, max_dt: float) -> tuple[float, bool]:
+    """The interval one adaptation (integrator) step covers: t − t_prev, at most ``max_dt``.
+
+    The cap keeps a stall or a gap in the data from becoming one huge Euler step.
+
+    Args:
+        t: Time of the current sample (s).
+        t_prev: Time of the sample whose rate is integrated (s).
+        max_dt: Longest interval (``controller.max_adapt_dt``).
+
+    Returns:
+        (Δt, whether it was capped); Δt ≤ 0 means no step.
+    """
+    dt = t - t_prev
+    if dt > max_dt:
+        return max_dt, True
+    return dt, False
+
+
+def gain_cap(config: ControllerConfig, mb_max: float) -> float:
+    """Cap on k_s1 + k₂ of the ``sampled`` robust term: c·a*(d)/(T (mb)_max).
+
+    Args:
+        config: Gains (robust kind, gain margin c, loop delay d, period T).
+        mb_max: (mb)_max of the bounds.
+
+    Returns:
+        The cap; ``inf`` for the other robust kinds (no cap).
+    """
+    if config.robust != 'sampled':
+        return math.inf
+    return config.gain_margin * delay_gain_limit(config.loop_delay) / (config.period * mb_max)
 
 
 class ARCController:
@@ -127,9 +200,9 @@ class ARCController:
         box = bounds.theta_bounds()
         self.lo = tuple(iv.lo for iv in box)
         self.hi = tuple(iv.hi for iv in box)
-        for i, (th, l, h) in enumerate(zip(config.theta0, self.lo, self.hi)):
-            if not l <= th <= h:
-                raise ModelError(f'theta0[{i}]={th} lies outside Omega [{l:.6g}, {h:.6g}]')
+        for i, (th, lo, hi) in enumerate(zip(config.theta0, self.lo, self.hi, strict=True)):
+            if not lo <= th <= hi:
+                raise ModelError(f'theta0[{i}]={th} lies outside Omega [{lo:.6g}, {hi:.6g}]')
         self.spec = spec
         self.bounds = bounds
         self.config = config
@@ -138,12 +211,9 @@ class ARCController:
         self.regressors = spec.compile(ops).regressors
         self.Lam = lambda_coefficients(self.n, config.lam)
         self.mb = (bounds.mb.lo, bounds.mb.hi)
-        k_cap = math.inf
-        if config.robust == 'sampled':
-            k_cap = (config.gain_margin * delay_gain_limit(config.loop_delay)
-                     / (config.period * bounds.mb.hi))
+        self._envelope = Theorem1Envelope(config.k_s1, bounds.mb.lo, bounds.mb.hi, ops)
         self.robust = RobustTerm(config.robust, config.epsilon, self.lo, self.hi,
-                                 bounds.delta_bar_max, config.k_s1, k_cap)
+                                 bounds.delta_bar_max, config.k_s1, gain_cap(config, bounds.mb.hi))
         # Γ and the box as vectors of the back-end (tuples on SCALAR, (q, 1) on ARRAY)
         self._gamma = ops.cvec(config.gamma)
         self._lo, self._hi = ops.cvec(self.lo), ops.cvec(self.hi)
@@ -161,9 +231,7 @@ class ARCController:
         # ARRAY: a (q, N) array (a constant ϑ̂(0) gives (q, 1) and broadcasts on the first step)
         self.theta: Any = tuple(th) if self.ops.name == 'scalar' else self.ops.vec(th)
         self._prev: tuple[float, Any, tuple[Any, ...]] | None = None
-        self._env: tuple[Any, Any] | None = None
-        self._t_env = 0.0
-        self._eps_prev: Any = None
+        self._envelope.reset()
         self.adapt_dt_clamped = 0
 
     def set_estimates(self, theta: Sequence[float]) -> tuple[float, ...]:
@@ -180,7 +248,7 @@ class ARCController:
         """
         if len(theta) != len(self._lo) or not all(math.isfinite(v) for v in theta):
             raise ModelError(f'need {len(self._lo)} finite estimates, got {list(theta)!r}')
-        self.theta = tuple(min(max(float(v), lo), hi) for v, lo, hi in zip(theta, self._lo, self._hi))
+        self.theta = tuple(min(max(float(v), lo), hi) for v, lo, hi in zip(theta, self._lo, self._hi, strict=True))
         self._prev = None
         return self.theta
 
@@ -202,20 +270,13 @@ class ARCController:
         cfg, n, ops = self.config, self.n, self.ops
         if self._prev is not None:            # a fresh sample (stale ones are not kept)
             t0, s0, phi0 = self._prev
-            dt = t - t0
-            if dt > cfg.max_adapt_dt:
-                dt = cfg.max_adapt_dt
+            dt, capped = adaptation_interval(t, t0, cfg.max_adapt_dt)
+            if capped:
                 self.adapt_dt_clamped += 1
             if dt > 0:
                 rate = ops.vmul3(self._gamma, phi0, s0)          # Γ φ s, componentwise
                 self.theta = projected_step(self.theta, rate, dt, self._lo, self._hi, ops)
-        Lam = self.Lam
-        e = [x[i] - xd[i] for i in range(n)]
-        s = Lam[n - 1] * e[n - 1]
-        v = -xd[n]
-        for i in range(n - 1):
-            s = s + Lam[i] * e[i]
-            v = v + Lam[i] * e[i + 1]          # Λ_vᵀ X_e: Λ shifted by one derivative
+        s, v = sliding_variable(self.Lam, x, xd)
         phi = (v, *self.regressors(*x[:n]), 1.0 + 0.0 * s)
         if self._packed:
             phi = ops.vec(phi)                               # ARRAY: one (q, N) array
@@ -223,26 +284,9 @@ class ARCController:
         u_a = ops.neg_dot(theta, phi)                        # −ϑ̂ᵀφ
         u_s1 = -cfg.k_s1 * s
         u_s2, eps_eff = self.robust(s, phi, theta, ops)
-        envelope = self._envelope(t, s, eps_eff)
+        # no robust term, no ε: Theorem 1 promises nothing
+        envelope = math.nan + 0.0 * s if self.robust.kind == 'none' else self._envelope.update(t, s, eps_eff)
         # Forward Euler integrates a sample's Γφs over the interval after it: a stale
         # sample is not kept for that, adaptation restarts from the next fresh one.
         self._prev = (t, s, phi) if adapt else None
         return ControlOutput(u_a + u_s1 + u_s2, s, u_a, u_s1, u_s2, theta, envelope, eps_eff, phi)
-
-    def _envelope(self, t: float, s: Any, eps_eff: Any) -> Any:
-        """Advance the Theorem-1 bound E ≥ s²: Ė = −2 mb k_s1 (E − ε_eff/k_s1), E(0) = s(0)²."""
-        if self.robust.kind == 'none':
-            return math.nan + 0.0 * s      # no ε: Theorem 1 promises nothing
-        k = self.config.k_s1
-        if self._env is None:
-            self._env = (s * s, s * s)
-            self._t_env = t
-        else:
-            dt = t - self._t_env
-            self._t_env = t
-            if dt > 0:
-                target = self._eps_prev / k
-                self._env = tuple(target + (E - target) * math.exp(-2.0 * mb * k * dt)
-                                  for E, mb in zip(self._env, self.mb))
-        self._eps_prev = eps_eff
-        return self.ops.sqrt(self.ops.maximum(self._env[0], self._env[1]))

@@ -1,9 +1,9 @@
-"""Baseline controllers to compare the ARC law with, and the factory that picks one.
+"""Baseline controllers to compare the ARC law with.
 
-Selected by the scenario's ``controller.type`` (docs/baselines.md gives the equations,
-their sources, the tuning and the measured results):
+Selected by the scenario's ``controller.type`` through :func:`arc_servo.control.factory.make_controller`
+(docs/baselines.md gives the equations, their sources, the tuning and the measured results):
 
-* ``arc`` (default): :class:`~arc_servo.controller.ARCController`, the paper's law.
+* ``arc`` (default): :class:`~arc_servo.control.arc.ARCController`, the paper's law.
   ``type: arc`` with ``controller.robust: none`` is the baseline "ARC without robust term".
 * ``pid``: :class:`PIDController`, a linear PID in the manner of control_toolbox's ``Pid``:
   proportional on e = x1 − y_d, derivative on the measured velocity error x2 − ẏ_d (n ≥ 2),
@@ -17,13 +17,16 @@ their sources, the tuning and the measured results):
   control on the ARC's s, and projected adaptation of â, μ̂ = (bm)^, β̂_r = (b·mB_r)^,
   β̂_l = (b·mB_l)^.
 
-Every controller has the interface the callers (:func:`arc_servo.simulate.run_loop`, the
-arc_controller node) use: ``step(t, x, xd) -> ControlOutput``, ``reset()``, and the
+Every controller has the interface the callers (:func:`arc_servo.sim.simulate.run_loop`, the
+arc_controller node) use, :class:`arc_servo.control.factory.Controller`:
+``step(t, x, xd) -> ControlOutput``, ``reset()``, and the
 attributes ``n``, ``theta`` (p + 2 values), ``config`` (the shared ``controller`` section:
 period, λ, max_adapt_dt) and ``adapt_dt_clamped``. Diagnostics keep the meaning
-u = u_a + u_s1 + u_s2; ``envelope`` is NaN (no Theorem-1 promise) and ``eps_eff`` inf.
+u = u_a + u_s1 + u_s2; ``envelope`` is NaN (no Theorem-1 promise) and ``eps_eff`` inf: they
+have no robust term designed to (17), so no finite ε is guaranteed, the value ARC without robust
+term (``robust: none``) reports too (:class:`~arc_servo.control.robust.RobustTerm`).
 
-The baselines run on :data:`~arc_servo.ops.SCALAR` only (the batch simulator stays ARC-only
+The baselines run on :data:`~arc_servo.model.ops.SCALAR` only (the batch simulator stays ARC-only
 and raises :class:`~arc_servo.errors.ModelError` for them).
 """
 
@@ -31,54 +34,30 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Protocol, Sequence
+from typing import Any, Sequence
 
-from ..model.bounds import Interval, ParameterBounds
-from .arc import ARCController, ControlOutput, ControllerConfig, lambda_coefficients
 from ..errors import ModelError
+from ..limits import value_error
+from ..model.bounds import Interval, ParameterBounds
 from ..model.ops import SCALAR, Ops
 from ..model.plant import PlantSpec
+from .arc import ControllerConfig, ControlOutput, adaptation_interval, lambda_coefficients, sliding_variable
 from .projection import projected_step
 
-CONTROLLER_TYPES = ('arc', 'pid', 'inverse')
+__all__ = [
+    'ANTIWINDUP_KINDS', 'InverseConfig', 'InverseController', 'PIDConfig', 'PIDController', 'inverse_boxes',
+    'inverse_defaults',
+]
+
 ANTIWINDUP_KINDS = ('conditional', 'back_calculation', 'none')
 NAN = math.nan
 
 
-class Controller(Protocol):
-    """What run_loop and the node need from a controller."""
-
-    n: int
-    config: ControllerConfig
-    adapt_dt_clamped: int
-
-    @property
-    def theta(self) -> Any: ...  # noqa: E704
-
-    def step(self, t: float, x: Sequence[Any], xd: Sequence[Any],  # noqa: E704
-             adapt: bool = True) -> ControlOutput: ...
-
-    def reset(self) -> None: ...  # noqa: E704
-
-
-def _check(name: str, v: float, *, positive: bool = False, nonneg: bool = False) -> None:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ModelError(f'{name} must be a finite number, got {v!r}')
-    if positive and not v > 0:
-        raise ModelError(f'{name} must be > 0, got {v}')
-    if nonneg and v < 0:
-        raise ModelError(f'{name} must be >= 0, got {v}')
-
-
-def _phi0(Lam: Sequence[float], n: int, x: Sequence[float], xd: Sequence[float]) -> tuple[float, float]:
-    """s = Λᵀ X_e (10) and Λ_vᵀ X_e − x_d⁽ⁿ⁾ (the first entry of φ in (12)); same order as ARC."""
-    e = [x[i] - xd[i] for i in range(n)]
-    s = Lam[n - 1] * e[n - 1]
-    v = -xd[n]
-    for i in range(n - 1):
-        s = s + Lam[i] * e[i]
-        v = v + Lam[i] * e[i + 1]
-    return s, v
+def _check(name: str, v: float) -> None:
+    """Raise ModelError if v is not a number in the range :data:`arc_servo.limits.LIMITS` gives name."""
+    err = value_error(name, v)
+    if err is not None:
+        raise ModelError(f'{name}: {err}')
 
 
 # --------------------------------------------------------------------------------------
@@ -111,11 +90,8 @@ class PIDConfig:
     tracking_time: float = 0.0
 
     def __post_init__(self) -> None:
-        _check('pid.kp', self.kp, positive=True)
-        for key in ('ki', 'kd', 'tracking_time'):
-            _check(f'pid.{key}', getattr(self, key), nonneg=True)
-        for key in ('i_clamp', 'u_max'):
-            _check(f'pid.{key}', getattr(self, key), positive=True)
+        for key in ('kp', 'ki', 'kd', 'i_clamp', 'u_max', 'tracking_time'):
+            _check(f'pid.{key}', getattr(self, key))
         if self.antiwindup not in ANTIWINDUP_KINDS:
             raise ModelError(f'pid.antiwindup must be one of {ANTIWINDUP_KINDS}, got {self.antiwindup!r}')
 
@@ -182,8 +158,10 @@ class PIDController:
         self.adapt_dt_clamped = 0
 
     def step(self, t: float, x: Sequence[float], xd: Sequence[float], adapt: bool = True) -> ControlOutput:
-        """Command for the state sample taken at t (x: n values, xd: n + 1 values; adapt=False:
-        stale inputs, the integrator holds)."""
+        """Command for the state sample taken at t (as :meth:`~arc_servo.control.factory.Controller.step`).
+
+        x: n values, xd: n + 1 values; adapt=False: stale inputs, the integrator holds.
+        """
         p, n = self.pid, self.n
         e = x[0] - xd[0]
         if n >= 2:
@@ -192,9 +170,8 @@ class PIDController:
             de = 0.0 if self._prev is None or t <= self._prev[0] else (e - self._prev[1]) / (t - self._prev[0])
         if self._prev is not None and adapt:
             t0, _, u_un0, u_sat0 = self._prev
-            dt = t - t0
-            if dt > self.config.max_adapt_dt:
-                dt = self.config.max_adapt_dt
+            dt, capped = adaptation_interval(t, t0, self.config.max_adapt_dt)
+            if capped:
                 self.adapt_dt_clamped += 1
             if dt > 0:
                 rate = -p.ki * e
@@ -208,7 +185,7 @@ class PIDController:
         u_pd = -p.kp * e - p.kd * de
         u_un = u_pd + self.u_i
         u = -p.u_max if u_un < -p.u_max else (p.u_max if u_un > p.u_max else u_un)
-        s, _ = _phi0(self.Lam, n, x, xd)
+        s, _ = sliding_variable(self.Lam, x, xd)
         self._prev = (t, e, u_un, u) if adapt else None
         return ControlOutput(u, s, self.u_i, u_pd, u - (self.u_i + u_pd), self._nan, NAN, math.inf,
                              self._nan)
@@ -244,10 +221,10 @@ class InverseConfig:
     bmBl_hat0: float
 
     def __post_init__(self) -> None:
-        _check('inverse.k', self.k, positive=True)
-        _check('inverse.kappa', self.kappa, positive=True)
-        for i, g in enumerate(self.gamma):
-            _check(f'inverse.gamma[{i}]', g, positive=True)
+        _check('inverse.k', self.k)
+        _check('inverse.kappa', self.kappa)
+        for g in self.gamma:
+            _check('inverse.gamma', g)
 
     def to_dict(self) -> dict[str, Any]:
         """Normalised ``inverse`` section."""
@@ -328,7 +305,7 @@ class InverseController:
         names = [f'inverse.a_hat0[{i}]' for i in range(p)] + ['inverse.bm_hat0', 'inverse.bmBr_hat0',
                                                                'inverse.bmBl_hat0']
         self.est0 = (*inv.a_hat0, inv.bm_hat0, inv.bmBr_hat0, inv.bmBl_hat0)
-        for name, v, lo, hi in zip(names, self.est0, self.lo, self.hi):
+        for name, v, lo, hi in zip(names, self.est0, self.lo, self.hi, strict=True):
             if not lo <= v <= hi:
                 raise ModelError(f'{name}={v} lies outside its box [{lo:.6g}, {hi:.6g}]')
         self.spec, self.bounds, self.config, self.inv, self.ops = spec, bounds, config, inv, ops
@@ -352,24 +329,26 @@ class InverseController:
         self.adapt_dt_clamped = 0
 
     def step(self, t: float, x: Sequence[float], xd: Sequence[float], adapt: bool = True) -> ControlOutput:
-        """Command for the state sample taken at t (x: n values, xd: n + 1 values; adapt=False:
-        stale inputs, the estimates hold)."""
+        """Command for the state sample taken at t (as :meth:`~arc_servo.control.factory.Controller.step`).
+
+        x: n values, xd: n + 1 values; adapt=False: stale inputs, the estimates hold.
+        """
         inv, p, n = self.inv, self.p, self.n
         if self._prev is not None:            # a fresh sample (stale ones are not kept)
             t0, s0, reg0 = self._prev
-            dt = t - t0
-            if dt > self.config.max_adapt_dt:
-                dt = self.config.max_adapt_dt
+            dt, capped = adaptation_interval(t, t0, self.config.max_adapt_dt)
+            if capped:
                 self.adapt_dt_clamped += 1
             if dt > 0:
-                rate = [g * r * s0 for g, r in zip(inv.gamma, reg0)]
+                # strict=False here and below: every step, sizes checked in __init__ (p + 3, p)
+                rate = [g * r * s0 for g, r in zip(inv.gamma, reg0, strict=False)]
                 self.estimates = projected_step(self.estimates, rate, dt, self.lo, self.hi)
         est = self.estimates
         a_hat, mu, br, bl = est[:p], est[p], est[p + 1], est[p + 2]
-        s, phi0 = _phi0(self.Lam, n, x, xd)
+        s, phi0 = sliding_variable(self.Lam, x, xd)
         Y = self.regressors(*x[:n])
         model = -phi0
-        for ai, yi in zip(a_hat, Y):
+        for ai, yi in zip(a_hat, Y, strict=False):
             model = model - ai * yi
         v = -inv.k * s + model
         if self._v_prev is None or t <= self._v_prev[0]:
@@ -387,60 +366,3 @@ class InverseController:
         self._prev = (t, s, (*Y, u, -chi_r, -chi_l)) if adapt else None
         phi = (phi0, *Y, 1.0)
         return ControlOutput(u, s, u_a, u_s1, 0.0, self.theta, NAN, math.inf, phi)
-
-
-# --------------------------------------------------------------------------------------
-# factory
-
-
-@dataclass(frozen=True)
-class ControllerParts:
-    """What :func:`make_controller` needs when there is no whole scenario (the node).
-
-    Attributes:
-        spec: Plant structure known to the controller.
-        bounds: Parameter bounds.
-        controller: The ``controller`` section.
-        type: One of :data:`CONTROLLER_TYPES`.
-        pid: PID gains (type ``pid``).
-        inverse: Smooth-inverse settings (type ``inverse``).
-    """
-
-    spec: PlantSpec
-    bounds: ParameterBounds
-    controller: ControllerConfig
-    type: str = 'arc'
-    pid: PIDConfig | None = None
-    inverse: InverseConfig | None = None
-
-
-def make_controller(source: Any, ops: Ops = SCALAR) -> Any:
-    """The controller a scenario (or :class:`ControllerParts`) selects with ``controller.type``.
-
-    Args:
-        source: A :class:`~arc_servo.scenario.Scenario` or :class:`ControllerParts`.
-        ops: Back-end; the baselines need SCALAR.
-
-    Returns:
-        An :class:`ARCController`, :class:`PIDController` or :class:`InverseController`.
-
-    Raises:
-        ModelError: Unknown type, a missing section, or a baseline on the ARRAY back-end.
-    """
-    kind = getattr(source, 'controller_type', None) or getattr(source, 'type', 'arc')
-    spec, bounds, cfg = source.spec, source.bounds, source.controller
-    if kind == 'arc':
-        return ARCController(spec, bounds, cfg, ops)
-    if ops.name != 'scalar':
-        raise ModelError(f'controller.type {kind!r} runs on the SCALAR back-end only '
-                         '(the batch simulator supports type arc)')
-    if kind == 'pid':
-        return PIDController(spec, cfg, source.pid or PIDConfig(), spec.p + 2, ops)
-    if kind == 'inverse':
-        inv = source.inverse
-        if inv is None:
-            d = inverse_defaults(bounds)
-            inv = InverseConfig(d['k'], d['kappa'], tuple(d['gamma']), tuple(d['a_hat0']),
-                                d['bm_hat0'], d['bmBr_hat0'], d['bmBl_hat0'])
-        return InverseController(spec, bounds, cfg, inv, ops)
-    raise ModelError(f'controller.type must be one of {CONTROLLER_TYPES}, got {kind!r}')

@@ -10,6 +10,8 @@ from typing import Any, Sequence
 
 from ..model.ops import SCALAR, Ops
 
+__all__ = ['proj', 'projected_step']
+
 
 def proj(theta_hat: Sequence[float], v: Sequence[float], lo: Sequence[float],
          hi: Sequence[float]) -> tuple[float, ...]:
@@ -25,8 +27,8 @@ def proj(theta_hat: Sequence[float], v: Sequence[float], lo: Sequence[float],
         Proj_ϑ̂(v).
     """
     out = []
-    for th, vi, l, h in zip(theta_hat, v, lo, hi):
-        if (th >= h and vi > 0) or (th <= l and vi < 0):
+    for th, vi, lo_i, hi_i in zip(theta_hat, v, lo, hi, strict=True):
+        if (th >= hi_i and vi > 0) or (th <= lo_i and vi < 0):
             out.append(0.0)
         else:
             out.append(vi)

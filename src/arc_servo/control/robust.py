@@ -26,6 +26,8 @@ from typing import Any, Sequence
 from ..errors import ModelError
 from ..model.ops import ARRAY, SCALAR, Ops
 
+__all__ = ['ROBUST_KINDS', 'RobustTerm', 'delay_gain_limit']
+
 ROBUST_KINDS = ('sampled', 'remark1', 'none')
 
 
@@ -70,7 +72,7 @@ class RobustTerm:
         object.__setattr__(self, '_boxes', {o.name: (o.cvec(self.lo), o.cvec(self.hi))
                                             for o in (SCALAR, ARRAY)})
         object.__setattr__(self, '_width_norm',
-                           math.sqrt(sum((h - l) ** 2 for l, h in zip(self.lo, self.hi))))
+                           math.sqrt(sum((hi - lo) ** 2 for lo, hi in zip(self.lo, self.hi, strict=True))))
 
     @property
     def width_norm(self) -> float:

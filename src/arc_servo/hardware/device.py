@@ -1,7 +1,7 @@
 """A virtual servo drive: the simulated plant and backlash behind a pseudo-terminal.
 
 :class:`VirtualServo` opens a pseudo-terminal, links its slave side to a path
-(``/tmp/arc_servo_tty``) and speaks :mod:`arc_servo.protocol` on it like a real drive:
+(``/tmp/arc_servo_tty``) and speaks :mod:`arc_servo.hardware.protocol` on it like a real drive:
 a host opens the link as a serial port (pyserial) and sees one STATE frame per period.
 
 Each cycle, on absolute deadlines of the scenario period (1 kHz):
@@ -31,13 +31,26 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..contract import ABSURD
 from ..errors import DeviceError, ProtocolError
+from ..model.divergence import DIVERGENCE_ERRORS, beyond_limit, is_divergence
 from ..model.plant import Plant
-from .protocol import (FLAG_LIMITED, FLAG_RESET, FLAG_WATCHDOG, TYPE_COMMAND, TYPE_INFO_REQUEST, FrameParser,
-                       ProtocolSpec, decode_command, encode_hello, encode_state, next_seq)
 from ..model.safety import ActuatorGuard, SafetyConfig
 from ..model.sensor import Sensor
+from .protocol import (
+    FLAG_LIMITED,
+    FLAG_RESET,
+    FLAG_WATCHDOG,
+    TYPE_COMMAND,
+    TYPE_INFO_REQUEST,
+    FrameParser,
+    ProtocolSpec,
+    decode_command,
+    encode_hello,
+    encode_state,
+    next_seq,
+)
+
+__all__ = ['DEFAULT_LINK', 'READ_CHUNK', 'DeviceConfig', 'DeviceStats', 'VirtualServo']
 
 DEFAULT_LINK = '/tmp/arc_servo_tty'
 READ_CHUNK = 4096
@@ -369,10 +382,12 @@ class VirtualServo:
             return True
         try:
             self.plant.advance(dt)
-        except (OverflowError, FloatingPointError, ZeroDivisionError, ValueError) as exc:
+        except DIVERGENCE_ERRORS as exc:
+            if not is_divergence(exc):
+                raise
             self.stats.diverged = f't={t:.4f} s: {type(exc).__name__}: {exc}'
             return False
-        if not all(-ABSURD <= v <= ABSURD for v in self.plant.x):   # False for NaN too
+        if beyond_limit(self.plant.x):
             self.stats.diverged = f't={t:.4f} s: state {self.plant.x!r}'
             return False
         return True

@@ -1,7 +1,7 @@
 """The servo serial protocol, version 1: framing, CRC, scaling, stream parser.
 
 A host (the ROS ``servo_driver`` node) and a drive (a real one, or
-:class:`arc_servo.device.VirtualServo`) exchange binary frames over a byte stream
+:class:`arc_servo.hardware.device.VirtualServo`) exchange binary frames over a byte stream
 (UART, RS-485, USB-CDC, a pseudo-terminal)::
 
     0xA5 0x5A | LEN u8 | TYPE u8 | SEQ u16 | PAYLOAD (LEN bytes) | CRC u16
@@ -32,6 +32,15 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 from ..errors import ProtocolError
+
+__all__ = [
+    'COMMAND_PAYLOAD_SIZE', 'FLAG_LIMITED', 'FLAG_RANGE', 'FLAG_RESET', 'FLAG_WATCHDOG', 'HEADER_SIZE', 'I32_MAX',
+    'I32_MIN', 'MAX_PAYLOAD', 'OVERHEAD', 'PROTOCOL_VERSION', 'SEQ_MOD', 'SYNC', 'TYPE_COMMAND', 'TYPE_HELLO',
+    'TYPE_INFO_REQUEST', 'TYPE_NAMES', 'TYPE_STATE', 'U64_MAX', 'CommandFrame', 'Frame', 'FrameParser', 'HelloFrame',
+    'ProtocolSpec', 'SeqTracker', 'StateFlag', 'StateFrame', 'check_hello', 'crc16', 'decode_command', 'decode_hello',
+    'decode_state', 'encode_command', 'encode_frame', 'encode_hello', 'encode_info_request', 'encode_state',
+    'from_counts', 'hello_payload_size', 'max_order', 'next_seq', 'state_payload_size', 'to_counts',
+]
 
 PROTOCOL_VERSION = 1
 SYNC = b'\xA5\x5A'
@@ -204,7 +213,7 @@ class ProtocolSpec:
         if len(x) != self.n:
             raise ProtocolError(f'expected {self.n} state values, got {len(x)}')
         out, sat = [], False
-        for v, s in zip(x, self.x_scale):
+        for v, s in zip(x, self.x_scale, strict=True):
             c, si = to_counts(v, s)
             out.append(c)
             sat = sat or si
@@ -444,7 +453,7 @@ def decode_state(spec: ProtocolSpec, frame: Frame) -> StateFrame:
     if len(p) != state_payload_size(n):
         raise ProtocolError(f'STATE payload of {len(p)} bytes, expected {state_payload_size(n)} for n={n}')
     counts = struct.unpack_from(f'<{n + 1}i', p, _STATE_HEAD.size)
-    x = tuple(c * s for c, s in zip(counts[:n], spec.x_scale))
+    x = tuple(c * s for c, s in zip(counts[:n], spec.x_scale, strict=True))
     return StateFrame(frame.seq, t_us, flags, x, counts[n] * spec.u_scale)
 
 
@@ -510,7 +519,7 @@ def check_hello(spec: ProtocolSpec, hello: HelloFrame, period_us: int | None = N
         raise ProtocolError(f'drive has n={hello.n}, host n={spec.n}')
     if period_us is not None and hello.period_us != period_us:
         raise ProtocolError(f'drive period {hello.period_us} us, host {period_us} us')
-    for i, (a, b) in enumerate(zip(hello.x_scale, spec.x_scale)):
+    for i, (a, b) in enumerate(zip(hello.x_scale, spec.x_scale, strict=True)):
         if not math.isclose(a, b, rel_tol=rel_tol):
             raise ProtocolError(f'x{i + 1} scale: drive {a!r}, host {b!r}')
     if not math.isclose(hello.u_scale, spec.u_scale, rel_tol=rel_tol):

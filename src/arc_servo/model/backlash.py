@@ -20,6 +20,8 @@ from typing import Any
 from ..errors import ModelError
 from .ops import SCALAR, Ops
 
+__all__ = ['Backlash', 'BacklashBounds', 'BacklashParams', 'gap_mask', 'model_error', 'play']
+
 
 @dataclass(frozen=True)
 class BacklashParams:

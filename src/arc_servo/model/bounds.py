@@ -13,8 +13,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .backlash import BacklashBounds
 from ..errors import ModelError
+from .backlash import BacklashBounds
+
+__all__ = ['Interval', 'ParameterBounds', 'Split', 'midpoint_d_c', 'midpoint_split', 'paper_theta_bounds', 'theta_true']
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 A scenario defines the regressors Y_i(x) of (1) and the disturbance Δ(x, t) as short
 formulas (``"x2 * sin(x1)"``). They are parsed with :mod:`ast`, checked against a white
 list (numbers, ``x1 … xn``, ``t``, ``pi``, ``e``, arithmetic and the functions of
-:mod:`arc_servo.ops`), and compiled into one Python function per back-end, so the same
+:mod:`arc_servo.model.ops`), and compiled into one Python function per back-end, so the same
 formula runs on floats in a node and on arrays in the batch simulator.
 """
 
@@ -16,9 +16,12 @@ from typing import Any, Callable, Sequence
 from ..errors import ExpressionError
 from .ops import ARRAY, SCALAR, Ops
 
+__all__ = ['CONSTANTS', 'compile_function', 'state_names']
+
 _BINOPS = (ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow)
 _UNOPS = (ast.UAdd, ast.USub)
-_CONSTANTS = {'pi': math.pi, 'e': math.e}
+CONSTANTS = {'pi': math.pi, 'e': math.e}
+"""Named constants a formula may use."""
 
 
 def _check(node: ast.AST, names: set[str], field: str, source: str) -> None:
@@ -40,10 +43,10 @@ def _check(node: ast.AST, names: set[str], field: str, source: str) -> None:
                 raise ExpressionError(field, f'keyword arguments not allowed in {source!r}')
             continue
         if isinstance(sub, ast.Name):
-            if sub.id in names or sub.id in _CONSTANTS or sub.id in SCALAR.functions:
+            if sub.id in names or sub.id in CONSTANTS or sub.id in SCALAR.functions:
                 continue
             raise ExpressionError(field, f'unknown name {sub.id!r} in {source!r}; '
-                                  f'allowed: {", ".join(sorted(names | set(_CONSTANTS)))}')
+                                  f'allowed: {", ".join(sorted(names | set(CONSTANTS)))}')
         raise ExpressionError(field, f'{type(sub).__name__} not allowed in {source!r}')
 
 
@@ -93,7 +96,7 @@ def compile_function(args: Sequence[str], body: str, ops: Ops, *, name: str) -> 
     """
     src = f'def {name}({", ".join(args)}):\n    return {body}\n'
     namespace: dict[str, Any] = dict(ops.functions)
-    namespace.update(_CONSTANTS)
+    namespace.update(CONSTANTS)
     exec(compile(src, f'<arc_servo:{name}>', 'exec'), namespace)  # noqa: S102 - white-listed above
     return namespace[name]
 

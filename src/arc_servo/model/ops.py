@@ -13,6 +13,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+__all__ = ['ARRAY', 'SCALAR', 'ArrayOps', 'Ops', 'ScalarOps']
+
 
 class Ops:
     """Namespace of elementwise functions used by the library's math.
@@ -27,18 +29,27 @@ class Ops:
 
     @staticmethod
     def clip(v: Any, lo: Any, hi: Any) -> Any:  # pragma: no cover - overridden
+        """v limited to [lo, hi], elementwise."""
         raise NotImplementedError
 
     @staticmethod
     def minimum(a: Any, b: Any) -> Any:  # pragma: no cover - overridden
+        """The smaller of a and b, elementwise."""
         raise NotImplementedError
 
     @staticmethod
     def maximum(a: Any, b: Any) -> Any:  # pragma: no cover - overridden
+        """The larger of a and b, elementwise."""
         raise NotImplementedError
 
     @staticmethod
     def where(cond: Any, a: Any, b: Any) -> Any:  # pragma: no cover - overridden
+        """a where cond holds, else b, elementwise."""
+        raise NotImplementedError
+
+    @staticmethod
+    def sqrt(v: Any) -> Any:  # pragma: no cover - overridden
+        """√v, elementwise."""
         raise NotImplementedError
 
     # Vector helpers. A *vector* (ϑ̂, φ, Γ, the box ends) is a tuple of floats on SCALAR and
@@ -69,7 +80,7 @@ class Ops:
 
     @staticmethod
     def neg_dot(a: Any, b: Any) -> Any:  # pragma: no cover - overridden
-        """−aᵀb, accumulated as ((0 − a_1 b_1) − a_2 b_2) − …"""
+        """−aᵀb, accumulated as ((0 − a_1 b_1) − a_2 b_2) − … ."""
         raise NotImplementedError
 
     @staticmethod
@@ -115,18 +126,22 @@ def _scvec(values: Sequence[float]) -> tuple[float, ...]:
     return tuple(float(v) for v in values)
 
 
+# The vector helpers run every control step: they zip with strict=False, since the sizes are
+# fixed (and checked) when a controller is built, and a strict zip costs a few per cent of a step.
+
+
 def _svmul3(a: Sequence[float], b: Sequence[float], c: float) -> list[float]:
-    return [x * y * c for x, y in zip(a, b)]
+    return [x * y * c for x, y in zip(a, b, strict=False)]
 
 
 def _svclip_axpy(x: Sequence[float], alpha: float, y: Sequence[float], lo: Sequence[float],
                  hi: Sequence[float]) -> tuple[float, ...]:
-    return tuple(_sclip(xi + alpha * yi, l, h) for xi, yi, l, h in zip(x, y, lo, hi))
+    return tuple(_sclip(xi + alpha * yi, lo_i, hi_i) for xi, yi, lo_i, hi_i in zip(x, y, lo, hi, strict=False))
 
 
 def _sneg_dot(a: Sequence[float], b: Sequence[float]) -> float:
     acc = 0.0
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=False):
         acc = acc - x * y
     return acc
 
@@ -141,34 +156,10 @@ def _ssum_sq(v: Sequence[float]) -> float:
 def _sslack_abs_sum(h0: float, x: Sequence[float], lo: Sequence[float], hi: Sequence[float],
                     v: Sequence[float]) -> float:
     h = h0
-    for xi, l, hh, vi in zip(x, lo, hi, v):
-        a, b = xi - l, hh - xi
+    for xi, lo_i, hi_i, vi in zip(x, lo, hi, v, strict=False):
+        a, b = xi - lo_i, hi_i - xi
         h = h + (a if a > b else b) * abs(vi)
     return h
-
-
-class ScalarOps(Ops):
-    """Python-float back-end (math module)."""
-
-    name = 'scalar'
-    clip = staticmethod(_sclip)
-    minimum = staticmethod(_smin)
-    maximum = staticmethod(_smax)
-    where = staticmethod(_swhere)
-    sqrt = staticmethod(math.sqrt)
-    vec = staticmethod(_svec)
-    cvec = staticmethod(_scvec)
-    vmul3 = staticmethod(_svmul3)
-    vclip_axpy = staticmethod(_svclip_axpy)
-    neg_dot = staticmethod(_sneg_dot)
-    sum_sq = staticmethod(_ssum_sq)
-    slack_abs_sum = staticmethod(_sslack_abs_sum)
-    functions = {
-        'sin': math.sin, 'cos': math.cos, 'tan': math.tan, 'exp': math.exp, 'log': math.log,
-        'sqrt': math.sqrt, 'tanh': math.tanh, 'sinh': math.sinh, 'cosh': math.cosh,
-        'atan': math.atan, 'atan2': math.atan2, 'asin': math.asin, 'acos': math.acos,
-        'abs': abs, 'sign': _ssign, 'sat': _ssat, 'min': _smin, 'max': _smax,
-    }
 
 
 def _aclip(v: Any, lo: Any, hi: Any) -> Any:
@@ -241,29 +232,48 @@ def _aslack_abs_sum(h0: Any, x: Any, lo: Any, hi: Any, v: Any) -> np.ndarray:
     return out
 
 
+# The two back-ends side by side, one row per name: (float version, array version).
+_OPERATIONS: dict[str, tuple[Callable[..., Any], Callable[..., Any]]] = {
+    'clip': (_sclip, _aclip), 'minimum': (_smin, np.minimum), 'maximum': (_smax, np.maximum),
+    'where': (_swhere, np.where), 'sqrt': (math.sqrt, np.sqrt), 'vec': (_svec, _avec),
+    'cvec': (_scvec, _acvec), 'vmul3': (_svmul3, _avmul3), 'vclip_axpy': (_svclip_axpy, _avclip_axpy),
+    'neg_dot': (_sneg_dot, _aneg_dot), 'sum_sq': (_ssum_sq, _asum_sq),
+    'slack_abs_sum': (_sslack_abs_sum, _aslack_abs_sum),
+}
+# What a formula in a scenario file may call, in the same two columns.
+_FORMULA_FUNCTIONS: dict[str, tuple[Callable[..., Any], Callable[..., Any]]] = {
+    'sin': (math.sin, np.sin), 'cos': (math.cos, np.cos), 'tan': (math.tan, np.tan),
+    'exp': (math.exp, np.exp), 'log': (math.log, np.log), 'sqrt': (math.sqrt, np.sqrt),
+    'tanh': (math.tanh, np.tanh), 'sinh': (math.sinh, np.sinh), 'cosh': (math.cosh, np.cosh),
+    'atan': (math.atan, np.arctan), 'atan2': (math.atan2, np.arctan2),
+    'asin': (math.asin, np.arcsin), 'acos': (math.acos, np.arccos),
+    'abs': (abs, np.abs), 'sign': (_ssign, np.sign), 'sat': (_ssat, _asat),
+    'min': (_smin, np.minimum), 'max': (_smax, np.maximum),
+}
+_FLOAT, _ARRAY = 0, 1       # the columns
+
+
+def _install(cls: type[Ops], column: int) -> type[Ops]:
+    """Give a back-end class its column of the tables (static methods and ``functions``)."""
+    for name, impls in _OPERATIONS.items():
+        setattr(cls, name, staticmethod(impls[column]))
+    cls.functions = {name: impls[column] for name, impls in _FORMULA_FUNCTIONS.items()}
+    return cls
+
+
+class ScalarOps(Ops):
+    """Python-float back-end (math module)."""
+
+    name = 'scalar'
+
+
 class ArrayOps(Ops):
     """NumPy back-end: every value is an array of shape ``(N,)`` (or broadcastable)."""
 
     name = 'array'
-    clip = staticmethod(_aclip)
-    minimum = staticmethod(np.minimum)
-    maximum = staticmethod(np.maximum)
-    where = staticmethod(np.where)
-    sqrt = staticmethod(np.sqrt)
-    vec = staticmethod(_avec)
-    cvec = staticmethod(_acvec)
-    vmul3 = staticmethod(_avmul3)
-    vclip_axpy = staticmethod(_avclip_axpy)
-    neg_dot = staticmethod(_aneg_dot)
-    sum_sq = staticmethod(_asum_sq)
-    slack_abs_sum = staticmethod(_aslack_abs_sum)
-    functions = {
-        'sin': np.sin, 'cos': np.cos, 'tan': np.tan, 'exp': np.exp, 'log': np.log,
-        'sqrt': np.sqrt, 'tanh': np.tanh, 'sinh': np.sinh, 'cosh': np.cosh,
-        'atan': np.arctan, 'atan2': np.arctan2, 'asin': np.arcsin, 'acos': np.arccos,
-        'abs': np.abs, 'sign': np.sign, 'sat': _asat, 'min': np.minimum, 'max': np.maximum,
-    }
 
 
+_install(ScalarOps, _FLOAT)
+_install(ArrayOps, _ARRAY)
 SCALAR = ScalarOps()
 ARRAY = ArrayOps()

@@ -19,10 +19,12 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
-from .backlash import BacklashParams, gap_mask, model_error, play
 from ..errors import ModelError
-from .expressions import _CONSTANTS, compile_function, parse, state_names
+from .backlash import BacklashParams, gap_mask, model_error, play
+from .expressions import CONSTANTS, compile_function, parse, state_names
 from .ops import SCALAR, Ops
+
+__all__ = ['CompiledPlant', 'Plant', 'PlantParams', 'PlantSpec']
 
 
 @dataclass(frozen=True)
@@ -57,7 +59,7 @@ class PlantSpec:
         """Compile the formulas for back-end ``ops``.
 
         Args:
-            ops: :data:`~arc_servo.ops.SCALAR` or :data:`~arc_servo.ops.ARRAY`.
+            ops: :data:`~arc_servo.model.ops.SCALAR` or :data:`~arc_servo.model.ops.ARRAY`.
 
         Returns:
             The compiled functions.
@@ -94,7 +96,7 @@ class CompiledPlant:
         regressors = _compile_regressors(spec, ops)
         disturbance = compile_function(['t', *xs], f'({spec.disturbance}) + 0.0 * x1', ops,
                                        name='disturbance')
-        terms = [f'{a} * ({r})' for a, r in zip(a_s, spec.regressors)]
+        terms = [f'{a} * ({r})' for a, r in zip(a_s, spec.regressors, strict=True)]
         accel_body = ' + '.join([*terms, 'b * w', f'({spec.disturbance})'])
         accel_args = ['t', *xs, 'w', *a_s, 'b']
         accel = compile_function(accel_args, accel_body, ops, name='accel')
@@ -126,7 +128,7 @@ def _cse_function(name: str, args: Sequence[str], statements: Sequence[tuple[str
     subtrees have equal values: the second one is replaced by a local holding the first.
     Every remaining expression keeps its tree, i.e. the same floating-point operations in
     the same order; only duplicates are dropped. (The formulas are white-listed pure
-    arithmetic and functions, see :mod:`arc_servo.expressions`.)
+    arithmetic and functions, see :mod:`arc_servo.model.expressions`.)
     """
     counts: dict[str, int] = {}
 
@@ -169,7 +171,7 @@ def _cse_function(name: str, args: Sequence[str], statements: Sequence[tuple[str
     lines.append(f'    return {ast.unparse(res)}')
     src = f'def {name}({", ".join(args)}):\n' + '\n'.join(lines) + '\n'
     namespace: dict[str, Any] = dict(ops.functions)
-    namespace.update(_CONSTANTS)
+    namespace.update(CONSTANTS)
     namespace.update(extra or {})
     exec(compile(src, f'<arc_servo:{name}>', 'exec'), namespace)  # noqa: S102 - white-listed formulas
     fn = namespace[name]
@@ -196,7 +198,7 @@ def _compile_rk4(spec: PlantSpec, ops: Ops) -> Callable[..., tuple[Any, ...]]:
     n, p = spec.order, spec.p
     xs = state_names(n)
     a_s = [f'a{i + 1}' for i in range(p)]
-    terms = [f'{a} * ({r})' for a, r in zip(a_s, spec.regressors)]
+    terms = [f'{a} * ({r})' for a, r in zip(a_s, spec.regressors, strict=True)]
     accel_src = ' + '.join([*terms, 'b * w', f'({spec.disturbance})'])
     stmts: list[tuple[str, ast.expr]] = [('hh', _expr('0.5 * h'))]
 
@@ -204,7 +206,7 @@ def _compile_rk4(spec: PlantSpec, ops: Ops) -> Callable[..., tuple[Any, ...]]:
         # dx_i/dt = x_{i+1} (i < n), dx_n/dt = F(...)
         for i in range(n - 1):
             stmts.append((f'k{k}_{i}', _expr(ys[i + 1])))
-        mapping = {x: y for x, y in zip(xs, ys)}
+        mapping = dict(zip(xs, ys, strict=True))
         mapping['t'] = tt
         stmts.append((f'k{k}_{n - 1}', _expr(accel_src, mapping)))
 
@@ -262,7 +264,7 @@ class Plant:
     """A simulated plant: backlash followed by the dynamics (1), integrated with RK4.
 
     For the batch simulator the parameters and state are arrays of shape ``(N,)`` and
-    ``ops`` is :data:`~arc_servo.ops.ARRAY`; the code is the same.
+    ``ops`` is :data:`~arc_servo.model.ops.ARRAY`; the code is the same.
 
     Args:
         compiled: Functions of the spec for this back-end.

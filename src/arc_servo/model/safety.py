@@ -23,7 +23,10 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 from ..errors import ScenarioError
+from ..limits import value_error
 from .ops import SCALAR, Ops
+
+__all__ = ['DEFAULT_U_LIMIT', 'SAFETY_KEYS', 'ActuatorGuard', 'SafetyConfig', 'parse_safety']
 
 SAFETY_KEYS = {'u_limit', 'watchdog', 'safe_u'}
 DEFAULT_U_LIMIT = 1000.0
@@ -72,13 +75,10 @@ def parse_safety(sec: Mapping[str, Any] | None) -> SafetyConfig:
     d = SafetyConfig().to_dict()
     for key in SAFETY_KEYS:
         v = sec.get(key, d[key])
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ScenarioError(f'safety.{key}', f'expected a finite number, got {v!r}')
+        err = value_error(f'safety.{key}', v)
+        if err is not None:
+            raise ScenarioError(f'safety.{key}', err)
         d[key] = float(v)
-    if not d['u_limit'] > 0:
-        raise ScenarioError('safety.u_limit', f'must be > 0, got {d["u_limit"]}')
-    if not d['watchdog'] > 0:
-        raise ScenarioError('safety.watchdog', f'must be > 0, got {d["watchdog"]}')
     if abs(d['safe_u']) > d['u_limit']:
         raise ScenarioError('safety.safe_u', f'|{d["safe_u"]}| exceeds u_limit {d["u_limit"]}')
     return SafetyConfig(**d)

@@ -13,13 +13,15 @@ lockstep run of the node graph see the same noise sample for sample.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from ..errors import ScenarioError
+from ..limits import value_error
+
+__all__ = ['SENSOR_KEYS', 'Sensor', 'SensorConfig', 'ideal_sensor', 'parse_sensor']
 
 SENSOR_KEYS = {'noise_std', 'quantization', 'seed'}
 
@@ -79,12 +81,14 @@ def parse_sensor(sec: Mapping[str, Any] | None, n: int) -> SensorConfig:
         if not isinstance(v, (list, tuple)) or len(v) != n:
             raise ScenarioError(f'sensor.{key}', f'expected a list of {n} numbers')
         for i, x in enumerate(v):
-            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or x < 0:
-                raise ScenarioError(f'sensor.{key}[{i}]', f'must be a finite number >= 0, got {x!r}')
+            err = value_error(f'sensor.{key}', x)
+            if err is not None:
+                raise ScenarioError(f'sensor.{key}[{i}]', err)
         out[key] = tuple(float(x) for x in v)
     seed = sec.get('seed', 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ScenarioError('sensor.seed', f'must be an integer >= 0, got {seed!r}')
+    err = value_error('sensor.seed', seed)
+    if err is not None:
+        raise ScenarioError('sensor.seed', err)
     return SensorConfig(out['noise_std'], out['quantization'], seed)
 
 
@@ -108,7 +112,8 @@ class Sensor:
             return tuple(x)
         nu = self.rng.standard_normal(len(x)).tolist() if self.noisy else [0.0] * len(x)
         out = []
-        for xi, s, q, v in zip(x, self.sigma, self.q, nu):
+        # strict=False: every step; the sizes are n by construction (parse_sensor, the plant's state)
+        for xi, s, q, v in zip(x, self.sigma, self.q, nu, strict=False):
             y = xi + s * v
             out.append(q * round(y / q) if q > 0 else y)
         return tuple(out)

@@ -2,15 +2,25 @@
 
 The paper's reference is a sum of sines (Section IV). Each trajectory returns
 (y_d, ẏ_d, …, y_d⁽ᵏ⁾) analytically, so the controller never differentiates numerically.
+
+A scenario's ``trajectory`` section names the ``type`` (:data:`TRAJECTORY_TYPES`) and that
+type's keys (:data:`TRAJECTORY_KEYS`, the fields of its class); :func:`trajectory_defaults`
+gives the keys that have a default (the trajectory node declares one ROS parameter per key).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass, fields
 from typing import Any, Mapping, Protocol
 
 from ..errors import ScenarioError
+from ..limits import limit_error
+
+__all__ = [
+    'TRAJECTORY_KEYS', 'TRAJECTORY_TYPES', 'Constant', 'SmoothSquare', 'SumOfSines', 'Trajectory', 'make_trajectory',
+    'trajectory_defaults',
+]
 
 
 class Trajectory(Protocol):
@@ -39,7 +49,8 @@ class SumOfSines:
     def derivatives(self, t: float, order: int) -> tuple[float, ...]:
         """k-th derivative: Σ A ωᵏ sin(ω t + φ + kπ/2), i.e. A ωᵏ·(sin, cos, −sin, −cos)[k mod 4]."""
         out = [self.offset] + [0.0] * order
-        for a, w, ph in zip(self.amplitudes, self.frequencies, self.phases):
+        # strict=False: every step; make_trajectory checks the three lengths once
+        for a, w, ph in zip(self.amplitudes, self.frequencies, self.phases, strict=False):
             x = w * t + ph
             sc = (math.sin(x), math.cos(x))
             g = a
@@ -52,9 +63,13 @@ class SumOfSines:
 
 @dataclass(frozen=True)
 class Constant:
-    """y_d = value (a set-point)."""
+    """y_d = value (a set-point).
 
-    value: float
+    Attributes:
+        value: The set-point.
+    """
+
+    value: float = 0.0
 
     def derivatives(self, t: float, order: int) -> tuple[float, ...]:
         """Set-point and zero derivatives."""
@@ -72,10 +87,10 @@ class SmoothSquare:
         ramp: Duration of each transition (s), at most half the period.
     """
 
-    low: float
-    high: float
-    period: float
-    ramp: float
+    low: float = -0.5
+    high: float = 0.5
+    period: float = 4.0
+    ramp: float = 0.5
 
     def derivatives(self, t: float, order: int) -> tuple[float, ...]:
         """Levels with a quintic blend σ(τ) = 10τ³ − 15τ⁴ + 6τ⁵ at each switch."""
@@ -98,7 +113,24 @@ class SmoothSquare:
         return tuple(out)
 
 
-TRAJECTORY_TYPES = ('sines', 'constant', 'smooth_square')
+_CLASSES = {'sines': SumOfSines, 'constant': Constant, 'smooth_square': SmoothSquare}
+TRAJECTORY_TYPES = tuple(_CLASSES)
+"""Values of ``trajectory.type``."""
+TRAJECTORY_KEYS: Mapping[str, tuple[str, ...]] = {
+    kind: tuple(f.name for f in fields(cls)) for kind, cls in _CLASSES.items()}
+"""Keys of each type's section besides ``type`` (the fields of its class)."""
+
+
+def trajectory_defaults() -> dict[str, Any]:
+    """Default of every trajectory key that has one, over all types (the classes' defaults).
+
+    A scenario section must still give the keys :func:`make_trajectory` requires; these
+    are for interfaces that need a value for every key (the trajectory node's parameters).
+
+    Returns:
+        key -> default (``amplitudes``, ``frequencies`` and ``phases`` have none).
+    """
+    return {f.name: f.default for cls in _CLASSES.values() for f in fields(cls) if f.default is not MISSING}
 
 
 def _floats(cfg: Mapping[str, Any], key: str, field: str) -> tuple[float, ...]:
@@ -109,12 +141,13 @@ def _floats(cfg: Mapping[str, Any], key: str, field: str) -> tuple[float, ...]:
     return tuple(float(x) for x in v)
 
 
-def _float(cfg: Mapping[str, Any], key: str, field: str, *, positive: bool = False) -> float:
+def _float(cfg: Mapping[str, Any], key: str, field: str) -> float:
     v = cfg.get(key)
     if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
         raise ScenarioError(f'{field}.{key}', f'expected a finite number, got {v!r}')
-    if positive and v <= 0:
-        raise ScenarioError(f'{field}.{key}', f'must be > 0, got {v}')
+    err = limit_error(f'trajectory.{key}', v)      # the range of the key, whatever the section's name
+    if err is not None:
+        raise ScenarioError(f'{field}.{key}', err)
     return float(v)
 
 
@@ -132,12 +165,9 @@ def make_trajectory(cfg: Mapping[str, Any], field: str = 'trajectory') -> Trajec
         ScenarioError: Unknown type, missing or bad fields, unknown keys.
     """
     kind = cfg.get('type')
-    allowed = {'sines': {'amplitudes', 'frequencies', 'phases', 'offset'},
-               'constant': {'value'},
-               'smooth_square': {'low', 'high', 'period', 'ramp'}}
-    if kind not in allowed:
+    if kind not in TRAJECTORY_KEYS:
         raise ScenarioError(f'{field}.type', f'must be one of {TRAJECTORY_TYPES}, got {kind!r}')
-    extra = set(cfg) - allowed[kind] - {'type'}
+    extra = set(cfg) - set(TRAJECTORY_KEYS[kind]) - {'type'}
     if extra:
         raise ScenarioError(f'{field}.{sorted(extra)[0]}', f'unknown key for type {kind!r}')
     if kind == 'sines':
@@ -150,8 +180,8 @@ def make_trajectory(cfg: Mapping[str, Any], field: str = 'trajectory') -> Trajec
         return SumOfSines(amp, freq, ph, off)
     if kind == 'constant':
         return Constant(_float(cfg, 'value', field))
-    period = _float(cfg, 'period', field, positive=True)
-    ramp = _float(cfg, 'ramp', field, positive=True)
+    period = _float(cfg, 'period', field)
+    ramp = _float(cfg, 'ramp', field)
     if ramp > period / 2:
         raise ScenarioError(f'{field}.ramp', f'must be at most period/2 = {period / 2}')
     return SmoothSquare(_float(cfg, 'low', field), _float(cfg, 'high', field), period, ramp)

@@ -10,10 +10,10 @@ once on NumPy arrays. Both call :func:`run_loop`, so the control law, the backla
 integrator are the same code in either path.
 
 Divergence. A run whose loop blows up (the literal (18) at T = 1 ms, a bad gain) stops
-instead of raising: a sample counts as diverged when computing it raised
-``OverflowError``, ``FloatingPointError``, ``ZeroDivisionError`` or a math-domain
-``ValueError`` (the float path), or when its state or command is non-finite or larger
-than :data:`DIVERGENCE_LIMIT` in magnitude. ``res.extra['diverged_at']`` is the time of
+instead of raising: a sample counts as diverged by the rule of :mod:`arc_servo.model.divergence`
+(which plant_sim and the virtual drive apply too): computing it raised an arithmetic error
+or a math-domain ``ValueError`` (the float path), or its state or command is non-finite or
+larger than :data:`DIVERGENCE_LIMIT` in magnitude. ``res.extra['diverged_at']`` is the time of
 that first diverged sample (``None`` if there was none) and ``res.extra['diverged_reason']``
 says why. :func:`simulate` *truncates* the recorded arrays: they hold every sample that
 was computed, the first absurd one included when it could be computed (so the blow-up is
@@ -31,23 +31,17 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ..model.bounds import midpoint_d_c, theta_true
-from ..contract import ABSURD
+from ..control.arc import ARCController
+from ..control.factory import Controller, make_controller
 from ..errors import ModelError
-from ..control.baselines import Controller, make_controller
-from ..control.arc import ARCController  # noqa: F401  (the batch path)
+from ..model.backlash import gap_mask, model_error
+from ..model.bounds import midpoint_d_c, theta_true
+from ..model.divergence import DIVERGENCE_ERRORS, DIVERGENCE_LIMIT, is_divergence
 from ..model.ops import ARRAY, SCALAR, Ops
-from ..model.backlash import model_error
-from ..model.backlash import gap_mask
 from ..model.plant import Plant
 from ..model.safety import ActuatorGuard
 from ..model.sensor import Sensor
 from ..scenario import Scenario
-
-DIVERGENCE_LIMIT = ABSURD
-"""|x_i| or |u| above this (or non-finite) counts as divergence."""
-
-_DIVERGENCE_ERRORS = (OverflowError, FloatingPointError, ZeroDivisionError, ValueError)
 
 
 @dataclass
@@ -113,6 +107,41 @@ def _allocate(steps: int, n: int, q: int, shape: tuple[int, ...], period: float)
     return rec
 
 
+def _recorder(rec: dict[str, np.ndarray], n: int) -> Callable[[int, Sequence[Any], Sequence[float], Any, Plant],
+                                                              None]:
+    """The per-sample recording both loops share: sample k's x, x_d, controller outputs, u_applied, w.
+
+    Args:
+        rec: Arrays from :func:`_allocate`.
+        n: Plant order.
+
+    Returns:
+        ``record(k, x, xd, out, plant)``, called after ``plant.apply`` (u_applied is the plant's u).
+    """
+    r_u, r_s, r_ua, r_us1, r_us2 = rec['u'], rec['s'], rec['u_a'], rec['u_s1'], rec['u_s2']
+    r_env, r_eps, r_w, r_uap = rec['envelope'], rec['eps_eff'], rec['w'], rec['u_applied']
+    r_x, r_th, r_phi, r_xd = rec['x'], rec['theta'], rec['phi'], rec['xd']
+
+    def record(k: int, x: Sequence[Any], xd: Sequence[float], out: Any, plant: Plant) -> None:
+        r_uap[k] = plant.u
+        rk = r_x[k]
+        for i in range(n):                  # componentwise: floats, or (N,) arrays of a batch
+            rk[i] = x[i]
+        r_xd[k] = xd
+        r_u[k] = out.u
+        r_s[k] = out.s
+        r_ua[k] = out.u_a
+        r_us1[k] = out.u_s1
+        r_us2[k] = out.u_s2
+        r_th[k] = out.theta
+        r_phi[k] = out.phi
+        r_env[k] = out.envelope
+        r_eps[k] = out.eps_eff
+        r_w[k] = plant.w
+
+    return record
+
+
 def run_loop(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence[float]], steps: int,
              period: float, ops: Ops, shape: tuple[int, ...],
              sense: Callable[[Sequence[float]], Sequence[float]] | None = None,
@@ -129,13 +158,13 @@ def run_loop(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence[flo
         ops: Back-end.
         shape: ``()`` for one plant, ``(N,)`` for a batch.
 
-        sense: Measurement of the state (:class:`~arc_servo.sensor.Sensor`); None: exact.
+        sense: Measurement of the state (:class:`~arc_servo.model.sensor.Sensor`); None: exact.
             One plant only. The recorded ``x`` is then what the sensor reported (what
             /servo/state carries) and ``x_true`` the plant's state.
 
         progress: Called as ``progress(done, steps)`` every 500 samples (batch only).
         limit: The actuator limit between controller and plant
-            (:meth:`~arc_servo.safety.ActuatorGuard.limit`); None: none. ``u`` records
+            (:meth:`~arc_servo.model.safety.ActuatorGuard.limit`); None: none. ``u`` records
             the controller's command, ``u_applied`` what reached the backlash.
 
     Returns:
@@ -156,13 +185,11 @@ def _loop_scalar(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence
     n, q = ctrl.n, len(ctrl.theta)
     rec = _allocate(steps, n, q, (), period)
     step, apply, advance = ctrl.step, plant.apply, plant.advance
-    r_u, r_s, r_ua, r_us1, r_us2 = rec['u'], rec['s'], rec['u_a'], rec['u_s1'], rec['u_s2']
-    r_env, r_eps, r_w, r_db, r_D = rec['envelope'], rec['eps_eff'], rec['w'], rec['d_b'], rec['Delta']
-    r_uap = rec['u_applied']
-    r_x, r_th, r_phi, r_gap, r_xd = rec['x'], rec['theta'], rec['phi'], rec['in_gap'], rec['xd']
+    record = _recorder(rec, n)
+    r_db, r_D, r_gap = rec['d_b'], rec['Delta'], rec['in_gap']
     lim = DIVERGENCE_LIMIT
     done, diverged_at, reason = steps, None, None
-    r_xt = rec['x_true'] = np.empty_like(r_x) if sense is not None else r_x
+    r_xt = rec['x_true'] = np.empty_like(rec['x']) if sense is not None else rec['x']
     for k in range(steps):
         t = k * period
         try:
@@ -174,26 +201,16 @@ def _loop_scalar(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence
             out = step(t, x, xd)
             u = out.u
             apply(limit(u))
-            r_uap[k] = plant.u
-            r_x[k] = x
-            r_xd[k] = xd
-            r_u[k] = u
-            r_s[k] = out.s
-            r_ua[k] = out.u_a
-            r_us1[k] = out.u_s1
-            r_us2[k] = out.u_s2
-            r_th[k] = out.theta
-            r_phi[k] = out.phi
-            r_env[k] = out.envelope
-            r_eps[k] = out.eps_eff
-            r_w[k] = plant.w
+            record(k, x, xd, out, plant)
             r_db[k] = plant.d_b
             r_D[k] = plant.disturbance()
             r_gap[k] = plant.in_gap()
-        except _DIVERGENCE_ERRORS as exc:       # sample k could not be computed
-            _reraise_if_not_math(exc)
+        except DIVERGENCE_ERRORS as exc:       # sample k could not be computed
+            if not is_divergence(exc):
+                raise
             done, diverged_at, reason = k, t, f'{type(exc).__name__}: {exc}'
             break
+        # model.divergence.beyond_limit, inlined: this loop is the simulator's hot path
         if not abs(u) <= lim:
             done, diverged_at, reason = k + 1, t, f'|u| = {abs(u):.3g} > {lim:g}'
             break
@@ -205,8 +222,9 @@ def _loop_scalar(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence
             break
         try:
             advance(period)
-        except _DIVERGENCE_ERRORS as exc:       # the state of sample k + 1 could not be computed
-            _reraise_if_not_math(exc)
+        except DIVERGENCE_ERRORS as exc:       # the state of sample k + 1 could not be computed
+            if not is_divergence(exc):
+                raise
             done, diverged_at, reason = k + 1, (k + 1) * period, f'{type(exc).__name__}: {exc}'
             break
     if done < steps:
@@ -214,12 +232,6 @@ def _loop_scalar(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence
     rec['diverged_at'] = diverged_at
     rec['diverged_reason'] = reason
     return rec
-
-
-def _reraise_if_not_math(exc: Exception) -> None:
-    """A ValueError counts as divergence only when it is a math-domain error (sqrt(-1), sin(inf))."""
-    if isinstance(exc, ValueError) and 'math domain' not in str(exc):
-        raise exc
 
 
 def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]],
@@ -234,10 +246,7 @@ def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequen
     n, q = ctrl.n, len(ctrl.theta)
     rec = _allocate(steps, n, q, shape, period)
     step, apply, advance = ctrl.step, plant.apply, plant.advance
-    r_u, r_s, r_ua, r_us1, r_us2 = rec['u'], rec['s'], rec['u_a'], rec['u_s1'], rec['u_s2']
-    r_env, r_eps, r_w = rec['envelope'], rec['eps_eff'], rec['w']
-    r_uap = rec['u_applied']
-    r_x, r_th, r_phi, r_xd = rec['x'], rec['theta'], rec['phi'], rec['xd']
+    record = _recorder(rec, n)
     done = steps
     with np.errstate(all='ignore'):       # diverging plants become inf/NaN; found below
         for k in range(steps):
@@ -246,21 +255,7 @@ def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequen
             xd = ref(t)
             out = step(t, x, xd)
             apply(limit(out.u))
-            r_uap[k] = plant.u
-            rk = r_x[k]
-            for i in range(n):
-                rk[i] = x[i]
-            r_xd[k] = xd
-            r_u[k] = out.u
-            r_s[k] = out.s
-            r_ua[k] = out.u_a
-            r_us1[k] = out.u_s1
-            r_us2[k] = out.u_s2
-            r_th[k] = out.theta
-            r_phi[k] = out.phi
-            r_env[k] = out.envelope
-            r_eps[k] = out.eps_eff
-            r_w[k] = plant.w
+            record(k, x, xd, out, plant)
             if progress is not None and k % 500 == 499:
                 progress(k + 1, steps)
             if k % 1024 == 1023 and not np.any(np.abs(out.u) <= DIVERGENCE_LIMIT):

@@ -1,7 +1,7 @@
 """arc_controller: the ARC law (13)–(18) of the arc_servo library behind the servo topics.
 
 ``controller.type`` selects the law (``arc``, or the baselines ``pid`` and ``inverse`` of
-:mod:`arc_servo.baselines`, with their ``pid.*`` / ``inverse.*`` parameters); the same
+:mod:`arc_servo.control.baselines`, with their ``pid.*`` / ``inverse.*`` parameters); the same
 library objects run in the offline simulator.
 
 The node knows only what Assumption 5 allows: the state, the reference, the plant
@@ -10,7 +10,13 @@ know whether the plant is plant_sim, a hardware driver or a bag player.
 
 Trigger: by default the law runs on each state's arrival (``trigger: state``), so the
 command leaves within the computation time instead of waiting up to a period for a
-free-running timer; ``trigger: timer`` runs it on a timer for comparison.
+free-running timer; ``trigger: timer`` runs it on a timer for comparison. As a process of
+its own (``main``) with ``trigger: state``, the node blocks on one wait set of its state
+and reference subscriptions and takes their messages itself (:mod:`arc_servo_ros.hotpath`):
+woken by a state and nothing else, the reference samples that came meanwhile taken in the
+same wake-up, command and diagnostics published as pre-serialized CDR. The executor only
+serves the start stamp and the parameter services, at 20 Hz. In a shared executor (tests),
+or with ``trigger: timer``, the subscriptions' callbacks do the same work.
 
 QoS (realtime): the state reader keeps only the newest sample and, like the reference
 reader, is best effort: a controller that falls behind computes on the present state, and
@@ -48,20 +54,52 @@ import os
 from bisect import bisect_left
 from collections import deque
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
-from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from arc_servo.contract import (STALE_DESIRED, STALE_STATE, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS,
-                                TOPIC_STATE, command_fields, desired_fields, diagnostics_fields, state_fields)
-from arc_servo.control.baselines import ControllerParts, make_controller
+from arc_servo.contract import (
+    STALE_DESIRED,
+    STALE_STATE,
+    TOPIC_COMMAND,
+    TOPIC_DESIRED,
+    TOPIC_DIAGNOSTICS,
+    TOPIC_STATE,
+    command_fields,
+    desired_fields,
+    diagnostics_fields,
+    state_fields,
+)
+from arc_servo.control.factory import ControllerParts, make_controller
 from arc_servo.errors import ModelError, ScenarioError
-from arc_servo.scenario import (parse_bounds, parse_controller, parse_controller_type, parse_inverse, parse_pid,
-                                parse_plant_spec)
+from arc_servo.health import Window
+from arc_servo.scenario import (
+    parse_bounds,
+    parse_controller,
+    parse_controller_type,
+    parse_inverse,
+    parse_pid,
+    parse_plant_spec,
+)
 
-from .common import (QOS_CONTROL, QOS_LATEST, QOS_PUBLISH, QOS_REFERENCE, QOS_REFERENCE_LIVE, Param, StartGate,
-                     Validator, declare, multiarray, nest, run_node)
+from .common import (
+    QOS_CONTROL,
+    QOS_LATEST,
+    QOS_PUBLISH,
+    QOS_REFERENCE,
+    QOS_REFERENCE_LIVE,
+    Param,
+    StartGate,
+    Validator,
+    declare,
+    make_executor,
+    nest,
+    run_node,
+    spin_until,
+)
+from .diagnostics import DiagnosticsPublisher, LoopWindow, diagnostics_params
+from .hotpath import RawReader, RawWriter, serve_loop
+from .managed import ManagedLoopNode, lifecycle_params
 from .params import common_params, scenario_error, section_params
 
 
@@ -125,17 +163,14 @@ class ReferenceBuffer:
         t0, t1 = ts[i - 1], ts[i]
         a = (t - t0) / (t1 - t0)
         v0, v1 = self.v[i - 1], self.v[i]
-        return tuple(x0 + a * (x1 - x0) for x0, x1 in zip(v0, v1)), False
+        return tuple(x0 + a * (x1 - x0) for x0, x1 in zip(v0, v1, strict=True)), False
 
 
-class ArcControllerNode(Node):
+class ArcControllerNode(ManagedLoopNode):
     """ARC controller node (see the module docstring).
 
-    Args:
-        **kwargs: Passed to rclpy's Node.
-
-    Raises:
-        ParameterError: An invalid parameter (the message names it).
+    Keyword arguments go to rclpy's Node; a ParameterError at construction means
+    an invalid parameter (the message names it).
     """
 
     def __init__(self, **kwargs: Any) -> None:
@@ -150,12 +185,16 @@ class ArcControllerNode(Node):
                   1e-3, 10.0),
             Param('stale_timeout', 0.005, 'realtime: a state older than this, or a reference '
                   'extrapolated further than this, is stale: flagged, and no adaptation (s)', 1e-4, 10.0),
-        ] + section_params('plant', only=('order', 'regressors')) + section_params('bounds')
-            + section_params('controller') + section_params('pid') + section_params('inverse'))
+            Param('safe_u', 0.0, 'the command sent on deactivate (the plant side\'s safety.safe_u)', -1e12, 1e12),
+        ] + lifecycle_params() + section_params('plant', only=('order', 'regressors')) + section_params('bounds')
+            + section_params('controller') + section_params('pid') + section_params('inverse')
+            + diagnostics_params())
         self.mode = values['mode']
         self.trigger = values['trigger']
         self.stale_timeout = values['stale_timeout']
         self.max_extrapolation = values['max_extrapolation']
+        self.safe_u = values['safe_u']
+        self.last_state_t = math.nan      # the newest state seen: what the deactivate command answers
         self.reference_lost = 0
         self.resume_file = Path(values['resume_file']) if values['resume_file'] else None
         self.resumed_from: float | None = None
@@ -176,6 +215,7 @@ class ArcControllerNode(Node):
             raise scenario_error(exc) from None
         try:
             self.ctrl = make_controller(parts)
+            self.parts = parts                # cleanup builds the law again from them
         except ModelError as exc:
             raise scenario_error(ScenarioError('controller.type', str(exc))) from None
         self.controller_type = kind
@@ -188,21 +228,44 @@ class ArcControllerNode(Node):
         self.no_reference = 0
         self.before_start = 0
         self.failed = 0
+        self.inactive_states = 0
+        self.outside_envelope = 0       # samples with |s| above the Theorem-1 envelope
+        self.last_eps_eff = math.nan
+        self.window = LoopWindow(cfg.period)
+        self._diag_prev = (0, 0)
         self.computed = 0
         self.v_state = Validator(self, TOPIC_STATE, state_fields(self.n))
         self.v_desired = Validator(self, TOPIC_DESIRED, desired_fields(self.n))
-        self.cmd_msg = multiarray(command_fields())
-        self.diag_msg = multiarray(diagnostics_fields(self.p))
         self.pub_cmd = self.create_publisher(Float64MultiArray, TOPIC_COMMAND, QOS_PUBLISH)
-        self.pub_diag = self.create_publisher(Float64MultiArray, TOPIC_DIAGNOSTICS, QOS_PUBLISH)
+        self.out_cmd = RawWriter(self.pub_cmd, command_fields())
+        self.out_diag = RawWriter(self.create_publisher(Float64MultiArray, TOPIC_DIAGNOSTICS, QOS_PUBLISH),
+                                  diagnostics_fields(self.p))
         self.has_estimates = hasattr(self.ctrl, 'set_estimates')   # the arc law (the PID has none)
         if self.resume_file is not None and self.has_estimates and self.resume_file.exists():
             self._resume()
-        self.create_subscription(Float64MultiArray, TOPIC_STATE, self.on_state,
-                                 QOS_LATEST if self.mode == 'realtime' else QOS_CONTROL)
-        self.create_subscription(Float64MultiArray, TOPIC_DESIRED, self.on_desired,
-                                 QOS_REFERENCE_LIVE if self.mode == 'realtime' else QOS_REFERENCE)
+        self.states = RawReader(self.create_subscription(
+            Float64MultiArray, TOPIC_STATE, self.on_state_raw,
+            QOS_LATEST if self.mode == 'realtime' else QOS_CONTROL, raw=True), self.v_state)
+        self.desired = RawReader(self.create_subscription(
+            Float64MultiArray, TOPIC_DESIRED, self.on_desired_raw,
+            QOS_REFERENCE_LIVE if self.mode == 'realtime' else QOS_REFERENCE, raw=True), self.v_desired)
+        self.diagnostics = DiagnosticsPublisher(self, values, self._diagnostics_window)
         self.gate = StartGate(self, self.on_start, values['start_immediately'])
+        self.start_managed(values['autostart'])
+
+    def _diagnostics_window(self, seconds: float) -> tuple[Window, dict[str, str]]:
+        """Counters of the last diagnostics window (arc_servo_ros.diagnostics)."""
+        window = self.window.close(seconds, self.gate.started,
+                                   {'cycles': self.computed, 'invalid': self.v_state.invalid + self.v_desired.invalid,
+                                    'stale': self.stale_state + self.stale_desired,
+                                    'outside_envelope': self.outside_envelope},
+                                   realtime=self.mode == 'realtime', check_rate=False)
+        now = (self.reference_lost, self.failed)
+        d = [a - b for a, b in zip(now, self._diag_prev, strict=True)]
+        self._diag_prev = now
+        return window, {'lifecycle': 'active' if self.active else 'not active', 'law': self.controller_type,
+                        'eps_eff': f'{self.last_eps_eff:.6g}', 'states_while_inactive': str(self.inactive_states),
+                        'no_reference': str(d[0]), 'law_failures': str(d[1]), 'computed': str(self.computed)}
 
     def on_start(self) -> None:
         """Timer trigger: start the timer at the control period."""
@@ -235,21 +298,22 @@ class ArcControllerNode(Node):
             self.resume_file = None
             self.get_logger().error(f'cannot write the estimates checkpoint ({exc}); checkpoints off')
 
-    def on_desired(self, msg: Float64MultiArray) -> None:
-        """Buffer a reference sample; in lockstep it may release a waiting state."""
-        data = self.v_desired(msg)
+    def on_desired_raw(self, raw: bytes) -> None:
+        """Buffer a serialized reference sample; in lockstep it may release a waiting state."""
+        data = self.desired.decode(raw)
         if data is None:
             return
         self.refs.add(data[0], data[1:])
         while self.pending_state and self.refs.newest() >= self.pending_state[0][0] - self.tol:
             self.compute(self.pending_state.popleft())
 
-    def on_state(self, msg: Float64MultiArray) -> None:
-        """A state sample: compute now (trigger 'state') or keep it for the timer."""
-        data = self.v_state(msg)
+    def on_state_raw(self, raw: bytes) -> None:
+        """A serialized state sample: compute now (trigger 'state') or keep it for the timer."""
+        data = self.states.decode(raw)
         if data is None:
             return
         state = tuple(data)
+        self.last_state_t = state[0]
         if self.trigger == 'timer':
             self.latest_state = state
         elif self.mode == 'lockstep' and self.refs.newest() < state[0] - self.tol:
@@ -263,8 +327,21 @@ class ArcControllerNode(Node):
             state, self.latest_state = self.latest_state, None
             self.compute(state)
 
+    def on_loop_deactivate(self) -> None:
+        """Deactivate: one command ``safe_u`` answering the newest state; the estimates stay as they are."""
+        t_cmd = self.last_state_t if self.mode == 'lockstep' else self.gate.now()
+        if self.gate.started and self.last_state_t == self.last_state_t:     # not NaN: a state was seen
+            self.out_cmd.publish((t_cmd, self.safe_u, self.last_state_t))
+
+    def on_loop_cleanup(self) -> None:
+        """Cleanup: the law again from its parameters, ϑ̂ back to ϑ̂(0)."""
+        self.ctrl = make_controller(self.parts)
+
     def compute(self, state: tuple[float, ...]) -> None:
         """Run the ARC law for one state sample and publish command and diagnostics."""
+        if not self.active:            # managed and not active: no command, no adaptation
+            self.inactive_states += 1
+            return
         if self.mode == 'realtime' and not self.gate.started:
             # A late joiner (a respawn) can see states before the latched start stamp: until
             # t = 0 is known its clock is not the loop's, so it would stamp commands with
@@ -319,19 +396,44 @@ class ArcControllerNode(Node):
                                     throttle_duration_sec=1.0)
             return
         t_cmd = t_s if self.mode == 'lockstep' else self.gate.now()
-        self.cmd_msg.data = [t_cmd, out.u, t_s]
-        self.pub_cmd.publish(self.cmd_msg)
-        self.diag_msg.data = [t_s, out.s, out.u_a, out.u_s1, out.u_s2, *out.theta, out.envelope, float(stale)]
-        self.pub_diag.publish(self.diag_msg)
+        self.out_cmd.publish((t_cmd, out.u, t_s))
+        self.out_diag.publish((t_s, out.s, out.u_a, out.u_s1, out.u_s2, *out.theta, out.envelope, out.eps_eff,
+                               float(stale)))
         self.computed += 1
+        if abs(out.s) > out.envelope:       # False for a law without an envelope (NaN)
+            self.outside_envelope += 1
+        self.last_eps_eff = out.eps_eff
         if self.resume_file is not None and self.has_estimates and t_s - self.last_est_t >= 0.1:
             self.last_est_t = t_s
             self._checkpoint(t_s)
 
 
+    def spin_polling(self, stop: Callable[[], bool]) -> None:
+        """Process mode: block on the state and reference readers, compute, publish; until ``stop()``.
+
+        Args:
+            stop: True once SIGINT/SIGTERM arrived.
+        """
+        if self.trigger == 'timer':          # the comparison trigger keeps the executor
+            executor = make_executor()
+            executor.add_node(self)
+            spin_until(executor, lambda: stop() or self.shut_down)
+            executor.remove_node(self)
+            return
+
+        def take() -> None:
+            # the reference first: a state's sample may have come in the same burst
+            while (got := self.desired.take()) is not None:
+                self.on_desired_raw(got[0])
+            while (got := self.states.take()) is not None:
+                self.on_state_raw(got[0])
+
+        serve_loop(self, [self.states.subscription, self.desired.subscription], stop, take)
+
+
 def main(args: list[str] | None = None) -> int:
     """Console script ``arc_controller``."""
-    return run_node(ArcControllerNode, args)
+    return run_node(ArcControllerNode, args, polling=True)
 
 
 if __name__ == '__main__':

@@ -29,22 +29,26 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray, Int64
 
 from arc_servo.bag import read_bag
-from arc_servo.contract import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_STATE, command_fields,
-                                desired_fields, state_fields)
+from arc_servo.contract import (
+    TOPIC_CLOCK,
+    TOPIC_COMMAND,
+    TOPIC_DESIRED,
+    TOPIC_STATE,
+    command_fields,
+    desired_fields,
+    state_fields,
+)
 from arc_servo.errors import ArcServoError
 
-from .common import (MODES, QOS_CONTROL, QOS_LATCHED, QOS_PUBLISH, QOS_REFERENCE, TOPIC_DONE, TOPIC_PROGRESS, Param,
-                     ParameterError, StartGate, Validator, declare, multiarray, run_node)
+from . import common
+from .common import Param, ParameterError, StartGate, Validator, declare, multiarray, run_node
 
 
 class BagPlayer(Node):
     """Bag player node (see the module docstring).
 
-    Args:
-        **kwargs: Passed to rclpy's Node.
-
-    Raises:
-        ParameterError: No or unreadable bag, or an invalid option.
+    Keyword arguments go to rclpy's Node; a ParameterError at construction means
+    no or unreadable bag, or an invalid option.
     """
 
     def __init__(self, **kwargs: Any) -> None:
@@ -52,7 +56,7 @@ class BagPlayer(Node):
         v = declare(self, [
             Param('bag', '', 'bag folder to play'),
             Param('mode', 'realtime', 'realtime (original timing) or lockstep (wait for each command)',
-                  choices=MODES),
+                  choices=common.MODES),
             Param('rate', 1.0, 'realtime: playback speed factor', 1e-3, 1e3),
             Param('loop', False, 'realtime: start again at the end (t keeps increasing)'),
             Param('start_offset', 0.0, 'skip the first seconds of the recording', 0.0, 1e7),
@@ -83,20 +87,21 @@ class BagPlayer(Node):
         self.desired_log = de.log_time_ns
         if len(self.states) == 0:
             raise ParameterError(f"parameter 'start_offset': {v['start_offset']} s is past the recording")
-        self.recorded = ({float(ts): float(u) for ts, u in zip(cm['t_state'], cm['u'])} if cm is not None else {})
+        self.recorded = ({float(ts): float(u) for ts, u in zip(cm['t_state'], cm['u'], strict=True)}
+                         if cm is not None else {})
         self.mode, self.rate, self.loop = v['mode'], v['rate'], v['loop']
         self.preview, self.check, self.report = v['preview'], v['check'], v['report']
         self.span = float(self.states[-1, 0] - self.states[0, 0]) + (
             float(np.median(np.diff(self.states[:, 0]))) if len(self.states) > 1 else 0.0)
         self.state_msg = multiarray(state_fields(self.n))
         self.desired_msg = multiarray(desired_fields(self.n))
-        self.pub_state = self.create_publisher(Float64MultiArray, TOPIC_STATE, QOS_PUBLISH)
-        self.pub_desired = self.create_publisher(Float64MultiArray, TOPIC_DESIRED, QOS_REFERENCE)
-        self.pub_clock = self.create_publisher(Clock, TOPIC_CLOCK, QOS_PUBLISH) if v['clock'] else None
-        self.pub_done = self.create_publisher(Int64, TOPIC_DONE, QOS_LATCHED)
-        self.pub_progress = self.create_publisher(Float64, TOPIC_PROGRESS, QOS_CONTROL)
+        self.pub_state = self.create_publisher(Float64MultiArray, TOPIC_STATE, common.QOS_PUBLISH)
+        self.pub_desired = self.create_publisher(Float64MultiArray, TOPIC_DESIRED, common.QOS_REFERENCE)
+        self.pub_clock = self.create_publisher(Clock, TOPIC_CLOCK, common.QOS_PUBLISH) if v['clock'] else None
+        self.pub_done = self.create_publisher(Int64, common.TOPIC_DONE, common.QOS_LATCHED)
+        self.pub_progress = self.create_publisher(Float64, common.TOPIC_PROGRESS, common.QOS_CONTROL)
         self.cmd_valid = Validator(self, TOPIC_COMMAND, command_fields())
-        self.create_subscription(Float64MultiArray, TOPIC_COMMAND, self.on_command, QOS_CONTROL)
+        self.create_subscription(Float64MultiArray, TOPIC_COMMAND, self.on_command, common.QOS_CONTROL)
         self.i_state = 0            # next state row
         self.i_desired = 0          # next desired row
         self.lap = 0

@@ -6,6 +6,7 @@ Nothing here does control math; the nodes call the ``arc_servo`` library for tha
 from __future__ import annotations
 
 import difflib
+import gc
 import math
 import os
 import signal
@@ -16,11 +17,12 @@ from typing import Any, Callable, Iterable, MutableMapping, Sequence
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, Int64, MultiArrayDimension
 
-from arc_servo.contract import ABSURD, SEPARATOR, parse_labels
+from arc_servo.contract import ABSURD, SEPARATOR, LayoutCheck
 
 TOPIC_START = '/servo/start'
 TOPIC_DONE = '/servo/done'
@@ -87,6 +89,9 @@ class Param:
         lo: Lower limit (numbers only).
         hi: Upper limit (numbers only).
         choices: Allowed strings.
+        live: The node applies a new value while it runs (``arc-servo param set``); every
+            other parameter is read-only after start-up, so a set that would change nothing
+            is refused instead of reported successful.
     """
 
     name: str
@@ -95,10 +100,11 @@ class Param:
     lo: float | None = None
     hi: float | None = None
     choices: tuple[str, ...] = ()
+    live: bool = False
 
     def descriptor(self) -> ParameterDescriptor:
         """ROS descriptor with type and range."""
-        d = ParameterDescriptor(name=self.name, description=self.description)
+        d = ParameterDescriptor(name=self.name, description=self.description, read_only=not self.live)
         v = self.default
         if isinstance(v, bool):
             d.type = ParameterType.PARAMETER_BOOL
@@ -143,7 +149,7 @@ def declare(node: Node, params: Iterable[Param]) -> dict[str, Any]:
         default = list(p.default) if isinstance(p.default, tuple) else p.default
         try:
             value = node.declare_parameter(p.name, default, p.descriptor()).value
-        except Exception as exc:  # rclpy raises several exception types here
+        except Exception as exc:  # noqa: BLE001 - rclpy raises several exception types here, each a bad value
             raise ParameterError(f'parameter {p.name!r}: {exc}') from None
         if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
             value = list(value)
@@ -220,52 +226,37 @@ class Validator:
         self.invalid = 0
         self.last_t = -math.inf
         self._last_log = 0.0
-
-    def _layout_error(self, msg: Float64MultiArray) -> str | None:
-        dims = msg.layout.dim
-        if not dims:
-            return f'no layout dimension, expected labels {self.labels!r}'
-        if dims[0].label != self.labels:       # slow path: same names, other spacing?
-            try:
-                names = parse_labels(dims[0].label)
-            except Exception as exc:  # ContractError on an empty name and the like
-                return f'bad layout label {dims[0].label!r}: {exc}'
-            if names != self.fields:
-                return f'layout label {dims[0].label!r}, expected {self.labels!r}'
-        if dims[0].size != self.size:
-            return f'layout size {dims[0].size}, expected {self.size}'
-        if msg.layout.data_offset != 0:      # the fields would start elsewhere: misread
-            return f'layout data_offset {msg.layout.data_offset}, expected 0'
-        if dims[0].stride not in (0, self.size):   # 0: publishers that leave it unset
-            return f'layout stride {dims[0].stride}, expected {self.size}'
-        return None
+        self._layout_error = LayoutCheck(labels).message_error    # the contract's rule (arc_servo.contract)
 
     def __call__(self, msg: Float64MultiArray) -> Sequence[float] | None:
         """Return the data if valid, else None (after counting and logging)."""
         data = msg.data
-        reason = None
         if len(data) != self.size:
-            reason = f'{len(data)} values, expected {self.size} ({self.labels})'
-        else:
-            reason = self._layout_error(msg)
-        if reason is None:
-            for v in data:
-                if not (-self.limit <= v <= self.limit):   # False for NaN too
-                    reason = f'non-finite or absurd value {v!r}'
-                    break
-            else:
-                if data[0] < self.last_t:
-                    reason = f't went backwards: {data[0]} after {self.last_t}'
+            return self.reject(f'{len(data)} values, expected {self.size} ({self.labels})')
+        reason = self._layout_error(msg)
         if reason is not None:
-            self.invalid += 1
-            now = time.monotonic()
-            if now - self._last_log > 1.0:
-                self._last_log = now
-                self.node.get_logger().warning(
-                    f'dropped invalid message on {self.topic}: {reason} ({self.invalid} so far)')
-            return None
+            return self.reject(reason)
+        return self.check_values(data)
+
+    def check_values(self, data: Sequence[float]) -> Sequence[float] | None:
+        """The values of a message whose layout is right: checked, or None (counted, logged)."""
+        for v in data:
+            if not (-self.limit <= v <= self.limit):   # False for NaN too
+                return self.reject(f'non-finite or absurd value {v!r}')
+        if data[0] < self.last_t:
+            return self.reject(f't went backwards: {data[0]} after {self.last_t}')
         self.last_t = data[0]
         return data
+
+    def reject(self, reason: str) -> None:
+        """Count and log (throttled) one invalid message; returns None for the caller."""
+        self.invalid += 1
+        now = time.monotonic()
+        if now - self._last_log > 1.0:
+            self._last_log = now
+            self.node.get_logger().warning(
+                f'dropped invalid message on {self.topic}: {reason} ({self.invalid} so far)')
+        return None
 
 
 def fastdds_profile() -> Path | None:
@@ -302,10 +293,9 @@ def wall_ns(node: Node) -> int:
 def make_executor() -> Any:
     """The EventsExecutor when available (much better 1 kHz timing here), else single-threaded."""
     try:
-        from rclpy.experimental import EventsExecutor
+        from rclpy.experimental import EventsExecutor  # noqa: PLC0415 - optional: older rclpy has none
         return EventsExecutor()
     except ImportError:  # pragma: no cover - older rclpy
-        from rclpy.executors import SingleThreadedExecutor
         return SingleThreadedExecutor()
 
 
@@ -315,17 +305,23 @@ def spin_until(executor: Any, stop: Callable[[], bool], timeout: float = 0.05) -
         executor.spin_once(timeout_sec=timeout)
 
 
-def run_node(factory: Callable[[], Node], args: list[str] | None = None, *, polling: bool = False) -> int:
-    """Console-script body: init, build the node, spin until SIGINT/SIGTERM, shut down cleanly.
+def run_node(factory: Callable[[], Node] | Sequence[Callable[[], Node]], args: list[str] | None = None, *,
+             polling: bool = False, loop: Callable[[list[Node], Callable[[], bool]], None] | None = None) -> int:
+    """Console-script body: init, build the node(s), spin until SIGINT/SIGTERM, shut down cleanly.
 
     Args:
-        factory: Builds the node (after rclpy.init).
+        factory: Builds the node (after rclpy.init); a sequence of factories runs several
+            nodes in this process on one executor, as a component container does
+            (``arc-servo run --compose``).
         args: Command-line arguments (ROS arguments included).
-        polling: The node runs its own loop (``spin_polling(stop)``) instead of an executor.
+        polling: The node runs its own loop (``spin_polling(stop)``) instead of an executor
+            (one node only).
+        loop: Runs the nodes instead of an executor: ``loop(nodes, stop)`` (a composed loop).
 
     Returns:
-        Exit code: 0 normal, 2 invalid parameters.
+        Exit code: 0 normal, 2 invalid parameters, else the first non-zero exit code of a node.
     """
+    factories = [factory] if callable(factory) else list(factory)
     ros_env_defaults(os.environ)        # also for a node started by hand, without env.sh
     rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     stop = {'flag': False}
@@ -333,23 +329,33 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None, *, poll
     def _handler(signum: int, frame: Any) -> None:
         stop['flag'] = True
 
+    def _code() -> int:
+        return next((c for c in (getattr(n, 'exit_code', 0) for n in nodes) if c), 0)
+
     signal.signal(signal.SIGINT, _handler)
     signal.signal(signal.SIGTERM, _handler)
     code = 0
-    node = None
+    nodes: list[Node] = []
     try:
-        node = factory()
-        if polling:
-            node.spin_polling(lambda: stop['flag'])
+        for make in factories:
+            nodes.append(make())
+        if loop is not None or (polling and len(nodes) == 1):
+            if loop is not None:
+                loop(nodes, lambda: stop['flag'])
+            else:
+                nodes[0].spin_polling(lambda: stop['flag'])
+            code = _code()
             return code
         executor = make_executor()
-        executor.add_node(node)
-        spin_until(executor, lambda: stop['flag'] or getattr(node, 'exit_code', 0) != 0)
-        code = getattr(node, 'exit_code', 0)
-        drain = getattr(node, 'drain', None)
-        if drain is not None:
-            drain(executor)
-        executor.remove_node(node)
+        for node in nodes:
+            executor.add_node(node)
+        spin_until(executor, lambda: stop['flag'] or _code() != 0)
+        code = _code()
+        for node in nodes:
+            drain = getattr(node, 'drain', None)
+            if drain is not None:
+                drain(executor)
+            executor.remove_node(node)
     except ParameterError as exc:
         print(f'[fatal] {exc}', flush=True)
         code = 2
@@ -357,15 +363,35 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None, *, poll
         code = 1                   # a crash: no "stopped (exit code 0)" on the way out
         raise
     finally:
-        if node is not None:
+        for node in nodes:
             close = getattr(node, 'close', None)
             if close is not None:
                 close()
             node.get_logger().info(f'stopped (exit code {code})')
             node.destroy_node()
+        nodes.clear()
+        gc.collect()        # a LifecycleNode frees its DDS participant (and its shared memory) only here
         if rclpy.ok():
             rclpy.shutdown()
     return code
+
+
+def log_watchdog(node: Node, safe: bool, t: float, u: float, guard: Any, verb: str = 'sending') -> None:
+    """Log a change of the watchdog's state (the safety layer's ``ActuatorGuard``).
+
+    Args:
+        node: The plant-side node.
+        safe: The safe command applies from now (else valid commands came back).
+        t: The run's time.
+        u: The safe command.
+        guard: The node's ``ActuatorGuard`` (watchdog time, trips).
+        verb: ``sending`` (to a drive) or ``applying`` (a simulated plant).
+    """
+    if safe:
+        node.get_logger().warning(f'watchdog: no valid command for {guard.config.watchdog} s at t = {t:.3f} s, '
+                                  f'{verb} safe u = {u} (trip {guard.trips})')
+    else:
+        node.get_logger().info(f'watchdog: valid commands again at t = {t:.3f} s')
 
 
 def start_publisher(node: Node) -> Any:

@@ -6,9 +6,21 @@ then latches the newest valid command (a drive that updates its output once per 
 the command computed from state k acts from tick k+1, one period of loop delay), and
 publishes /servo/state, /servo/plant/truth and /servo/plant/timing.
 
+As a process of its own (``main``) the realtime plant runs a deadline loop instead of the
+timer (:mod:`arc_servo_ros.hotpath`): absolute deadlines on the monotonic clock, overruns
+counted, the newest command taken from the subscription directly, and the three loop
+topics published as pre-serialized CDR; the executor only serves the start stamp and the
+parameter services, at 20 Hz. In a shared executor (tests) the timer drives the ticks.
+
 Lockstep mode: simulated time. Step k publishes /clock and /servo/state at t = kT, waits
 for the command computed from that state, applies it at t_k (no loop delay), integrates
 T and moves on: deterministic, and sample for sample the offline simulator.
+
+``interface:=ros2_control`` (realtime): plant_sim plays a ros2_control robot for
+:mod:`arc_servo_ros.ros2_control_bridge`: it publishes ``sensor_msgs/JointState`` of
+``joint`` on ``state_topic`` (the sensor's x1, x2; stamp = wall time of the sample) instead of
+/servo/state, and takes the joint's value of the ``Float64MultiArray`` on ``command_topic``
+instead of /servo/command; truth stays, timing, progress and done are the bridge's.
 """
 
 from __future__ import annotations
@@ -16,39 +28,74 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from typing import Any
+from typing import Any, Callable
 
-from rclpy.node import Node
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, Int64
 
-from arc_servo.contract import (ABSURD, PLANT_TIMING_FIELDS, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_PLANT_TIMING,
-                                TOPIC_STATE, TOPIC_TRUTH, command_fields, state_fields, truth_fields)
+from arc_servo.bag.codec import encode_clock
+from arc_servo.contract import (
+    PLANT_TIMING_FIELDS,
+    TOPIC_CLOCK,
+    TOPIC_COMMAND,
+    TOPIC_PLANT_TIMING,
+    TOPIC_STATE,
+    TOPIC_TRUTH,
+    command_fields,
+    state_fields,
+    truth_fields,
+)
 from arc_servo.errors import ScenarioError
+from arc_servo.health import Window
+from arc_servo.model.divergence import DIVERGENCE_ERRORS, beyond_limit, is_divergence
 from arc_servo.model.plant import Plant
 from arc_servo.model.safety import ActuatorGuard, parse_safety
-from arc_servo.scenario import PLANT_KEYS, parse_plant_spec, parse_plant_truth
 from arc_servo.model.sensor import Sensor, parse_sensor
+from arc_servo.scenario import PLANT_KEYS, parse_plant_spec, parse_plant_truth
 
-from .common import (QOS_CONTROL, QOS_LATCHED, QOS_LATEST, QOS_PUBLISH, TOPIC_DONE, TOPIC_PROGRESS,
-                     TOPIC_RECORDER_PROGRESS, Param, StartGate, Validator, declare, multiarray, nest, run_node)
+from . import common
+from .common import (
+    Param,
+    ParameterError,
+    StartGate,
+    Validator,
+    declare,
+    log_watchdog,
+    make_executor,
+    nest,
+    run_node,
+    spin_until,
+)
+from .diagnostics import DiagnosticsPublisher, LoopWindow, diagnostics_params
+from .hotpath import SERVICE_PERIOD, Deadlines, RawReader, RawWriter
+from .managed import ManagedLoopNode, lifecycle_params
 from .params import common_params, scenario_error, section_params
+from .ros2_control_io import (
+    INTERFACES,
+    QOS_HARDWARE,
+    JointCommandCheck,
+    JointCommandReader,
+    JointStateWriter,
+    NoTopic,
+    Ros2ControlSetup,
+    ros2_control_params,
+)
 
 
-class PlantSim(Node):
+class PlantSim(ManagedLoopNode):
     """Simulated plant node (see the module docstring).
 
-    Args:
-        **kwargs: Passed to rclpy's Node (``parameter_overrides`` etc.).
-
-    Raises:
-        ParameterError: An invalid parameter (the message names it).
+    Keyword arguments go to rclpy's Node; a ParameterError at construction means
+    an invalid parameter (the message names it).
     """
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('plant_sim', **kwargs)
         values = declare(self, common_params() + section_params('plant') + section_params('sensor')
-                         + section_params('safety') + [
+                         + section_params('safety') + diagnostics_params() + lifecycle_params() + [
             Param('state_subscribers', 1, 'lockstep: readers of /servo/state to wait for before step 0', 0, 100),
             Param('inject.command_delay', 0.0, 'realtime: extra seconds before a command can be '
                   'latched (a slow link)', 0.0, 1.0),
@@ -57,7 +104,10 @@ class PlantSim(Node):
             Param('inject.stall_duration', 0.0, 'realtime: length of each injected stall (s)', 0.0, 10.0),
             Param('recorder_lag', 0.0, 'lockstep: simulated seconds the plant may run ahead of '
                   'the recorder (0: do not wait for a recorder)', 0.0, 1e6),
-        ])
+            Param('interface', INTERFACES[0], 'servo: /servo/state and /servo/command; ros2_control: realtime, '
+                  'the hardware side of ros2_control_bridge (JointState on state_topic, commands from '
+                  'command_topic)', choices=INTERFACES),
+        ] + ros2_control_params())
         self.state_subscribers = values['state_subscribers']
         self.recorder_lag = values['recorder_lag']
         self.recorder_t = -math.inf
@@ -90,23 +140,47 @@ class PlantSim(Node):
         self.last_state_t = math.nan
         self.late_total = 0
         self.exit_code = 0
-        self.cmd_valid = Validator(self, TOPIC_COMMAND, command_fields())
-        self.state_msg = multiarray(state_fields(self.n))
-        self.truth_msg = multiarray(truth_fields())
-        self.timing_msg = multiarray(PLANT_TIMING_FIELDS)
-        self.pub_state = self.create_publisher(Float64MultiArray, TOPIC_STATE, QOS_PUBLISH)
-        self.pub_truth = self.create_publisher(Float64MultiArray, TOPIC_TRUTH, QOS_PUBLISH)
-        self.pub_timing = self.create_publisher(Float64MultiArray, TOPIC_PLANT_TIMING, QOS_PUBLISH)
-        self.pub_done = self.create_publisher(Int64, TOPIC_DONE, QOS_LATCHED)
-        self.pub_progress = self.create_publisher(Float64, TOPIC_PROGRESS, QOS_CONTROL)
-        self.pub_clock = (self.create_publisher(Clock, TOPIC_CLOCK, QOS_PUBLISH)
+        self.interface = values['interface']
+        if self.interface == 'ros2_control':   # the robot behind arc_servo_ros.ros2_control_bridge
+            if self.mode != 'realtime':
+                raise ParameterError("parameter 'interface': ros2_control runs in realtime mode only")
+            hw = Ros2ControlSetup.from_values(values).checked(self.n)
+            self.cmd_valid = JointCommandCheck(self, hw.command_topic, hw.joints_in_command, hw.joint_index)
+            self.pub_state = self.create_publisher(JointState, hw.state_topic, QOS_HARDWARE)
+            self.out_state = JointStateWriter(self.pub_state, hw.joint, self.n, lambda: self.gate.t0_ns)
+        else:
+            self.cmd_valid = Validator(self, TOPIC_COMMAND, command_fields())
+            self.pub_state = self.create_publisher(Float64MultiArray, TOPIC_STATE, common.QOS_PUBLISH)
+            self.out_state = RawWriter(self.pub_state, state_fields(self.n))
+        self.out_truth = RawWriter(self.create_publisher(Float64MultiArray, TOPIC_TRUTH, common.QOS_PUBLISH),
+                                   truth_fields())
+        if self.interface == 'ros2_control':
+            # hardware: its commands carry no stamp and it announces no run; the bridge, the plant
+            # side of the loop, publishes the timing, progress and done
+            self.out_timing = self.pub_done = self.pub_progress = NoTopic()
+            self.commands = JointCommandReader(self.create_subscription(
+                Float64MultiArray, hw.command_topic, self.on_command_raw, common.QOS_LATEST, raw=True),
+                self.cmd_valid, lambda: self.last_state_t)
+        else:
+            timing = self.create_publisher(Float64MultiArray, TOPIC_PLANT_TIMING, common.QOS_PUBLISH)
+            self.out_timing = RawWriter(timing, PLANT_TIMING_FIELDS)
+            self.pub_done = self.create_publisher(Int64, common.TOPIC_DONE, common.QOS_LATCHED)
+            self.pub_progress = self.create_publisher(Float64, common.TOPIC_PROGRESS, common.QOS_CONTROL)
+            self.commands = RawReader(self.create_subscription(
+                Float64MultiArray, TOPIC_COMMAND, self.on_command_raw,
+                common.QOS_LATEST if self.mode == 'realtime' else common.QOS_CONTROL, raw=True), self.cmd_valid)
+        self.pub_clock = (self.create_publisher(Clock, TOPIC_CLOCK, common.QOS_PUBLISH)
                           if self.mode == 'lockstep' else None)
-        self.create_subscription(Float64MultiArray, TOPIC_COMMAND, self.on_command,
-                                 QOS_LATEST if self.mode == 'realtime' else QOS_CONTROL)
         if self.mode == 'lockstep' and self.recorder_lag > 0:
-            self.create_subscription(Float64, TOPIC_RECORDER_PROGRESS, self.on_recorder, QOS_CONTROL)
+            self.create_subscription(Float64, common.TOPIC_RECORDER_PROGRESS, self.on_recorder, common.QOS_CONTROL)
         self.timer = None
+        self.deadlines: Deadlines | None = None
+        self.own_loop = False       # set by spin_polling: the deadline loop, not the timer, ticks
+        # the window of /diagnostics: counters at its start, latencies of its latched commands
+        self.window = LoopWindow(self.period)
+        self.diagnostics = DiagnosticsPublisher(self, values, self._diagnostics_window)
         self.gate = StartGate(self, self.on_start, values['start_immediately'])
+        self.start_managed(values['autostart'])
 
     # -- common -----------------------------------------------------------------
     def on_start(self) -> None:
@@ -124,8 +198,31 @@ class PlantSim(Node):
             # saw the graph, but this writer's own matching may lag, and a lost step 0
             # would stop the loop for good (reliable delivery covers every later step).
             self.timer = self.create_timer(0.01, self.lockstep_begin)
-        else:
+        elif not self.own_loop:
             self.timer = self.create_timer(self.period, self.on_tick)
+
+    def _diagnostics_window(self, seconds: float) -> tuple[Window, dict[str, str]]:
+        """Counters of the last diagnostics window (arc_servo_ros.diagnostics)."""
+        missed = self.deadlines.missed if self.deadlines is not None else 0
+        window = self.window.close(seconds, self.gate.started and not self.finished_run,
+                                   {'cycles': self.k, 'late': self.late_total, 'invalid': self.cmd_valid.invalid,
+                                    'trips': self.guard.trips, 'missed': missed},
+                                   realtime=self.mode == 'realtime', watchdog_active=self.safe)
+        state = 'done' if self.finished_run else ('running' if self.gate.started else 'waiting for the start stamp')
+        return window, {'state': state, 'mode': self.mode, 't': f'{self.last_state_t:.3f}',
+                        'steps': str(self.k), 'limited_commands': str(self.guard.limited)}
+
+    def on_loop_activate(self) -> None:
+        """Activate: the controller gets one watchdog time for its first command, as at t = 0."""
+        if self.gate.started:
+            self.guard.last_valid = max(self.gate.now(), 0.0)
+
+    def on_loop_deactivate(self) -> None:
+        """Deactivate: the safe command acts from now (realtime; in lockstep the plant waits)."""
+        self.pending.clear()
+        if self.mode == 'realtime' and self.gate.started and not self.finished_run:
+            self.plant.apply(self.guard.config.safe_u)
+            self.safe = True
 
     def on_recorder(self, msg: Float64) -> None:
         """Lockstep flow control: release a held step once the recorder is close enough."""
@@ -142,14 +239,10 @@ class PlantSim(Node):
 
     def publish_state(self, t: float) -> None:
         """Publish x(t) (and then /clock in lockstep: the state is on the critical path)."""
-        self.state_msg.data = [t, *self.sensor(self.plant.x)]   # what the sensor reports
-        self.pub_state.publish(self.state_msg)
+        self.out_state.publish((t, *self.sensor(self.plant.x)))   # what the sensor reports
         self.last_state_t = t
         if self.pub_clock is not None:
-            ns = int(round(t * 1e9))
-            clock = Clock()
-            clock.clock.sec, clock.clock.nanosec = divmod(ns, 1_000_000_000)
-            self.pub_clock.publish(clock)
+            self.pub_clock.publish(encode_clock(int(round(t * 1e9))))
         if self.k % 100 == 0:
             self.pub_progress.publish(Float64(data=t))
 
@@ -160,8 +253,7 @@ class PlantSim(Node):
 
     def publish_truth(self, row: list[float]) -> None:
         """Publish one truth row."""
-        self.truth_msg.data = row
-        self.pub_truth.publish(self.truth_msg)
+        self.out_truth.publish(row)
 
     def finish(self) -> None:
         """Stop stepping and announce the end of the run."""
@@ -170,8 +262,10 @@ class PlantSim(Node):
             self.timer.cancel()
         self.pub_progress.publish(Float64(data=self.last_state_t))   # the final t, for the launcher
         self.pub_done.publish(Int64(data=self.k))
+        overruns = (f'; {self.deadlines.overruns} overruns ({self.deadlines.missed} deadlines missed)'
+                    if self.deadlines is not None else '')
         self.get_logger().info(f'done after {self.k} steps; {self.cmd_valid.invalid} invalid commands, '
-                               f'{self.late_total} late')
+                               f'{self.late_total} late{overruns}')
 
     def diverge(self, t: float, why: str) -> None:
         """The simulated loop blew up: stop the run and exit with code 3 (no quiet garbage)."""
@@ -183,25 +277,37 @@ class PlantSim(Node):
         """Advance the plant by dt; False (and the run stopped) if the state blew up."""
         try:
             self.plant.advance(dt)
-        except (OverflowError, FloatingPointError, ZeroDivisionError, ValueError) as exc:
+        except DIVERGENCE_ERRORS as exc:
+            if not is_divergence(exc):     # a bug, not a blow-up (arc_servo.model.divergence)
+                raise
             self.diverge(t, f'{type(exc).__name__}: {exc}, u={self.plant.u!r}')
             return False
-        if not all(-ABSURD <= v <= ABSURD for v in self.plant.x):    # False for NaN too
+        if beyond_limit(self.plant.x):
             self.diverge(t, f'state {self.plant.x!r}, u={self.plant.u!r}')
             return False
         return True
 
-    def on_command(self, msg: Float64MultiArray) -> None:
-        """Validate a command; lockstep applies it, realtime keeps it for the next tick."""
-        data = self.cmd_valid(msg)
-        if self.finished_run or not self.gate.started:
+    def on_command_raw(self, raw: bytes, received_ns: int | None = None) -> None:
+        """Validate a serialized command; lockstep applies it, realtime keeps it for the next tick.
+
+        Args:
+            raw: The serialized message.
+            received_ns: When the middleware received it (system clock); default: now.
+        """
+        data = self.commands.decode(raw)
+        if self.finished_run or not self.gate.started or not self.active:   # not active: no command acts
             return
         if data is None:
-            raw = msg.data
-            if (self.mode == 'lockstep' and len(raw) == 3
-                    and abs(raw[2] - self.k * self.period) <= 1e-7 * self.period):
+            if self.mode != 'lockstep':
+                return
+            try:
+                values = deserialize_message(raw, Float64MultiArray).data
+            except Exception:  # noqa: BLE001 - undecodable: not a command for this step either
+                return
+            if (len(values) == 3
+                    and abs(values[2] - self.k * self.period) <= 1e-7 * self.period):
                 # The only command for this step is unusable: the loop cannot go on.
-                self.diverge(self.k * self.period, f'invalid command {list(raw)!r} for the current step')
+                self.diverge(self.k * self.period, f'invalid command {list(values)!r} for the current step')
             return
         _, u, t_state = data
         if self.mode == 'lockstep':
@@ -223,7 +329,7 @@ class PlantSim(Node):
             if self.k >= self.steps:
                 self.finish()
         else:
-            now = self.gate.now()
+            now = self.gate.now() if received_ns is None else (received_ns - self.gate.t0_ns) * 1e-9
             self.pending.append((u, t_state, now))
 
     # -- realtime ---------------------------------------------------------------
@@ -242,6 +348,8 @@ class PlantSim(Node):
         on_time = fresh = 0.0
         # Latch the newest command that has arrived (and, with an injected delay, aged enough).
         latched = None
+        if not self.active:              # managed and not active: nothing is latched
+            self.pending.clear()
         while self.pending and self.pending[0][2] + self.command_delay <= t:
             latched = self.pending.popleft()
         if latched is not None:
@@ -252,26 +360,26 @@ class PlantSim(Node):
             # watchdog and is limited from here
             self.guard.command(u, t_arr + self.command_delay)
             self.applied_t_state, self.applied_latency = t_state, t_arr + self.command_delay - t_state
+            self.window.latency(self.applied_latency)
         # Watchdog: no valid command for safety.watchdog seconds -> safe_u.
         u_out, safe = self.guard.output(t)
+        if not self.active:
+            u_out, safe = self.guard.config.safe_u, True
         if latched is not None or safe != self.safe:
             pl.apply(u_out)
             if safe != self.safe:
                 self.safe = safe
-                if safe:
-                    self.get_logger().warning(f'watchdog: no valid command for {self.guard.config.watchdog} s '
-                                              f'at t = {t:.3f} s, applying safe u = {u_out} '
-                                              f'(trip {self.guard.trips})')
+                if not self.active:
+                    self.get_logger().info(f'not active: safe u = {u_out} applied at t = {t:.3f} s')
                 else:
-                    self.get_logger().info(f'watchdog: valid commands again at t = {t:.3f} s')
+                    log_watchdog(self, safe, t, u_out, self.guard, 'applying')
         if self.k > 0 and not on_time:
             self.late_total += 1
         self.publish_state(t)
         self.publish_truth(self.truth(t))
-        self.timing_msg.data = [t, dt, on_time, fresh, self.applied_latency, t - self.applied_t_state,
-                                float(self.late_total), float(self.cmd_valid.invalid), float(safe),
-                                float(self.guard.trips), float(self.guard.limited)]
-        self.pub_timing.publish(self.timing_msg)
+        self.out_timing.publish((t, dt, on_time, fresh, self.applied_latency, t - self.applied_t_state,
+                                 float(self.late_total), float(self.cmd_valid.invalid), float(safe),
+                                 float(self.guard.trips), float(self.guard.limited)))
         self.k += 1
         if t >= self.next_stall:                  # injected stall: the process stops, physics goes on
             self.next_stall += self.stall_period
@@ -279,9 +387,46 @@ class PlantSim(Node):
             time.sleep(self.stall_duration)
 
 
+    def spin_polling(self, stop: Callable[[], bool]) -> None:
+        """Process mode: the realtime deadline loop, or the executor in lockstep, until ``stop()``.
+
+        Args:
+            stop: True once SIGINT/SIGTERM arrived.
+        """
+        if self.mode == 'lockstep':      # event-driven: each step waits for its command
+            executor = make_executor()
+            executor.add_node(self)
+            spin_until(executor, lambda: stop() or self.exit_code != 0 or self.shut_down)
+            executor.remove_node(self)
+            return
+        # Not the EventsExecutor: it queues one event per arriving command, which the loop
+        # takes itself; a wait-set executor only looks at what is ready when it is spun.
+        executor = SingleThreadedExecutor()
+        executor.add_node(self)
+        self.own_loop = True
+        while not (stop() or self.gate.started):
+            executor.spin_once(timeout_sec=0.05)
+        # first deadline at t = 0 (the stamp lies ahead of the graph's start)
+        self.deadlines = Deadlines(self.period, time.monotonic() + max(-self.gate.now(), 0.0))
+        serve = time.monotonic()
+        while not (stop() or self.finished_run or self.shut_down):
+            self.deadlines.sleep()
+            while (got := self.commands.take()) is not None:
+                self.on_command_raw(*got)
+            self.on_tick()
+            if time.monotonic() >= serve:           # start stamp, parameter services: 20 Hz
+                serve = time.monotonic() + SERVICE_PERIOD
+                executor.spin_once(timeout_sec=0.0)
+        # done (or diverged): stay until SIGINT, as under the executor, so the reliable
+        # writers outlive the delivery of the last samples to the recorder
+        while not (stop() or self.exit_code != 0 or self.shut_down):
+            executor.spin_once(timeout_sec=SERVICE_PERIOD)
+        executor.remove_node(self)
+
+
 def main(args: list[str] | None = None) -> int:
     """Console script ``plant_sim``."""
-    return run_node(PlantSim, args)
+    return run_node(PlantSim, args, polling=True)
 
 
 if __name__ == '__main__':

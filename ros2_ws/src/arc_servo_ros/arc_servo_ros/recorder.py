@@ -28,22 +28,47 @@ import json
 import time
 from typing import Any
 
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray
 
 from arc_servo.bag import CONFIG_KEY, SOURCE_KEY, BagWriter, decode_multiarray
-from arc_servo.contract import (ABSURD, CLOCK_MSGTYPE, MSGTYPE, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_DESIRED,
-                                TOPIC_DIAGNOSTICS, TOPIC_PLANT_TIMING, TOPIC_STATE, TOPIC_TRUTH, contract)
+from arc_servo.contract import (
+    ABSURD,
+    CLOCK_MSGTYPE,
+    DIAGNOSTICS_MSGTYPE,
+    MSGTYPE,
+    TOPIC_CLOCK,
+    TOPIC_COMMAND,
+    TOPIC_DESIRED,
+    TOPIC_DIAGNOSTICS,
+    TOPIC_PLANT_TIMING,
+    TOPIC_ROS_DIAGNOSTICS,
+    TOPIC_STATE,
+    TOPIC_TRUTH,
+    contract,
+)
 from arc_servo.errors import BagError, ContractError
 
-from .common import (QOS_CONTROL, QOS_RECORD, QOS_RECORD_LATCHED, TOPIC_RECORDER_PROGRESS, Param, ParameterError,
-                     declare, run_node, wall_ns)
+from .common import (
+    QOS_CONTROL,
+    QOS_RECORD,
+    QOS_RECORD_LATCHED,
+    TOPIC_RECORDER_PROGRESS,
+    Param,
+    ParameterError,
+    declare,
+    run_node,
+    wall_ns,
+)
 
 GRAPH_KEY = 'arc_servo.graph'
 LOST_KEY = 'arc_servo.recorder_lost'
 DEFAULT_TOPICS = [TOPIC_DESIRED, TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS, TOPIC_TRUTH,
-                  TOPIC_PLANT_TIMING, TOPIC_CLOCK]
+                  TOPIC_PLANT_TIMING, TOPIC_CLOCK, TOPIC_ROS_DIAGNOSTICS]
+# the message class and bag type of the topics that are not Float64MultiArray
+_OTHER_TYPES = {TOPIC_CLOCK: (Clock, CLOCK_MSGTYPE), TOPIC_ROS_DIAGNOSTICS: (DiagnosticArray, DIAGNOSTICS_MSGTYPE)}
 
 
 def _contract_layouts(config: dict[str, Any]) -> dict[str, tuple[str, ...]]:
@@ -65,11 +90,8 @@ def _contract_layouts(config: dict[str, Any]) -> dict[str, tuple[str, ...]]:
 class Recorder(Node):
     """Bag recorder node (see the module docstring).
 
-    Args:
-        **kwargs: Passed to rclpy's Node.
-
-    Raises:
-        ParameterError: No bag path, an existing bag, or bad configuration JSON.
+    Keyword arguments go to rclpy's Node; a ParameterError at construction means
+    no bag path, an existing bag, or bad configuration JSON.
     """
 
     def __init__(self, **kwargs: Any) -> None:
@@ -84,7 +106,10 @@ class Recorder(Node):
             Param('progress_topics', [TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS, TOPIC_TRUTH],
                   'topics whose newest t bounds the progress this recorder reports (each must '
                   'also be recorded; the launcher drops truth for a hardware plant)'),
-            Param('poll_period', 0.005, 'seconds between takes of the queued messages (process mode)', 1e-4, 1.0),
+            # 50 ms: one wake-up takes ~300 queued messages at once, and the progress it then
+            # publishes (to the launcher's monitor and, in lockstep, plant_sim's flow control)
+            # stays at <= 20 Hz (at 5 ms: up to 200 Hz, each a wake-up of the monitor)
+            Param('poll_period', 0.05, 'seconds between takes of the queued messages (process mode)', 1e-4, 1.0),
         ])
         if not values['bag']:
             raise ParameterError("parameter 'bag': a bag folder is required")
@@ -98,9 +123,9 @@ class Recorder(Node):
                 CONFIG_KEY: values['config_json'], GRAPH_KEY: values['graph_json'],
                 SOURCE_KEY: values['source']})
             for topic in values['topics']:
-                self.writer.add_topic(topic, CLOCK_MSGTYPE if topic == TOPIC_CLOCK else MSGTYPE)
+                self.writer.add_topic(topic, _OTHER_TYPES.get(topic, (None, MSGTYPE))[1])
             self.writer.open()
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - any failure to create the bag is this parameter's fault
             raise ParameterError(f"parameter 'bag': {exc}") from None
         missing = [t for t in values['progress_topics'] if t not in values['topics']]
         if missing:
@@ -121,7 +146,7 @@ class Recorder(Node):
         self.poll_period = values['poll_period']
         self.subs = []
         for topic in values['topics']:
-            cls = Clock if topic == TOPIC_CLOCK else Float64MultiArray
+            cls = _OTHER_TYPES.get(topic, (Float64MultiArray, MSGTYPE))[0]
             qos = QOS_RECORD_LATCHED if topic == TOPIC_DESIRED else QOS_RECORD   # match the writer's
             self.subs.append((topic, self.create_subscription(cls, topic, self._writer_for(topic),
                                                               qos, raw=True)))
@@ -206,8 +231,10 @@ class Recorder(Node):
             return
         key = (topic, bytes(info['publisher_gid']['data']))
         top, got = self._seq.get(key, (0, 0))
-        self._seq[key] = (max(top, seq), got + 1)
-        self.lost[topic] = sum(max(t - g, 0) for (tp, _), (t, g) in self._seq.items() if tp == topic)
+        new = (max(top, seq), got + 1)
+        self._seq[key] = new
+        # incremental: the sum over every publisher of the topic, per message, cost O(publishers)
+        self.lost[topic] += max(new[0] - new[1], 0) - max(top - got, 0)
 
     def spin_polling(self, stop: Any) -> None:
         """Process mode: take queued messages every ``poll_period`` until ``stop()``, then drain."""

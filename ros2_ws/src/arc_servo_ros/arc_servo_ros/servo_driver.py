@@ -3,7 +3,7 @@
 The node meets plant_sim's topic contract (/servo/state, /servo/plant/timing, progress
 and done; no /servo/plant/truth: a real drive has no ground truth), so arc_controller,
 trajectory and the recorder run unchanged. It talks to the drive over a serial line
-(pyserial) in the protocol of :mod:`arc_servo.protocol` (docs/protocol.md): the drive
+(pyserial) in the protocol of :mod:`arc_servo.hardware.protocol` (docs/protocol.md): the drive
 sends one STATE frame per period, the driver answers with COMMAND frames.
 
 * A reader thread blocks on the port and publishes each STATE as soon as it arrives
@@ -12,10 +12,15 @@ sends one STATE frame per period, the driver answers with COMMAND frames.
   after (re)connecting or after a drive reset, and lowered whenever a frame arrives
   with less delay (the smallest delay is the best estimate of the true offset).
 * Commands are validated (layout, finite, time), put through the safety layer
-  (:class:`arc_servo.safety.ActuatorGuard`: limit, watchdog) and sent at once, stamped
+  (:class:`arc_servo.model.safety.ActuatorGuard`: limit, watchdog) and sent at once, stamped
   with the drive time of the state they answer.
-* Watchdog: a timer at the period sends ``safety.safe_u`` when no valid command arrived
+* Watchdog: checked once per period, sends ``safety.safe_u`` when no valid command arrived
   for ``safety.watchdog`` seconds (the drive has its own watchdog for a dead host).
+* As a process of its own (``main``) the ROS side is one loop that blocks on the command
+  subscription (a wait set, at most one period) and takes the commands itself, so neither
+  a 1 kHz timer nor a per-message executor pass is paid (:mod:`arc_servo_ros.hotpath`); the
+  executor serves the start stamp and parameter services at 20 Hz. In a shared executor
+  (tests) a timer at the period runs the watchdog and the callbacks take the commands.
 * Link: no STATE for ``link_timeout`` seconds, a read error or a vanished port close
   the port; the reader re-opens it every ``reconnect_period`` seconds, asks for HELLO
   and checks the drive's order, period and scaling against this node's parameters.
@@ -29,22 +34,38 @@ import math
 import threading
 import time
 from collections import OrderedDict
-from typing import Any
+from typing import Any, Callable
 
-from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray, Int64
 
-from arc_servo.contract import (PLANT_TIMING_FIELDS, TOPIC_COMMAND, TOPIC_PLANT_TIMING, TOPIC_STATE, command_fields,
-                                state_fields)
+from arc_servo import contract
+from arc_servo.contract import command_fields, state_fields
 from arc_servo.errors import ArcServoError, ScenarioError
-from arc_servo.hardware.protocol import (FLAG_RANGE, FLAG_RESET, FLAG_WATCHDOG, TYPE_HELLO, TYPE_STATE, FrameParser,
-                                ProtocolSpec, SeqTracker, check_hello, decode_hello, decode_state, encode_command,
-                                encode_info_request, next_seq)
+from arc_servo.hardware.protocol import (
+    FLAG_RANGE,
+    FLAG_RESET,
+    FLAG_WATCHDOG,
+    TYPE_HELLO,
+    TYPE_STATE,
+    FrameParser,
+    ProtocolSpec,
+    SeqTracker,
+    check_hello,
+    decode_hello,
+    decode_state,
+    encode_command,
+    encode_info_request,
+    next_seq,
+)
+from arc_servo.health import Window
 from arc_servo.model.safety import ActuatorGuard, parse_safety
 
-from .common import (QOS_CONTROL, QOS_LATCHED, QOS_LATEST, QOS_PUBLISH, TOPIC_DONE, TOPIC_PROGRESS, Param,
-                     ParameterError, StartGate, Validator, declare, multiarray, nest, run_node)
-from .params import common_params, scenario_error, section_params
+from . import common
+from .common import Param, ParameterError, StartGate, Validator, declare, log_watchdog, nest, run_node
+from .diagnostics import DiagnosticsPublisher, LoopWindow
+from .hotpath import RawReader, RawWriter, serve_loop
+from .managed import ManagedLoopNode
+from .params import hardware_side_params, scenario_error
 
 LINK_DEFAULTS = {'baud': 1000000, 'link_timeout': 0.1, 'reconnect_period': 0.5, 'hello_timeout': 1.0,
                  'protocol.x_scale': [0.0], 'protocol.u_scale': 0.0}
@@ -53,20 +74,16 @@ OFFSET_CREEP = 5e-4
 """How fast (s per s of drive time) the clock offset may rise: 10× a crystal's 50 ppm."""
 
 
-class ServoDriver(Node):
+class ServoDriver(ManagedLoopNode):
     """Serial servo-drive node (see the module docstring).
 
-    Args:
-        **kwargs: Passed to rclpy's Node.
-
-    Raises:
-        ParameterError: An invalid parameter (the message names it), or lockstep mode.
+    Keyword arguments go to rclpy's Node; a ParameterError at construction means
+    an invalid parameter (the message names it), or lockstep mode.
     """
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('servo_driver', **kwargs)
-        values = declare(self, common_params() + section_params('plant', only=('order',))
-                         + section_params('safety') + [
+        values = declare(self, hardware_side_params() + [
             Param('port', '/tmp/arc_servo_tty', 'serial device of the drive (or the virtual drive\'s link)'),
             Param('baud', LINK_DEFAULTS['baud'], 'baud rate (ignored by pseudo-terminals and USB CDC)',
                   1200, 100000000),
@@ -76,9 +93,10 @@ class ServoDriver(Node):
                   'a lost link', 0.01, 60.0),
             Param('hello_timeout', LINK_DEFAULTS['hello_timeout'], 'seconds to wait for the drive\'s HELLO after '
                   'opening', 0.01, 60.0),
-            Param('protocol.x_scale', LINK_DEFAULTS['protocol.x_scale'], 'state units per count, one per component ([0.0]: '
-                  'ProtocolSpec.default)'),
-            Param('protocol.u_scale', LINK_DEFAULTS['protocol.u_scale'], 'command units per count (0: ProtocolSpec.default)', 0.0, 1e9),
+            Param('protocol.x_scale', LINK_DEFAULTS['protocol.x_scale'],
+                  'state units per count, one per component ([0.0]: ProtocolSpec.default)'),
+            Param('protocol.u_scale', LINK_DEFAULTS['protocol.u_scale'],
+                  'command units per count (0: ProtocolSpec.default)', 0.0, 1e9),
         ])
         self.mode = values['mode']
         if self.mode != 'realtime':
@@ -131,19 +149,27 @@ class ServoDriver(Node):
         self.unknown_state = 0
         self._link_error: str | None = None    # set by a failed write; the reader drops the link
 
-        self.cmd_valid = Validator(self, TOPIC_COMMAND, command_fields())
-        self.state_msg = multiarray(state_fields(self.n))
-        self.timing_msg = multiarray(PLANT_TIMING_FIELDS)
-        self.pub_state = self.create_publisher(Float64MultiArray, TOPIC_STATE, QOS_PUBLISH)
-        self.pub_timing = self.create_publisher(Float64MultiArray, TOPIC_PLANT_TIMING, QOS_PUBLISH)
-        self.pub_done = self.create_publisher(Int64, TOPIC_DONE, QOS_LATCHED)
-        self.pub_progress = self.create_publisher(Float64, TOPIC_PROGRESS, QOS_CONTROL)
-        self.create_subscription(Float64MultiArray, TOPIC_COMMAND, self.on_command, QOS_LATEST)
+        self.cmd_valid = Validator(self, contract.TOPIC_COMMAND, command_fields())
+        # pre-serialized (arc_servo_ros.hotpath): the reader thread publishes 2 messages per cycle
+        self.out_state = RawWriter(self.create_publisher(Float64MultiArray, contract.TOPIC_STATE, common.QOS_PUBLISH),
+                                   state_fields(self.n))
+        timing = self.create_publisher(Float64MultiArray, contract.TOPIC_PLANT_TIMING, common.QOS_PUBLISH)
+        self.out_timing = RawWriter(timing, contract.PLANT_TIMING_FIELDS)
+        self.pub_done = self.create_publisher(Int64, common.TOPIC_DONE, common.QOS_LATCHED)
+        self.pub_progress = self.create_publisher(Float64, common.TOPIC_PROGRESS, common.QOS_CONTROL)
+        commands = self.create_subscription(Float64MultiArray, contract.TOPIC_COMMAND, self.on_command_raw,
+                                            common.QOS_LATEST, raw=True)
+        self.commands = RawReader(commands, self.cmd_valid)
         self.gate = StartGate(self, self.on_start, values['start_immediately'])
+        self.window = LoopWindow(self.period)
+        self._links_lost = 0
+        self.diagnostics = DiagnosticsPublisher(self, values, self._diagnostics_window, hardware_id=self.port_name)
         self.watchdog_timer = None
+        self.own_loop = False       # set by spin_polling: the loop, not a timer, runs the watchdog
         self._running = True
         self.reader = threading.Thread(target=self._reader_loop, name='servo_driver_reader', daemon=True)
         self.reader.start()
+        self.start_managed(values['autostart'])
 
     # -- helpers ----------------------------------------------------------------
     def _send(self, u: float, t_state: float | None) -> bool:
@@ -305,13 +331,11 @@ class ServoDriver(Node):
         on_time = 1.0 if self.answered_t == prev_state else 0.0
         if self.k > 0 and not on_time:
             self.late_total += 1
-        self.state_msg.data = [t, *st.x]
-        self.pub_state.publish(self.state_msg)
+        self.out_state.publish((t, *st.x))
         safe = self.guard.active or st.has(FLAG_WATCHDOG)
-        self.timing_msg.data = [t, dt, on_time, on_time, self.latency, t - self.answered_t, float(self.late_total),
-                                float(self.cmd_valid.invalid), float(safe), float(self.guard.trips),
-                                float(self.guard.limited)]
-        self.pub_timing.publish(self.timing_msg)
+        self.out_timing.publish((t, dt, on_time, on_time, self.latency, t - self.answered_t, float(self.late_total),
+                                 float(self.cmd_valid.invalid), float(safe), float(self.guard.trips),
+                                 float(self.guard.limited)))
         if self.k % 100 == 0:
             self.pub_progress.publish(Float64(data=t))
         self.k += 1
@@ -324,16 +348,27 @@ class ServoDriver(Node):
         self.resets += 1
         self.get_logger().warning(f'drive restarted ({why}); re-synchronising (reset {self.resets})')
 
+    def _diagnostics_window(self, seconds: float) -> tuple[Window, dict[str, str]]:
+        """Counters of the last diagnostics window (arc_servo_ros.diagnostics)."""
+        window = self.window.close(seconds, self.gate.started and not self.finished_run,
+                                   {'cycles': self.k, 'late': self.late_total, 'invalid': self.cmd_valid.invalid,
+                                    'trips': self.guard.trips, 'links_lost': self.link_losses},
+                                   latency_median=self.latency, watchdog_active=self.safe)
+        lost, self._links_lost = self.link_losses - self._links_lost, self.link_losses
+        return window, {'link_losses': str(lost), 'connections': str(self.links), 'resets': str(self.resets),
+                        'state_frames_lost': str(self.seqs.lost), 'crc_errors': str(self.parser.crc_errors)}
+
     def on_start(self) -> None:
         """t = 0: arm the watchdog timer."""
         self.get_logger().info(f'start: realtime, drive on {self.port_name}, {self.duration} s')
         self.guard.last_valid = max(self.gate.now(), 0.0)
-        self.watchdog_timer = self.create_timer(self.period, self.on_watchdog)
+        if not self.own_loop:
+            self.watchdog_timer = self.create_timer(self.period, self.on_watchdog)
 
-    def on_command(self, msg: Float64MultiArray) -> None:
-        """Validate, limit and forward a command to the drive."""
-        data = self.cmd_valid(msg)
-        if data is None or self.finished_run or not self.gate.started:
+    def on_command_raw(self, raw: bytes) -> None:
+        """Validate, limit and forward a serialized command to the drive."""
+        data = self.commands.decode(raw)
+        if data is None or self.finished_run or not self.gate.started or not self.active:
             return
         _, u, t_state = data
         now = self.gate.now()
@@ -343,6 +378,10 @@ class ServoDriver(Node):
                 self.answered_t = t_state
                 self.latency = now - t_state
 
+    def on_loop_deactivate(self) -> None:
+        """Deactivate: the drive gets the safe command now; commands are ignored until activate."""
+        self._send(self.guard.config.safe_u, None)
+
     def on_watchdog(self) -> None:
         """No valid command for safety.watchdog seconds: send the safe command."""
         if self.finished_run:
@@ -351,16 +390,14 @@ class ServoDriver(Node):
         if now >= self.duration + 0.5:            # the drive fell silent at the end: end anyway
             self.finish()
             return
+        if not self.active:                       # the deactivate sent the safe command already
+            return
         u, safe = self.guard.output(now)
         if safe:
             self._send(u, None)
         if safe != self.safe:
             self.safe = safe
-            if safe:
-                self.get_logger().warning(f'watchdog: no valid command for {self.guard.config.watchdog} s at '
-                                          f't = {now:.3f} s, sending safe u = {u} (trip {self.guard.trips})')
-            else:
-                self.get_logger().info(f'watchdog: valid commands again at t = {now:.3f} s')
+            log_watchdog(self, safe, now, u, self.guard)
 
     def finish(self) -> None:
         """End of the run: safe command, announce done."""
@@ -386,9 +423,24 @@ class ServoDriver(Node):
                 self.ser = None
 
 
+    def spin_polling(self, stop: Callable[[], bool]) -> None:
+        """Process mode: wait for commands (at most a period), forward them, run the watchdog; until ``stop()``.
+
+        Args:
+            stop: True once SIGINT/SIGTERM arrived.
+        """
+        self.own_loop = True
+
+        def take() -> None:
+            while (got := self.commands.take()) is not None:
+                self.on_command_raw(got[0])
+
+        serve_loop(self, [self.commands.subscription], stop, take, period=self.period, on_period=self.on_watchdog)
+
+
 def main(args: list[str] | None = None) -> int:
     """Console script ``servo_driver``."""
-    return run_node(ServoDriver, args)
+    return run_node(ServoDriver, args, polling=True)
 
 
 if __name__ == '__main__':

@@ -4,8 +4,8 @@ Samples lie on the grid t_j = j·period. The node publishes each sample ``previe
 seconds ahead of its time, so the controller always holds the sample (or the two around
 it) that belongs to a state's time stamp instead of the one that arrived last; a
 reference one period stale would cost |ẏ_d|·T ≈ 4e-3 of tracking error here. In realtime
-mode a wall-clock timer paces it, in bursts every ``publish_period``; in lockstep mode the plant's progress messages (every
-100 steps) do, with at least 0.25 s of preview, which keeps the trajectory off the
+mode a wall-clock timer paces it, in bursts every ``publish_period``; in lockstep mode the
+plant's progress messages (every 100 steps) do, with at least 0.25 s of preview, which keeps the trajectory off the
 plant→controller→plant critical path of a lockstep step.
 """
 
@@ -18,20 +18,28 @@ from std_msgs.msg import Float64, Float64MultiArray
 
 from arc_servo.contract import TOPIC_DESIRED, desired_fields
 from arc_servo.errors import ScenarioError
-from arc_servo.model.trajectory import TRAJECTORY_TYPES, make_trajectory
+from arc_servo.model.trajectory import TRAJECTORY_KEYS, TRAJECTORY_TYPES, make_trajectory, trajectory_defaults
 
-from .common import (QOS_CONTROL, QOS_REFERENCE, TOPIC_PROGRESS, Param, ParameterError, StartGate, declare,
-                     multiarray, run_node)
-from .params import common_params, scenario_error
+from .common import QOS_CONTROL, QOS_REFERENCE, TOPIC_PROGRESS, Param, ParameterError, StartGate, declare, run_node
+from .hotpath import RawWriter
+from .params import PAPER, common_params, limits, scenario_error, scenario_param
 
-_KEYS = {'sines': ('amplitudes', 'frequencies', 'phases', 'offset'), 'constant': ('value',),
-         'smooth_square': ('low', 'high', 'period', 'ramp')}
+# what each trajectory key means (the keys per type and their defaults are the library's)
+_MEANING = {'amplitudes': 'amplitudes', 'frequencies': 'frequencies (rad/s)', 'phases': 'phases (rad)',
+            'offset': 'offset', 'value': 'set-point', 'low': 'lower level', 'high': 'upper level',
+            'period': 'period (s)', 'ramp': 'transition time (s)'}
 
 
 def trajectory_params() -> list[Param]:
-    """Declarations of the trajectory's own parameters (paper's sum of sines by default)."""
+    """Declarations of the trajectory's own parameters (paper's sum of sines by default).
+
+    One ``trajectory.<key>`` per key of every type (:data:`~arc_servo.model.trajectory.TRAJECTORY_KEYS`);
+    defaults: the paper scenario's reference, the trajectory classes' defaults for the other types.
+    """
+    defaults = {**trajectory_defaults(), **PAPER['trajectory']}
     return [
-        Param('order', 2, 'plant order n: derivatives published up to y_d^(n)', 1, 10),
+        Param('order', PAPER['plant']['order'], 'plant order n: derivatives published up to y_d^(n)',
+              *limits('plant.order')),
         # 0.3 s: with 20 ms a trajectory process starved for 170 ms left the controller
         # without a reference; with 100 ms a controller under CPU load that took its events
         # ~150 ms late (the keep-last-1 state is always the newest, the reference is not)
@@ -41,27 +49,17 @@ def trajectory_params() -> list[Param]:
               'reader holds 1000 samples, which must cover preview plus any backlog: at most '
               '0.3 s, and at most 900 periods with one burst', 0.0, 0.3),
         Param('publish_period', 0.01, 'realtime: seconds between bursts of samples (<= preview/2)', 1e-4, 1.0),
-        Param('trajectory.type', 'sines', 'sines | constant | smooth_square', choices=TRAJECTORY_TYPES),
-        Param('trajectory.amplitudes', [0.5, 0.5, 0.5, 0.5], 'sines: amplitudes'),
-        Param('trajectory.frequencies', [1.0, 1.6, 2.7, 3.5], 'sines: frequencies (rad/s)'),
-        Param('trajectory.phases', [0.0, 0.0, 0.0, 0.0], 'sines: phases (rad)'),
-        Param('trajectory.offset', 0.0, 'sines: offset'),
-        Param('trajectory.value', 0.0, 'constant: set-point'),
-        Param('trajectory.low', -0.5, 'smooth_square: lower level'),
-        Param('trajectory.high', 0.5, 'smooth_square: upper level'),
-        Param('trajectory.period', 4.0, 'smooth_square: period (s)', 1e-3, 1e6),
-        Param('trajectory.ramp', 0.5, 'smooth_square: transition time (s)', 1e-4, 1e6),
+        scenario_param('trajectory.type', defaults['type'], ' | '.join(TRAJECTORY_TYPES)),
+        *(scenario_param(f'trajectory.{key}', defaults[key], f'{kind}: {_MEANING.get(key, key)}')
+          for kind, keys in TRAJECTORY_KEYS.items() for key in keys),
     ]
 
 
 class TrajectoryNode(Node):
     """Reference generator node (see the module docstring).
 
-    Args:
-        **kwargs: Passed to rclpy's Node.
-
-    Raises:
-        ParameterError: An invalid parameter (the message names it).
+    Keyword arguments go to rclpy's Node; a ParameterError at construction means
+    an invalid parameter (the message names it).
     """
 
     def __init__(self, **kwargs: Any) -> None:
@@ -83,14 +81,14 @@ class TrajectoryNode(Node):
                                  f'at period {self.period} s; at most 900 fit the controller\'s reader')
         self.n = values['order']
         kind = values['trajectory.type']
-        cfg = {'type': kind, **{k: values[f'trajectory.{k}'] for k in _KEYS[kind]}}
+        cfg = {'type': kind, **{k: values[f'trajectory.{k}'] for k in TRAJECTORY_KEYS[kind]}}
         self.kind = kind
         try:
             self.traj = make_trajectory(cfg)
         except ScenarioError as exc:
             raise scenario_error(exc) from None
-        self.msg = multiarray(desired_fields(self.n))
         self.pub = self.create_publisher(Float64MultiArray, TOPIC_DESIRED, QOS_REFERENCE)
+        self.out = RawWriter(self.pub, desired_fields(self.n))    # pre-serialized: no message object
         self.j = 0                  # next grid sample to publish
         self.last = int(round(self.duration / self.period))
         if self.mode == 'lockstep':
@@ -98,13 +96,13 @@ class TrajectoryNode(Node):
             # a lockstep step then costs one message less on a saturated 2-core machine.
             self.lockstep_preview = max(self.preview, 0.25)
             self.create_subscription(Float64, TOPIC_PROGRESS, self.on_progress, QOS_CONTROL)
+        self.own_loop = False       # set by a composed loop (arc_servo_ros.compose), which ticks it
         self.gate = StartGate(self, self.on_start, values['start_immediately'])
 
     def publish(self, j: int) -> None:
         """Publish grid sample j."""
         t = j * self.period
-        self.msg.data = [t, *self.traj.derivatives(t, self.n)]
-        self.pub.publish(self.msg)
+        self.out.publish((t, *self.traj.derivatives(t, self.n)))
 
     def on_start(self) -> None:
         """Realtime: start the timer (and publish the preview window at once)."""
@@ -113,7 +111,8 @@ class TrajectoryNode(Node):
         if self.mode == 'realtime':
             # Bursts every publish_period instead of a 1 kHz timer: each wake-up of a
             # process costs ~0.1–0.3 ms of CPU here, and the preview covers the gap.
-            self.create_timer(self.publish_period, self.on_tick)
+            if not self.own_loop:           # in a composed loop the loop calls on_tick
+                self.create_timer(self.publish_period, self.on_tick)
             self.on_tick()
         else:
             self.publish_until(int(round(self.lockstep_preview / self.period)))

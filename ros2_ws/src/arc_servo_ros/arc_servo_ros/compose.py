@@ -1,0 +1,118 @@
+"""graph: plant_sim, arc_controller and trajectory as nodes of one process (``arc-servo run --compose``).
+
+As a ROS component container runs them: one process, each node with its own name,
+parameters (the same params file, section by node name) and topics, so the recorder and
+every tool see the same graph as with separate processes. The recorder stays a process of
+its own.
+
+The three nodes run in one loop shaped like ros2_control's controller_manager (read,
+update, write in one thread, on absolute deadlines) instead of an executor that wakes for
+every message: Fast DDS delivers between writers and readers of one participant inside the
+``write`` call, so the state a cycle publishes is in the controller's reader before the
+loop asks for it, and the command before the plant's next cycle. Each cycle (realtime):
+the plant takes the newest command and ticks (integrate, latch, publish state, truth and
+timing), the trajectory publishes its burst when due, the controller takes the reference
+samples and the state and publishes its command. Lockstep runs the same takes until none
+is left, without deadlines. The executor (start stamp, progress, parameter services, the
+lockstep start timer) is served at 20 Hz, and whenever the loop has nothing to do.
+With ``arc_controller.trigger=timer`` the nodes take the executor path instead.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Callable
+
+from rclpy.executors import SingleThreadedExecutor
+
+from .arc_controller import ArcControllerNode
+from .common import run_node, spin_until
+from .hotpath import SERVICE_PERIOD, Deadlines
+from .plant_sim import PlantSim
+from .trajectory import TrajectoryNode
+
+COMPOSED = ('plant_sim', 'arc_controller', 'trajectory')
+"""The node names this process hosts (its own name: ``params_file.COMPOSED_PROCESS``)."""
+
+
+def _controller_pass(ctrl: ArcControllerNode) -> bool:
+    """Take the controller's queued reference samples, then its states (each computes); any taken?"""
+    busy = False
+    while (got := ctrl.desired.take()) is not None:
+        ctrl.on_desired_raw(got[0])
+        busy = True
+    while (got := ctrl.states.take()) is not None:
+        ctrl.on_state_raw(got[0])
+        busy = True
+    return busy
+
+
+def _realtime(plant: PlantSim, ctrl: ArcControllerNode, traj: TrajectoryNode, executor: Any,
+              stop: Callable[[], bool]) -> None:
+    plant.deadlines = Deadlines(plant.period, time.monotonic() + max(-plant.gate.now(), 0.0))
+    serve = next_traj = time.monotonic()
+    while not (stop() or plant.finished_run):
+        plant.deadlines.sleep()
+        while (got := plant.commands.take()) is not None:
+            plant.on_command_raw(*got)
+        plant.on_tick()
+        now = time.monotonic()
+        if now >= next_traj:
+            next_traj = now + traj.publish_period
+            traj.on_tick()
+        _controller_pass(ctrl)
+        if now >= serve:
+            serve = now + SERVICE_PERIOD
+            executor.spin_once(timeout_sec=0.0)
+
+
+def _lockstep(plant: PlantSim, ctrl: ArcControllerNode, executor: Any, stop: Callable[[], bool]) -> None:
+    passes = 0
+    while not (stop() or plant.finished_run or plant.exit_code):
+        busy = _controller_pass(ctrl)
+        while (got := plant.commands.take()) is not None:
+            plant.on_command_raw(*got)        # applies it and publishes the next state
+            busy = True
+        passes += 1
+        if not busy:                          # waiting: for step 0, the reference or the recorder
+            executor.spin_once(timeout_sec=0.001)
+        elif passes % 64 == 0:                # the plant's progress paces the trajectory
+            executor.spin_once(timeout_sec=0.0)
+
+
+def spin_composed(nodes: list[Any], stop: Callable[[], bool]) -> None:
+    """Run plant_sim, arc_controller and trajectory in one loop until ``stop()`` (module docstring).
+
+    Args:
+        nodes: The three nodes, in the order of :data:`COMPOSED`.
+        stop: True once SIGINT/SIGTERM arrived.
+    """
+    plant, ctrl, traj = nodes
+    executor = SingleThreadedExecutor()
+    for node in nodes:
+        executor.add_node(node)
+    if ctrl.trigger == 'timer':               # the comparison trigger: its timer needs the executor
+        spin_until(executor, lambda: stop() or plant.exit_code != 0)
+    else:
+        plant.own_loop = traj.own_loop = True
+        while not (stop() or all(n.gate.started for n in nodes)):
+            executor.spin_once(timeout_sec=0.05)
+        if plant.mode == 'realtime':
+            _realtime(plant, ctrl, traj, executor, stop)
+        else:
+            _lockstep(plant, ctrl, executor, stop)
+        # done (or diverged): stay until SIGINT, so the writers outlive the delivery of the
+        # last samples to the recorder
+        while not (stop() or plant.exit_code != 0):
+            executor.spin_once(timeout_sec=SERVICE_PERIOD)
+    for node in nodes:
+        executor.remove_node(node)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script ``graph``."""
+    return run_node([PlantSim, ArcControllerNode, TrajectoryNode], args, loop=spin_composed)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,223 @@
+"""The 1 kHz path of the loop nodes without the per-message executor path.
+
+Measured on the 2-core VM (2026-12-15): every message an rclpy executor hands to a
+callback, and every timer tick, costs about 130 us of CPU (EventsExecutor, ``spin_once``),
+and the graph handles about ten per cycle: 1.55 of the 2 cores at 1 kHz. The loop nodes
+therefore take their hot messages themselves, shaped like ros2_control's
+controller_manager:
+
+- :class:`Deadlines`: absolute deadlines on the monotonic clock, overruns counted (a cycle
+  that starts more than one period late skips to the present instead of catching up).
+- :class:`RawReader`: takes serialized messages straight from a subscription's handle and
+  decodes the contract's layout with :mod:`struct` (the project's CDR codec); anything
+  that is not the canonical layout goes the long way, through ``deserialize_message`` and
+  the node's :class:`~arc_servo_ros.common.Validator`, so the checks are the same.
+- :class:`RawWriter`: publishes pre-serialized bytes (the codec's bytes equal rclpy's:
+  ``tests`` check it), about 2.4 us instead of 5.6 us per publish, and no message object.
+- :class:`Waiter`: blocks on a few subscriptions with one rcl wait set, so a controller is
+  woken by a state and nothing else.
+
+No allocation-heavy work and no I/O happen here; the callers keep the logging throttled.
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+from typing import Any, Callable, Sequence
+
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.serialization import deserialize_message
+from std_msgs.msg import Float64MultiArray
+
+from arc_servo.bag.codec import get_codec
+
+__all__ = ['SERVICE_PERIOD', 'Deadlines', 'RawReader', 'RawWriter', 'Waiter', 'serve_loop']
+
+SERVICE_PERIOD = 0.05
+"""Seconds between the executor passes of a node in its own loop (start stamp, parameter and
+lifecycle services, the 1 Hz ``/diagnostics`` timer): 20 Hz, against 1 kHz of hot messages
+that it takes itself."""
+
+
+class Deadlines:
+    """Absolute cycle deadlines on ``time.monotonic``.
+
+    Args:
+        period: Cycle length (s).
+        start: Monotonic time of the first deadline (default: now).
+
+    Attributes:
+        overruns: Cycles that began more than one period after their deadline.
+        missed: Deadlines skipped because of overruns.
+    """
+
+    def __init__(self, period: float, start: float | None = None) -> None:
+        self.period = period
+        self.next = time.monotonic() if start is None else start
+        self.overruns = 0
+        self.missed = 0
+
+    def sleep(self) -> None:
+        """Sleep until the next deadline, then move it one period on (skipping missed ones)."""
+        delay = self.next - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        elif delay < -self.period:
+            # a stall: the drive runs on from now, as controller_manager does after an
+            # overrun, instead of firing the missed cycles back to back
+            skipped = int(-delay / self.period)
+            self.overruns += 1
+            self.missed += skipped
+            self.next += skipped * self.period
+        self.next += self.period
+
+
+class RawWriter:
+    """Publishes one contract layout as pre-serialized CDR.
+
+    Args:
+        publisher: An rclpy publisher of ``Float64MultiArray``.
+        labels: The layout's field names (:mod:`arc_servo.contract`).
+
+    Attributes:
+        last: The values of the newest message published (empty before the first).
+    """
+
+    def __init__(self, publisher: Any, labels: Sequence[str]) -> None:
+        codec = get_codec(labels)
+        self.publisher = publisher
+        self._prefix = codec.prefix
+        self._pack = codec.packer.pack
+        self.last: Sequence[float] = ()
+
+    def publish(self, values: Sequence[float]) -> None:
+        """Publish one message.
+
+        Args:
+            values: One float per field.
+
+        Raises:
+            struct.error: Wrong number of values (a programming error, not input).
+        """
+        self.publisher.publish(self._prefix + self._pack(*values))
+        self.last = values          # what went out last, for diagnostics and tests
+
+
+class RawReader:
+    """Takes messages of one contract layout from a subscription without the executor.
+
+    The subscription must be created with ``raw=True``; its callback is never called while
+    this reader drains it.
+
+    Args:
+        subscription: An rclpy subscription (``raw=True``) of ``Float64MultiArray``.
+        validator: The node's validator of this topic (counts, logs and checks values).
+    """
+
+    def __init__(self, subscription: Any, validator: Any) -> None:
+        codec = get_codec(validator.fields)
+        self.subscription = subscription
+        self.validator = validator
+        self._handle = subscription.handle
+        self._type = subscription.msg_type
+        self._prefix = codec.prefix
+        self._offset = len(codec.prefix)
+        self._size = codec.size
+        self._unpack = struct.Struct(f'<{len(validator.fields)}d').unpack_from
+
+    def take(self) -> tuple[bytes, int] | None:
+        """The oldest queued message: (serialized bytes, middleware receive time in ns), or None.
+
+        The receive time is the system clock's (the time base of realtime runs): a loop that
+        takes a message at its next cycle still knows when it arrived.
+        """
+        with self._handle:
+            got = self._handle.take_message(self._type, True)
+        return None if got is None else (got[0], got[1]['received_timestamp'])
+
+    def decode(self, raw: bytes) -> Sequence[float] | None:
+        """Checked values of one serialized message, or None (counted and logged as invalid).
+
+        Our own writers produce the canonical bytes (zero padding), which take the fast
+        path; other writers (Fast CDR leaves padding uninitialized, or another layout)
+        are deserialized and checked field by field, as the executor path did.
+        """
+        if len(raw) == self._size and raw.startswith(self._prefix):
+            return self.validator.check_values(self._unpack(raw, self._offset))
+        try:
+            msg = deserialize_message(raw, Float64MultiArray)
+        except Exception:  # noqa: BLE001 - any undecodable bytes: counted as an invalid message
+            return self.validator.reject(f'undecodable message of {len(raw)} bytes')
+        return self.validator(msg)
+
+    def newest(self) -> tuple[Sequence[float] | None, int]:
+        """Drain the queue; the newest valid message's values and how many were taken."""
+        newest = None
+        n = 0
+        while (got := self.take()) is not None:
+            n += 1
+            data = self.decode(got[0])
+            if data is not None:
+                newest = data
+        return newest, n
+
+
+class Waiter:
+    """Blocks until one of a few subscriptions has a message (one rcl wait set).
+
+    Args:
+        node: The node (for its context).
+        subscriptions: The subscriptions to wait on.
+    """
+
+    def __init__(self, node: Any, subscriptions: Sequence[Any]) -> None:
+        self._subs = [s.handle for s in subscriptions]
+        self._ws = _rclpy.WaitSet(len(self._subs), 0, 0, 0, 0, 0, node.context.handle)
+
+    def wait(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` seconds; True if a subscription has data."""
+        ws = self._ws
+        ws.clear_entities()
+        for h in self._subs:
+            ws.add_subscription(h)
+        ws.wait(int(timeout * 1e9))
+        return bool(ws.get_ready_entities('subscription'))
+
+
+def serve_loop(node: Any, subscriptions: Sequence[Any], stop: Callable[[], bool], on_wake: Callable[[], None], *,
+               period: float | None = None, on_period: Callable[[], None] | None = None) -> None:
+    """A node's own loop: woken by its hot subscriptions, the executor served at 20 Hz.
+
+    Each pass waits on ``subscriptions`` (at most ``period``, or :data:`SERVICE_PERIOD`),
+    then calls ``on_wake`` (which takes the messages), ``on_period`` once per ``period``
+    after t = 0 (a watchdog), and gives the executor one pass every :data:`SERVICE_PERIOD`
+    (every pass before t = 0, which is when the start stamp comes). Ends on ``stop()`` or
+    after a lifecycle shutdown (``node.shut_down``).
+
+    Args:
+        node: The node (with ``gate`` and ``shut_down``).
+        subscriptions: What wakes the loop.
+        stop: True once SIGINT/SIGTERM arrived.
+        on_wake: Called after every wake-up.
+        period: Longest wait, and the interval of ``on_period``.
+        on_period: Called once per ``period`` after t = 0.
+    """
+    # Not the EventsExecutor: it would queue one event per message the loop takes itself.
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    waiter = Waiter(node, subscriptions)
+    wait = SERVICE_PERIOD if period is None else period
+    serve = next_period = 0.0
+    while not (stop() or node.shut_down):
+        waiter.wait(wait if node.gate.started else 0.01)
+        on_wake()
+        now = time.monotonic()
+        if on_period is not None and node.gate.started and now >= next_period:
+            next_period = now + wait
+            on_period()
+        if now >= serve or not node.gate.started:
+            serve = now + SERVICE_PERIOD
+            executor.spin_once(timeout_sec=0.0)
+    executor.remove_node(node)

@@ -1,0 +1,251 @@
+"""Process supervision of a node graph: its environment; starting, watching, stopping nodes.
+
+The policy (which node may be respawned, what a death means, what the error says) is the
+caller's: :func:`arc_servo_ros.launcher.launch` and :func:`arc_servo_ros.replay.replay`.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+from .common import ros_env_defaults
+from .params_file import COMPOSED_PROCESS
+
+STOP_WAIT = 5.0
+"""Seconds a node gets to exit after SIGINT before it is killed (unless the caller says)."""
+
+
+def fresh_domain_id() -> int:
+    """A ROS_DOMAIN_ID for this run, different from the caller's (1–101 work with Fast DDS)."""
+    current = os.environ.get('ROS_DOMAIN_ID')
+    while True:
+        d = random.SystemRandom().randint(1, 101)
+        if str(d) != current:
+            return d
+
+
+def graph_env(domain: int) -> dict[str, str]:
+    """Environment of every process of the graph.
+
+    Its own domain, loopback-only discovery, and the project's Fast DDS profile (50 ms
+    heartbeats) unless the caller set one.
+
+    Args:
+        domain: ROS_DOMAIN_ID of the graph.
+
+    Returns:
+        A copy of this process's environment with those settings.
+    """
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(domain)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'     # forced: the graph never leaves loopback
+    env.pop('ROS_LOCALHOST_ONLY', None)
+    ros_env_defaults(env)
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+@dataclass
+class Proc:
+    """A node process and its log."""
+
+    name: str
+    popen: subprocess.Popen[bytes]
+    log: Path
+
+    def tail(self, lines: int = 15) -> str:
+        """Last lines of the node's output."""
+        try:
+            return '\n'.join(self.log.read_text(errors='replace').splitlines()[-lines:])
+        except OSError:
+            return ''
+
+
+def rt_levels(prio: int, plant: str = 'plant_sim') -> dict[str, int]:
+    """SCHED_FIFO level of each node for ``--rt-priority prio`` (empty: normal scheduling).
+
+    The recorder gets a FIFO level too, below the loop's: at normal priority the FIFO loop
+    starves it for seconds on two cores and its queues overflow (seen: the first 2 s of a
+    realtime run missing). In lockstep mode it is the bottleneck anyway (the plant waits
+    for it, see ``recorder_lag``).
+
+    Args:
+        prio: Level of plant and controller; <= 0: normal scheduling.
+        plant: Node name of the plant side.
+
+    Returns:
+        node name -> SCHED_FIFO level.
+    """
+    if prio <= 0:
+        return {}
+    return {plant: prio, 'arc_controller': prio, 'trajectory': max(prio - 1, 1),
+            'recorder': max(prio - 2, 1)}
+
+
+_PRCTL = ctypes.CDLL(None, use_errno=True).prctl   # resolved here: no dlopen after fork
+
+
+def preexec(level: int | None) -> Callable[[], None]:
+    """A ``preexec_fn`` for a process of the graph (a node, or the monitor).
+
+    It asks the kernel to send the child SIGTERM when the launcher dies
+    (PR_SET_PDEATHSIG), so that a killed launcher does not leave a graph running. With a
+    level, it also puts the child under SCHED_FIFO before it execs, so that every thread
+    it ever starts (DDS, executor) inherits the policy.
+
+    Args:
+        level: SCHED_FIFO level, or None for normal scheduling.
+
+    Returns:
+        The function to pass as ``preexec_fn``.
+    """
+    parent = os.getpid()
+
+    def preexec_fn() -> None:
+        _PRCTL(1, signal.SIGTERM, 0, 0, 0)               # PR_SET_PDEATHSIG
+        if os.getppid() != parent:                        # the launcher died before that call
+            os._exit(1)
+        if level is not None:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(level))
+    return preexec_fn
+
+
+def start_node(name: str, module: str, *, params_file: Path, env: Mapping[str, str], work: Path,
+               level: int | None = None, ros_args: Sequence[str] = ()) -> Proc:
+    """Start a node in a process (and session) of its own, its output in ``work/<name>.log``.
+
+    A restarted node appends to the log of its predecessor.
+
+    Args:
+        name: Node name (``__node:=``), or :data:`~arc_servo_ros.params_file.COMPOSED_PROCESS`.
+        module: Python module of the node (``python -m``).
+        params_file: The graph's ``--params-file``.
+        env: The graph's environment (:func:`graph_env`).
+        work: Folder of the logs.
+        level: SCHED_FIFO level (:func:`rt_levels`), or None.
+        ros_args: More ``--ros-args`` (remappings).
+
+    Returns:
+        The running node.
+
+    Raises:
+        subprocess.SubprocessError: The child could not be set up (SCHED_FIFO not permitted).
+    """
+    log = work / f'{name}.log'
+    with open(log, 'ab') as fh:
+        # a process of several nodes (--compose) keeps their own names: __node:= would rename all
+        rename = ['-r', f'__node:={name}'] if name != COMPOSED_PROCESS else []
+        cmd = [sys.executable, '-m', module, '--ros-args', '--params-file', str(params_file), *rename, *ros_args]
+        popen = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
+                                 start_new_session=True, preexec_fn=preexec(level))
+    return Proc(name, popen, log)
+
+
+def watch(monitor: subprocess.Popen[bytes], procs: Mapping[str, Proc],
+          exited: Callable[[Proc, int], None]) -> None:
+    """Wait until the monitor process ends, checking the nodes every 50 ms.
+
+    Args:
+        monitor: The monitor process (:func:`arc_servo_ros.monitor.start_monitor`).
+        procs: The nodes (re-read on every check: ``exited`` may replace one).
+        exited: Called with a node that exited and its exit code; it raises to end the
+            run, or restarts the node into ``procs``.
+    """
+    while monitor.poll() is None:
+        for p in list(procs.values()):
+            rc = p.popen.poll()
+            if rc is not None:
+                exited(p, rc)
+        time.sleep(0.05)
+
+
+def stop(p: Proc, wait: float) -> int | None:
+    """Stop a node: SIGINT, wait, then SIGKILL.
+
+    Args:
+        p: The node.
+        wait: Seconds to wait for it after SIGINT.
+
+    Returns:
+        Its exit code (None if it had to be killed).
+    """
+    if p.popen.poll() is not None:
+        return p.popen.returncode
+    p.popen.send_signal(signal.SIGINT)
+    # A stopped node (SIGSTOP, a debugger) must run to handle SIGINT: killed instead, it
+    # would leave its Fast DDS segments in /dev/shm.
+    p.popen.send_signal(signal.SIGCONT)
+    try:
+        return p.popen.wait(wait)
+    except subprocess.TimeoutExpired:
+        p.popen.kill()
+        p.popen.wait()
+        return None
+
+
+@dataclass
+class Stopped:
+    """What :func:`shut_down` found.
+
+    Attributes:
+        exit_codes: node -> exit code (None: killed after its wait).
+        tails: node -> last lines of its log.
+    """
+
+    exit_codes: dict[str, int | None] = field(default_factory=dict)
+    tails: dict[str, str] = field(default_factory=dict)
+
+
+def shut_down(procs: Mapping[str, Proc], order: Sequence[str], *, monitor: subprocess.Popen[bytes] | None = None,
+              waits: Mapping[str, float] | None = None, bag: Path | None = None,
+              remove: Sequence[Path] = ()) -> Stopped:
+    """End a graph, however far it got: the clean-up of every run and replay.
+
+    Kills the monitor if it still runs, stops the nodes one by one (:func:`stop`), keeps
+    the last lines of their logs, copies the logs into ``bag/logs`` (if the bag folder
+    exists) and removes the work folders.
+
+    Args:
+        procs: The nodes started so far.
+        order: Node names in the order to stop them (names not in ``procs`` are skipped).
+        monitor: The monitor process, if it was started.
+        waits: node -> seconds it gets after SIGINT (default :data:`STOP_WAIT`).
+        bag: Bag folder of the run, to keep the logs with.
+        remove: Folders to delete (the logs, the params file, checkpoints).
+
+    Returns:
+        Exit codes and log tails of the nodes.
+    """
+    if monitor is not None and monitor.poll() is None:
+        monitor.kill()
+        monitor.wait()
+    out = Stopped()
+    for name in order:
+        if name in procs:
+            out.exit_codes[name] = stop(procs[name], (waits or {}).get(name, STOP_WAIT))
+    out.tails = {name: p.tail() for name, p in procs.items()}
+    if bag is not None and bag.is_dir():
+        logs = bag / 'logs'
+        logs.mkdir(exist_ok=True)
+        for p in procs.values():
+            if p.log.exists():
+                (logs / p.log.name).write_bytes(p.log.read_bytes())
+    for folder in remove:
+        shutil.rmtree(folder, ignore_errors=True)
+    return out
+
+
+def say(enabled: bool, text: str, end: str = '\n') -> None:
+    """Print a progress line on stderr, if ``enabled``."""
+    if enabled:
+        print(text, end=end, file=sys.stderr, flush=True)

@@ -1,0 +1,1 @@
+"""Tests of the ROS-free library arc_servo, one folder per subpackage."""

@@ -1,0 +1,125 @@
+"""Tests of arc_servo.metrics: bag and offline run agree; hand-checked small cases."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from arc_servo.analysis.loopstats import loop_stats
+from arc_servo.analysis.metrics import (
+    METRIC_KEYS,
+    RunSeries,
+    compute_metrics,
+    metrics_from_bag,
+    metrics_from_result,
+    paper_envelope,
+)
+from arc_servo.bag import TopicSeries, read_bag
+from arc_servo.scenario import load_scenario
+from arc_servo.sim.result_bag import write_result_bag
+from arc_servo.sim.simulate import simulate
+
+
+def _close(a: object, b: object) -> bool:
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float):
+        return math.isclose(a, b, rel_tol=1e-12, abs_tol=1e-12)
+    return a == b
+
+
+@pytest.fixture(scope='module')
+def run_and_bag(tmp_path_factory: pytest.TempPathFactory) -> tuple[object, Path]:
+    sc = load_scenario('paper').with_overrides(run={'duration': 1.0, 'transient': 0.5})
+    res = simulate(sc)
+    path = write_result_bag(res, tmp_path_factory.mktemp('m') / 'bag')
+    return res, path
+
+
+def test_bag_equals_result(run_and_bag: tuple[object, Path]) -> None:
+    res, path = run_and_bag
+    m_res = metrics_from_result(res)  # type: ignore[arg-type]
+    m_bag = metrics_from_bag(read_bag(path))
+    assert set(m_res) == set(m_bag) == set(METRIC_KEYS)
+    for key in m_res:
+        assert _close(m_res[key], m_bag[key]), key
+    assert m_res['samples_window'] == 500
+    assert m_res['window']['t_start'] == 0.5
+    assert m_res['theta_true'] == pytest.approx(list(res.extra['theta_true']))  # type: ignore[attr-defined]
+    # the gap test agrees with the plant's own record
+    assert m_res['gap_fraction'] == pytest.approx(float(np.mean(res.in_gap)))  # type: ignore[attr-defined]
+
+
+def test_bag_without_truth(run_and_bag: tuple[object, Path]) -> None:
+    _, path = run_and_bag
+    bag = read_bag(path, topics=['/servo/desired', '/servo/state', '/servo/command',
+                                 '/servo/controller/diagnostics'])
+    m = metrics_from_bag(bag)
+    assert m['gap_fraction'] is None and m['theta_true'] is None
+    assert m['e_max_abs'] is not None
+
+
+def _series(K: int = 100, **kw: object) -> RunSeries:
+    cfg = load_scenario('paper').with_overrides(run={'duration': K * 1e-3, 'transient': 0.05}).to_dict()
+    t = np.arange(K) * 1e-3
+    args: dict[str, object] = dict(config=cfg, t=t, y=np.full(K, 0.1), yd=np.zeros(K), u=np.zeros(K),
+                                   s=np.zeros(K), envelope=np.ones(K), theta=np.zeros((K, 4)))
+    args.update(kw)
+    return RunSeries(**args)  # type: ignore[arg-type]
+
+
+def test_constant_error() -> None:
+    m = compute_metrics(_series())
+    assert m['e_max_abs'] == pytest.approx(0.1) and m['e_rms'] == pytest.approx(0.1)
+    assert m['samples'] == 100 and m['samples_window'] == 50
+    assert m['window']['t_start'] == pytest.approx(0.05) and m['window']['t_end'] == pytest.approx(0.099)
+    assert m['du_rms_window'] == 0.0 and m['envelope_frac_inside'] == 1.0
+    assert m['gap_fraction'] is None and m['wall_time'] is None and m['real_time_factor'] is None
+
+
+def test_hand_cases() -> None:
+    K = 100
+    u = np.where(np.arange(K) % 2 == 0, 1.0, -1.0)           # |Δu| = 2 every sample
+    u[0] = 50.0                                               # transient peak, outside the window
+    s = np.where(np.arange(K) < 75, 0.5, 2.0)                # last quarter outside envelope 1
+    env = np.ones(K)
+    # truth: w inside the gap for the first 10 samples only (B_r = 0.5, B_l = -0.8, m = 1.2)
+    ua = np.zeros(K)
+    w = np.where(np.arange(K) < 10, 0.0, 1.2 * (0 - 0.5))
+    m = compute_metrics(_series(u=u, s=s, envelope=env, u_applied=ua, w=w, wall_time=0.01))
+    assert m['u_max_abs'] == 50.0 and m['u_max_abs_window'] == 1.0
+    assert m['du_rms_window'] == pytest.approx(2.0)
+    assert m['envelope_frac_inside'] == pytest.approx(0.75)
+    assert m['envelope_frac_inside_window'] == pytest.approx(0.5)
+    assert m['s_max_abs_window'] == 2.0
+    assert m['gap_fraction'] == pytest.approx(0.1)
+    assert m['real_time_factor'] == pytest.approx(0.1 / 0.01)
+    nan = compute_metrics(_series(envelope=np.full(K, np.nan)))
+    assert nan['envelope_frac_inside'] is None and nan['envelope_frac_inside_window'] is None
+
+
+def test_paper_envelope() -> None:
+    t = np.array([0.0, 1.0, 100.0])
+    env = paper_envelope(t, 2.0, 8.0, 0.01, (0.25, 2.7))
+    assert env[0] == pytest.approx(2.0)
+    # slowest decay (mb_min) dominates when s(0)^2 > eps/k
+    assert env[1] == pytest.approx(math.sqrt(0.01 / 8 + (4 - 0.01 / 8) * math.exp(-2 * 0.25 * 8)))
+    assert env[2] == pytest.approx(math.sqrt(0.01 / 8))
+
+
+def test_loop_stats_counts_states_without_a_command(run_and_bag: tuple[object, Path]) -> None:
+    """Offline, every state is answered; drop every third command and those states count."""
+    _, path = run_and_bag
+    bag = read_bag(path)
+    assert loop_stats(bag, 1e-3)['skipped_states'] == 0
+    cmd = bag['/servo/command']
+    keep = np.arange(len(cmd)) % 3 != 0
+    thinned = dataclasses.replace(bag, topics={**bag.topics, '/servo/command': TopicSeries(
+        cmd.fields, cmd.log_time_ns[keep], cmd.data[keep])})
+    assert loop_stats(thinned, 1e-3)['skipped_states'] == int(np.sum(~keep)) > 0

@@ -1,0 +1,1 @@
+"""Tests of arc_servo.bag."""

@@ -1,0 +1,131 @@
+"""Helpers of the tests that run the node graph as processes and disturb it from outside."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from arc_servo.bag import BagData, read_bag
+from arc_servo.contract import TOPIC_COMMAND, TOPIC_STATE
+from arc_servo.scenario import load_scenario
+
+ENV = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+PAPER = load_scenario('paper')
+NODE_MODULES = ('arc_servo_ros.plant_sim', 'arc_servo_ros.arc_controller', 'arc_servo_ros.trajectory',
+                'arc_servo_ros.recorder')
+
+
+def children(parent: int) -> list[int]:
+    """PIDs of the processes ``parent`` started."""
+    out = []
+    for pid in filter(str.isdigit, os.listdir('/proc')):
+        try:
+            if int(Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[1]) == parent:
+                out.append(int(pid))
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+def node_pids(module: str, parent: int | None = None) -> list[int]:
+    """PIDs of the processes running ``python -m module`` (children of ``parent`` if given)."""
+    out = []
+    for pid in children(parent) if parent is not None else map(int, filter(str.isdigit, os.listdir('/proc'))):
+        try:
+            argv = Path(f'/proc/{pid}/cmdline').read_bytes().split(b'\0')
+        except OSError:
+            continue
+        if b'-m' in argv and module.encode() in argv:
+            out.append(pid)
+    return out
+
+
+def command_lines(*needles: str) -> dict[int, str]:
+    """pid -> command line (NULs as spaces) of the processes whose command line contains one of ``needles``."""
+    out = {}
+    for pid in filter(str.isdigit, os.listdir('/proc')):
+        try:
+            cmd = Path(f'/proc/{pid}/cmdline').read_bytes().replace(b'\0', b' ').decode()
+        except OSError:
+            continue
+        if any(n in cmd for n in needles):
+            out[int(pid)] = cmd
+    return out
+
+
+def graph_processes() -> set[str]:
+    """Command lines of the node processes running now (a run must leave none behind)."""
+    return set(command_lines(*NODE_MODULES).values())
+
+
+def start_run(bag: Path, duration: float, *extra: str) -> subprocess.Popen[str]:
+    """``arc-servo run`` (realtime unless ``extra`` says otherwise) in the background."""
+    return subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'run', '--duration', str(duration),
+                             '--bag', str(bag), '--quiet', '--no-figures', *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+
+
+def wait_for_data(bag: Path, proc: subprocess.Popen[str], min_bytes: int = 200_000) -> None:
+    """Until the loop has recorded for a while (t > 0): the bag's MCAP file grows."""
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        files = list(bag.glob('*.mcap')) if bag.is_dir() else []
+        if files and files[0].stat().st_size > min_bytes:
+            return
+        time.sleep(0.05)
+    raise AssertionError('the run never started recording')
+
+
+def stop_all(procs: list[subprocess.Popen[str]]) -> None:
+    """SIGINT what still runs (a failed assertion), then SIGKILL what does not stop."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            try:
+                p.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.communicate()
+
+
+def tracking_error(bag: Path, after: float, before: float = np.inf, q: float | None = None) -> tuple[float, float]:
+    """max (or the q-quantile) and RMS of |x1 − y_d| (paper trajectory) over after ≤ t < before."""
+    st = read_bag(bag)[TOPIC_STATE].sorted_by('t')
+    t = st['t']
+    sel = (t >= after) & (t < before)
+    e = st['x1'][sel] - np.array([PAPER.trajectory.derivatives(tt, 0)[0] for tt in t[sel]])
+    a = np.abs(e)
+    return float(np.max(a) if q is None else np.quantile(a, q)), float(np.sqrt(np.mean(e * e)))
+
+
+def assert_commands_answer_states(data: BagData, min_fraction: float = 0.5) -> float:
+    """The realtime loop's invariant under keep-last-1 readers; returns the answered fraction.
+
+    A realtime controller answers the newest state it holds: one that falls behind, or that
+    gets two states in one burst (a stalled process, a serial link), skips the older state
+    instead of answering it late. So not every state gets a command (a loaded CI run: 76 %
+    with plant_sim, 78 % through the serial link; a quiet machine: 94-97 %). What must hold:
+    each command answers a state the plant sent, newer than the one before, and the loop
+    stays alive. How well it tracks is each test's own tracking bound.
+
+    Args:
+        data: The run's bag.
+        min_fraction: Commands per state at least (the loop is alive).
+
+    Returns:
+        Commands per state.
+    """
+    cmd = data[TOPIC_COMMAND].sorted_by('t')
+    states = data[TOPIC_STATE]['t']
+    assert np.all(np.isin(cmd['t_state'], states)), 'a command answers a state the plant never sent'
+    assert np.all(np.diff(cmd['t_state']) > 0), 'a command answers an older state than the one before'
+    fraction = len(cmd) / len(states)
+    assert fraction >= min_fraction, fraction
+    return fraction

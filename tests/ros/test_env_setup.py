@@ -1,0 +1,89 @@
+"""The sourced environment (scripts/env.sh) is usable and network-safe."""
+
+import os
+import subprocess
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+VENV = ROOT / ".venv"
+SCRIPT_DIR = ROOT / "ros2_ws" / "install" / "arc_servo_ros" / "lib" / "arc_servo_ros"
+CONSOLE_SCRIPTS = ("plant_sim", "arc_controller", "trajectory", "recorder")
+
+
+def _sourced_env(**overrides):
+    base = dict(os.environ)
+    base.pop("ROS_DOMAIN_ID", None)  # let env.sh choose one
+    base.pop("FASTDDS_DEFAULT_PROFILES_FILE", None)  # (the caller's shell has sourced env.sh already)
+    base.update(overrides)
+    out = subprocess.run(
+        ["bash", "-c", "source scripts/env.sh && env"],
+        cwd=ROOT, env=base, capture_output=True, text=True, timeout=60, check=True,
+    ).stdout
+    return dict(line.split("=", 1) for line in out.splitlines() if "=" in line)
+
+
+@pytest.mark.ros
+def test_env_sh_network_hygiene_and_prefixes():
+    env = _sourced_env()
+    assert env.get("ROS_AUTOMATIC_DISCOVERY_RANGE") == "LOCALHOST"
+    assert env.get("RMW_IMPLEMENTATION") == "rmw_fastrtps_cpp"
+    domain = int(env["ROS_DOMAIN_ID"])
+    assert 0 <= domain <= 101
+    prefixes = env["AMENT_PREFIX_PATH"].split(os.pathsep)
+    assert str(VENV) in prefixes
+    assert (VENV / "share" / "ament_index" / "resource_index").is_dir()
+    assert any(p.endswith(os.path.join("install", "arc_servo_ros")) for p in prefixes)
+
+
+@pytest.mark.ros
+def test_env_sh_keeps_preset_domain_id():
+    assert _sourced_env(ROS_DOMAIN_ID="42")["ROS_DOMAIN_ID"] == "42"
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize("name", CONSOLE_SCRIPTS)
+def test_console_script_installed(name):
+    script = SCRIPT_DIR / name
+    assert script.is_file(), f"{script} missing; run scripts/setup.sh"
+    assert os.access(script, os.X_OK)
+    shebang = script.read_text().splitlines()[0]
+    assert shebang.startswith(f"#!{VENV}/bin/python"), shebang
+
+
+@pytest.mark.ros
+def test_rclpy_init_in_sourced_env():
+    env = dict(os.environ)
+    env.pop("ROS_DOMAIN_ID", None)
+    code = "import rclpy, arc_servo_ros; rclpy.init(); rclpy.shutdown(); print('rclpy-ok')"
+    res = subprocess.run(
+        ["bash", "-c", f'source scripts/env.sh && python -c "{code}"'],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=60,
+    )
+    assert res.returncode == 0, res.stderr
+    assert "rclpy-ok" in res.stdout
+
+
+@pytest.mark.ros
+def test_fastdds_profile_installed_and_exported():
+    """The Fast DDS profile (50 ms heartbeats instead of 3 s: a lost sample held a lockstep
+    run still for 2 s) is installed, parsed as Fast DDS XML, and exported by env.sh and the
+    launcher, unless the user set one."""
+
+    xml = ROOT / "ros2_ws" / "install" / "arc_servo_ros" / "share" / "arc_servo_ros" / "config" / "fastdds.xml"
+    ns = {"d": "http://www.eprosima.com"}
+    writer = ET.parse(xml).getroot().find("d:profiles/d:data_writer", ns)
+    assert writer is not None and writer.get("is_default_profile") == "true"
+    hb = writer.find("d:times/d:heartbeat_period", ns)
+    assert (int(hb.find("d:sec", ns).text), int(hb.find("d:nanosec", ns).text)) == (0, 50_000_000)
+    assert Path(_sourced_env()["FASTDDS_DEFAULT_PROFILES_FILE"]).resolve() == xml.resolve()
+    assert _sourced_env(FASTDDS_DEFAULT_PROFILES_FILE="/mine.xml")["FASTDDS_DEFAULT_PROFILES_FILE"] == "/mine.xml"
+    env = _sourced_env()
+    out = subprocess.run(
+        [str(VENV / "bin" / "python"), "-c",
+         "from arc_servo_ros.supervisor import graph_env; print(graph_env(7)['FASTDDS_DEFAULT_PROFILES_FILE'])"],
+        env={k: v for k, v in env.items() if k != "FASTDDS_DEFAULT_PROFILES_FILE"},
+        capture_output=True, text=True, timeout=60, check=True).stdout.strip()
+    assert Path(out).resolve() == xml.resolve()

@@ -1,0 +1,183 @@
+"""Faults while the node graph runs: killed and respawned nodes, stalled processes.
+
+Each test runs ``arc-servo run`` (realtime, separate processes), injects the fault from
+outside with a signal, and checks the bag and the run's metrics:
+
+* controller SIGKILLed and respawned: the plant goes to the safe command within the
+  watchdog time and stays there until the new controller commands; tracking recovers;
+* plant SIGKILLed and respawned: the controller re-synchronises on the new plant's states;
+* controller and plant each stopped for 100 ms (SIGSTOP/SIGCONT): no divergence, the
+  stall and the watchdog trip are in the metrics.
+
+A respawned node needs 4–6 s here before it commands (Python start-up plus 2–3 s of DDS
+discovery on this machine), hence the long runs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from arc_servo.bag import read_bag
+from arc_servo.contract import TOPIC_COMMAND, TOPIC_PLANT_TIMING, TOPIC_STATE, TOPIC_TRUTH
+from arc_servo.shm import clean_shm
+
+from .graph_procs import NODE_MODULES, PAPER, node_pids, start_run, stop_all, tracking_error, wait_for_data
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+WATCHDOG = PAPER.safety.watchdog
+PERIOD = PAPER.period
+
+
+@pytest.fixture
+def runs():
+    """Started runs; any still going when the test ends (a failed assertion) is stopped."""
+    procs: list[subprocess.Popen[str]] = []
+    yield procs
+    stop_all(procs)
+
+
+def kill_during_run(bag: Path, duration: float, module: str, runs: list) -> tuple[dict[str, Any], Any]:
+    """Run with ``--respawn`` of the node, SIGKILL it 1.5 s into the recording, wait for the end.
+
+    Returns the run's metrics and its bag, after checking that the run ended well with
+    exactly one restart, of that node.
+    """
+    node = module.rsplit('.', 1)[1]
+    proc = start_run(bag, duration, '--respawn', node)
+    runs.append(proc)
+    wait_for_data(bag, proc)
+    time.sleep(1.5)
+    (pid,) = node_pids(module, proc.pid)
+    os.kill(pid, signal.SIGKILL)
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err + out
+    m = json.loads((bag / 'metrics.json').read_text())
+    assert m['restarts'] == {node: 1}
+    return m, read_bag(bag)
+
+
+@pytest.fixture
+def no_leaks():
+    before = {m: set(node_pids(m)) for m in NODE_MODULES}
+    yield
+    assert not [m for m in NODE_MODULES if set(node_pids(m)) - before[m]], 'node processes left behind'
+    # the launcher removed what the killed nodes left: nothing stale remains to clean
+    assert clean_shm().removed == 0, 'Fast DDS segments left in /dev/shm'
+
+
+def test_controller_killed_plant_goes_safe_and_respawn_recovers(tmp_path: Path, no_leaks: None, runs: list) -> None:
+    bag = tmp_path / 'bag'
+    m, data = kill_during_run(bag, 16.0, 'arc_servo_ros.arc_controller', runs)
+    cmd = data[TOPIC_COMMAND].sorted_by('t')['t']
+    gaps = np.diff(cmd)
+    i = int(np.argmax(gaps))
+    t_last, t_back = cmd[i], cmd[i + 1]
+    assert gaps[i] > 1.0                                 # the outage
+    # The watchdog counts from the last command's arrival at the plant: arrival =
+    # t_state + latency of the last cycle that latched a command (timing topic).
+    tm = data[TOPIC_PLANT_TIMING].sorted_by('t')
+    fresh = (tm['fresh'] > 0.5) & (tm['t'] <= t_last + 0.1)
+    k = int(np.flatnonzero(fresh)[-1])
+    arrival = tm['t'][k] - tm['cmd_age'][k] + tm['latency'][k]
+    out_ = (tm['t'] > tm['t'][k]) & (tm['t'] < t_back)
+    expect_safe = tm['t'][out_] - arrival > WATCHDOG
+    assert np.array_equal(tm['safe'][out_] > 0.5, expect_safe)     # safe exactly when due
+    truth = data[TOPIC_TRUTH].sorted_by('t')
+    tt, ua = truth['t'], truth['u_applied']
+    t_safe = tm['t'][out_][expect_safe][0]
+    dead = (tt >= t_safe) & (tt < t_back)
+    assert dead.sum() > 500
+    assert np.all(ua[dead] == PAPER.safety.safe_u)                 # on every cycle until it is back
+    assert m['loop']['watchdog']['trips'] >= 1
+    # The new instance resumed its predecessor's estimates (checkpoint file) ...
+    log = (bag / 'logs' / 'arc_controller.log').read_text()
+    assert log.count('resumed the estimates') == 1
+    # ... and tracking recovers from the plant's drift during the outage (|e| > 0.5). The
+    # huge s right after it still kicks the estimates, so the last 4 s are judged by the
+    # median (measured 7.5e-4; a VM stall of the controller in the window shows as a
+    # spike of ~0.1, the maximum, which is bounded only loosely here).
+    assert t_back < 16.0 - 4.0, 'the respawned controller came back too late to judge recovery'
+    e_out, _ = tracking_error(bag, t_last, t_back)
+    e_med, _ = tracking_error(bag, 12.0, q=0.5)
+    e_max, _ = tracking_error(bag, 12.0)
+    assert e_out > 0.5
+    assert e_med < 2e-3 and e_max < 0.5, (e_med, e_max)
+
+
+def test_plant_killed_controller_resynchronises(tmp_path: Path, no_leaks: None, runs: list) -> None:
+    bag = tmp_path / 'bag'
+    _, data = kill_during_run(bag, 16.0, 'arc_servo_ros.plant_sim', runs)
+    st = data[TOPIC_STATE].sorted_by('t')['t']
+    i = int(np.argmax(np.diff(st)))
+    t_gone, t_new = st[i], st[i + 1]
+    assert t_new - t_gone > 1.0
+    # the controller answers the new plant's states (t_state of commands after the gap)
+    cmd = data[TOPIC_COMMAND].sorted_by('t')
+    answered = cmd['t_state'][cmd['t_state'] >= t_new]
+    assert len(answered) > 0.5 * (16.0 - t_new) / PERIOD
+    assert np.all(np.isin(answered, st))                # each one a state the new plant sent
+    assert t_new < 16.0 - 4.0
+    # the new plant starts at x0 and the controller keeps its adapted estimates: back to
+    # the undisturbed run's level (measured max 3.0e-4 over the last 2 s)
+    e_max, _ = tracking_error(bag, 14.0)
+    assert e_max < 1e-3, e_max
+
+
+def test_stalled_processes_survive_and_are_reported(tmp_path: Path, no_leaks: None, runs: list) -> None:
+    bag = tmp_path / 'bag'
+    proc = start_run(bag, 7.0)
+    runs.append(proc)
+    wait_for_data(bag, proc)
+    time.sleep(0.5)
+    for module in ('arc_servo_ros.arc_controller', 'arc_servo_ros.plant_sim'):
+        (pid,) = node_pids(module, proc.pid)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(0.1)
+        os.kill(pid, signal.SIGCONT)
+        time.sleep(1.5)
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err + out
+    m = json.loads((bag / 'metrics.json').read_text())
+    loop = m['loop']
+    assert loop['stalls']['longest'] >= 0.1               # the plant's own stall, integrated over
+    assert loop['watchdog']['trips'] >= 1                 # the controller's: the plant went safe
+    assert loop['watchdog']['safe_time'] >= 0.05
+    assert loop['longest_gap'][TOPIC_COMMAND] >= 0.1
+    data = read_bag(bag)
+    assert np.all(np.isfinite(data[TOPIC_STATE]['x1']))
+    e_max, _ = tracking_error(bag, 2.0)          # measured 1.8e-3 (2.4e-4 once past the stalls)
+    assert e_max < 5e-3, e_max
+
+
+def test_lockstep_run_with_a_stopped_controller_ends_as_stalled(tmp_path: Path, no_leaks: None,
+                                                               runs: list) -> None:
+    """SIGSTOP the controller of a lockstep run: simulated time waits for its command forever,
+    so the launcher ends the run after --stall-timeout instead of its time limit (30 + 50 s
+    per simulated second), and the stopped node still shuts down cleanly."""
+    bag = tmp_path / 'bag'
+    proc = start_run(bag, 60.0, '--mode', 'lockstep', '--stall-timeout', '2')
+    runs.append(proc)
+    wait_for_data(bag, proc)
+    (pid,) = node_pids('arc_servo_ros.arc_controller', proc.pid)
+    os.kill(pid, signal.SIGSTOP)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err + out
+    assert 'lockstep run stalled at t = ' in err and 'no progress for 2 s' in err, err
+    # the launcher woke the stopped node to take its SIGINT (not SIGKILLed after 5 s)
+    log = (bag / 'logs' / 'arc_controller.log').read_text()
+    assert log.rstrip().splitlines()[-1].endswith('stopped (exit code 0)'), log[-500:]
+    st = read_bag(bag)[TOPIC_STATE]['t']                    # the bag was closed properly
+    assert 0 < st.max() < 60.0
+    # it stalled where the controller stopped: at the last state (progress comes every 0.1 s)
+    t_stall = float(err.split('stalled at t = ')[1].split()[0])
+    assert st.max() - 0.15 < t_stall <= st.max(), (t_stall, st.max())

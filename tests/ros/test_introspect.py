@@ -1,0 +1,114 @@
+"""/diagnostics of a running graph, and the ros2-CLI-like commands against it.
+
+One realtime run on a private domain with an injected plant stall (300 ms every 2 s); while
+it runs, `arc-servo topic | node | param` ask it what `ros2 topic | node | param` would; after
+it, the bag's /diagnostics must show the stall as WARN/ERROR windows of plant_sim, in
+metrics.json and in `arc-servo analyze`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import subprocess
+import sys
+import time
+
+import pytest
+import yaml
+
+from arc_servo.bag import read_bag, read_messages
+from arc_servo.contract import TOPIC_ROS_DIAGNOSTICS
+from arc_servo.scenario import load_scenario
+
+DURATION = 60.0
+
+
+def _cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+    if args[0] != 'analyze' and '--spin-time' not in args:
+        args = (*args, '--spin-time', '2')       # the graph is known: less discovery wait per call
+    return subprocess.run([sys.executable, '-m', 'arc_servo.cli', *args], capture_output=True, text=True,
+                          timeout=timeout, env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST'))
+
+
+@pytest.fixture(scope='module')
+def running(tmp_path_factory: pytest.TempPathFactory):
+    domain = random.randint(30, 90)
+    bag = tmp_path_factory.mktemp('introspect') / 'bag'
+    proc = subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration',
+                             str(DURATION), '--domain-id', str(domain), '--bag', str(bag), '--quiet', '--no-figures',
+                             '--param', 'plant_sim.inject.stall_period=2.0',
+                             '--param', 'plant_sim.inject.stall_duration=0.3'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST'))
+    deadline = time.monotonic() + 30
+    while not (bag / 'metadata.yaml').exists() and not list(bag.glob('*.mcap')) and time.monotonic() < deadline:
+        time.sleep(0.2)          # the recorder has opened the bag: the graph is being discovered
+    yield str(domain), bag, proc
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait(30)
+
+
+def test_topic_node_param_on_a_running_graph(running) -> None:
+    domain, _, _ = running
+    topics = _cli('topic', 'list', '-t', '--domain-id', domain)
+    assert topics.returncode == 0, topics.stderr
+    assert '/servo/state [std_msgs/msg/Float64MultiArray]' in topics.stdout.splitlines()
+    assert '/diagnostics [diagnostic_msgs/msg/DiagnosticArray]' in topics.stdout.splitlines()
+    nodes = _cli('node', 'list', '--domain-id', domain).stdout.split()
+    assert {'/plant_sim', '/arc_controller', '/trajectory', '/recorder'} <= set(nodes)
+    assert not any(n.startswith('/_') for n in nodes)                 # the tool's own node is hidden
+    hz = _cli('topic', 'hz', '/servo/state', '--duration', '2.5', '--domain-id', domain)
+    assert hz.returncode == 0, hz.stderr
+    rates = [float(line.split()[-1]) for line in hz.stdout.splitlines() if line.startswith('average rate:')]
+    assert rates and 300 < rates[-1] < 1100            # 1 kHz, less the injected stalls
+    echo = _cli('topic', 'echo', '/servo/command', '--once', '--timeout', '10', '--domain-id', domain)
+    assert echo.returncode == 0, echo.stderr
+    msg = next(yaml.safe_load_all(echo.stdout))
+    assert msg['layout']['dim'][0]['label'] == 't,u,t_state' and len(msg['data']) == 3
+    field = _cli('topic', 'echo', '/servo/command', '--once', '--timeout', '10', '--field', 'layout.dim',
+                 '--domain-id', domain)
+    assert field.returncode == 0, field.stderr
+    assert next(yaml.safe_load_all(field.stdout))[0]['size'] == 3
+    k_s1 = load_scenario('paper').controller.k_s1
+    get = _cli('param', 'get', 'arc_controller', 'controller.k_s1', '--domain-id', domain)
+    assert get.returncode == 0 and get.stdout.strip() == f'Double value is: {float(k_s1)}', get.stdout + get.stderr
+    # a parameter the node reads at start-up only is refused, not reported as set
+    ro = _cli('param', 'set', 'arc_controller', 'controller.k_s1', '3.0', '--domain-id', domain)
+    assert ro.returncode == 1 and 'read-only' in ro.stderr and 'Traceback' not in ro.stderr, ro.stderr
+    live = _cli('param', 'set', 'plant_sim', 'diagnostics.on_time_warn', '0.9', '--domain-id', domain)
+    assert live.returncode == 0 and live.stdout.strip() == 'Set parameter successful', live.stderr
+    after = _cli('param', 'get', 'plant_sim', 'diagnostics.on_time_warn', '--domain-id', domain)
+    assert after.stdout.strip() == 'Double value is: 0.9'
+    dump = _cli('param', 'dump', 'trajectory', '--domain-id', domain)
+    params = yaml.safe_load(dump.stdout)['/trajectory']['ros__parameters']
+    assert params['mode'] == 'realtime' and params['duration'] == DURATION
+    missing = _cli('param', 'get', 'no_such_node', 'x', '--domain-id', domain, '--spin-time', '0.5', timeout=90)
+    assert missing.returncode == 1 and 'not found' in missing.stderr and 'Traceback' not in missing.stderr
+
+
+def test_diagnostics_report_the_injected_stalls(running) -> None:
+    _, bag, proc = running
+    out, err = proc.communicate(timeout=DURATION + 90)
+    assert proc.returncode == 0, err + out
+    msgs = read_messages(bag, TOPIC_ROS_DIAGNOSTICS)
+    by_node: dict[str, list[int]] = {}
+    for _, array in msgs:
+        for st in array.status:
+            by_node.setdefault(st.name, []).append(int(st.level))        # rosbags decodes a byte as int
+            values = {kv.key: kv.value for kv in st.values}
+            assert {'rate_hz', 'on_time', 'missed_cycles', 'watchdog_trips', 'outside_envelope'} <= set(values)
+    assert {'plant_sim: loop', 'arc_controller: loop'} <= set(by_node)
+    assert len(by_node['plant_sim: loop']) >= DURATION - 3               # about 1 Hz
+    # a 300 ms stall every 2 s: windows with 300 missed deadlines, 700 cycles (< 0.9 x 1 kHz)
+    assert max(by_node['plant_sim: loop']) == 2                          # ERROR
+    assert 'eps_eff' in {kv.key for _, a in msgs for st in a.status for kv in st.values}
+    metrics = json.loads((bag / 'metrics.json').read_text())
+    assert metrics['diagnostics']['worst'] == 'ERROR'
+    assert metrics['diagnostics']['statuses']['plant_sim: loop']['worst'] == 'ERROR'
+    assert '/diagnostics: worst level ERROR' in out
+    assert read_bag(bag).message_counts[TOPIC_ROS_DIAGNOSTICS] == len(msgs)
+    analyze = _cli('analyze', str(bag), '--no-figures', '--out', str(bag.parent / 'analyzed'))
+    assert analyze.returncode == 0 and '/diagnostics: worst level ERROR' in analyze.stdout, analyze.stderr

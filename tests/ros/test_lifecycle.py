@@ -1,0 +1,154 @@
+"""Managed (lifecycle) loop nodes: what each transition does, in-process and on a running graph."""
+
+from __future__ import annotations
+
+import gc
+import os
+import random
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.parameter import Parameter
+from rclpy.serialization import serialize_message
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from arc_servo.bag import read_bag
+from arc_servo.scenario import load_scenario
+from arc_servo_ros.arc_controller import ArcControllerNode
+from arc_servo_ros.common import make_executor
+
+
+@pytest.fixture
+def ros() -> Iterator[None]:
+    rclpy.init()
+    try:
+        yield
+    finally:
+        gc.collect()          # a LifecycleNode frees its participant only then (tests/ros/conftest.py)
+        rclpy.shutdown()
+
+
+def _state(t: float, x1: float, x2: float) -> bytes:
+    m = Float64MultiArray()
+    m.layout.dim = [MultiArrayDimension(label='t,x1,x2', size=3, stride=3)]
+    m.data = [t, x1, x2]
+    return serialize_message(m)
+
+
+def test_controller_transitions(ros: None) -> None:
+    """Inactive: no command, no adaptation; deactivate: safe_u now, estimates kept; cleanup: theta0 again."""
+    sc = load_scenario('paper')
+    ctrl = ArcControllerNode(parameter_overrides=[Parameter('autostart', value=False),
+                                                  Parameter('start_immediately', value=True),
+                                                  Parameter('safe_u', value=0.25),
+                                                  # the test's states are stamped ahead of the clock: none is stale
+                                                  Parameter('stale_timeout', value=10.0)])
+    ex = make_executor()
+    ex.add_node(ctrl)
+    try:
+        deadline = time.monotonic() + 5
+        while not ctrl.gate.started and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.01)
+        assert ctrl._state_machine.current_state[1] == 'unconfigured'     # rclpy keeps the state there
+        t0 = ctrl.gate.now()
+        for k in range(-5, 400):
+            ctrl.refs.add(t0 + k * 1e-3, sc.trajectory.derivatives(t0 + k * 1e-3, 2))
+        theta0 = tuple(ctrl.ctrl.theta)
+        ctrl.on_state_raw(_state(t0, 0.2, 0.0))
+        assert ctrl.computed == 0 and ctrl.inactive_states == 1 and ctrl.out_cmd.last == ()
+        ctrl.trigger_configure()
+        ctrl.on_state_raw(_state(t0 + 1e-3, 0.2, 0.0))
+        assert ctrl.computed == 0                                   # configured is not active
+        ctrl.trigger_activate()
+        for k in range(2, 40):
+            ctrl.on_state_raw(_state(t0 + k * 1e-3, 0.2, 0.0))
+        assert ctrl.computed == 38
+        adapted = tuple(ctrl.ctrl.theta)
+        assert adapted != theta0                                    # the law adapted
+        ctrl.trigger_deactivate()
+        t_cmd, u, t_state = ctrl.out_cmd.last                       # sent within the transition
+        assert u == 0.25 and t_state == t0 + 39 * 1e-3 and t_cmd <= ctrl.gate.now()   # stamped with the clock
+        for k in range(40, 60):
+            ctrl.on_state_raw(_state(t0 + k * 1e-3, 0.3, 0.1))
+        assert ctrl.computed == 38 and tuple(ctrl.ctrl.theta) == adapted     # frozen, kept
+        ctrl.trigger_activate()
+        ctrl.on_state_raw(_state(t0 + 60e-3, 0.3, 0.1))
+        assert ctrl.computed == 39 and ctrl.out_cmd.last[1] != 0.25
+        ctrl.trigger_deactivate()
+        ctrl.trigger_cleanup()
+        assert tuple(ctrl.ctrl.theta) == theta0                     # cleanup: the law from its parameters
+        assert ctrl._state_machine.current_state[1] == 'unconfigured'
+    finally:
+        ex.remove_node(ctrl)
+        ctrl.destroy_node()
+
+
+def _cli(*args: str, timeout: float = 90.0) -> subprocess.CompletedProcess[str]:
+    if '--spin-time' not in args:
+        args = (*args, '--spin-time', '2')       # the graph is known: less discovery wait per call
+    return subprocess.run([sys.executable, '-m', 'arc_servo.cli', *args], capture_output=True, text=True,
+                          timeout=timeout, env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST'))
+
+
+def test_deactivate_and_reactivate_a_running_controller(tmp_path: Path) -> None:
+    """`arc-servo lifecycle`: the launcher brought the nodes up; a deactivate sends the safe command
+    at once and the plant's watchdog holds it; a re-activate resumes tracking with the kept estimates."""
+    domain = str(random.randint(30, 90))
+    bag = tmp_path / 'bag'
+    run = subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration', '60',
+                            '--domain-id', domain, '--bag', str(bag), '--quiet', '--no-figures'],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST'))
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            got = _cli('lifecycle', 'arc_controller', 'get', '--domain-id', domain, '--spin-time', '1')
+            if got.stdout.strip() == 'active [3]':
+                break
+            time.sleep(0.5)
+        assert got.stdout.strip() == 'active [3]', got.stdout + got.stderr
+        assert _cli('lifecycle', 'plant_sim', 'get', '--domain-id', domain).stdout.strip() == 'active [3]'
+        time.sleep(4.0)                                              # track a while
+        off = _cli('lifecycle', 'arc_controller', 'deactivate', '--domain-id', domain)
+        assert off.returncode == 0 and off.stdout.strip() == 'Transitioning successful', off.stderr
+        time.sleep(1.0)
+        on = _cli('lifecycle', 'arc_controller', 'activate', '--domain-id', domain)
+        assert on.returncode == 0, on.stderr
+        wrong = _cli('lifecycle', 'arc_controller', 'activate', '--domain-id', domain)    # active already
+        assert wrong.returncode == 1 and 'available' in wrong.stderr and 'Traceback' not in wrong.stderr
+        out, err = run.communicate(timeout=120)
+        assert run.returncode == 0, err + out
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait(30)
+    data = read_bag(bag)
+    cmd = data['/servo/command']
+    safe = np.flatnonzero(cmd['u'] == 0.0)               # safety.safe_u of the paper scenario
+    assert len(safe) >= 1
+    k = safe[0]
+    # the safe command answers the newest state, sent within a cycle of the one before it
+    assert cmd['t'][k] - cmd['t'][k - 1] < 2e-3 + 1e-3
+    after = cmd['t'][k + 1:]
+    pause = after[0] - cmd['t'][k]
+    assert pause > 0.5                                   # nothing while inactive (about 1 s + CLI time)
+    timing = data['/servo/plant/timing']
+    in_pause = (timing['t'] > cmd['t'][k] + 0.05) & (timing['t'] < after[0] - 0.05)
+    assert in_pause.any() and np.all(timing['safe'][in_pause] == 1.0)    # the watchdog held safe_u
+    dg = data['/servo/controller/diagnostics']
+    before = dg.data[dg['t'] <= cmd['t_state'][k]][-1]
+    resumed = dg.data[dg['t'] > cmd['t_state'][k]][0]     # the first sample computed after the pause
+    theta = [i for i, f in enumerate(dg.fields) if f.startswith('theta')]
+    # kept estimates: the first adaptation after the pause starts from the values before it
+    assert np.max(np.abs(resumed[theta] - before[theta])) < 0.05
+    st, de = data['/servo/state'], data['/servo/desired']
+    t = st['t']
+    e = np.abs(st['x1'] - np.interp(t, de['t'], de['yd']))
+    late = t > after[0] + 3.0
+    assert late.any() and np.median(e[late]) < 1e-3      # tracking again, as before the pause

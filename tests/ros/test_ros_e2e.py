@@ -1,0 +1,250 @@
+"""End-to-end: ``arc-servo run`` starts the graph as processes, records, stops, analyses."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from arc_servo.analysis.figures import FIGURE_NAMES
+from arc_servo.bag import CONFIG_KEY, read_bag, read_with_mcap
+from arc_servo.contract import contract
+from arc_servo.scenario import load_scenario
+from arc_servo.shm import clean_shm
+from arc_servo_ros.supervisor import fresh_domain_id
+
+from .graph_procs import assert_commands_answer_states, command_lines, graph_processes
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+
+def _run(tmp_path: Path, mode: str, duration: float, prio: int) -> tuple[subprocess.CompletedProcess[str], Path]:
+    bag = tmp_path / f'bag_{mode}'
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', mode, '--duration',
+                           str(duration), '--bag', str(bag), '--quiet', '--rt-priority', str(prio)],
+                          capture_output=True, text=True, env=env, timeout=300)
+    return proc, bag
+
+
+def _can_fifo() -> bool:
+    return subprocess.run(['chrt', '-f', '1', 'true'], capture_output=True).returncode == 0
+
+
+@pytest.mark.parametrize(('mode', 'duration', 'prio'), [('lockstep', 3.0, 0), ('realtime', 3.0, 0),
+                                                        ('lockstep', 3.0, 50), ('realtime', 3.0, 50)])
+def test_run_records_bag(tmp_path: Path, mode: str, duration: float, prio: int) -> None:
+    """Every topic present with its samples, config in the metadata, readable by rosbags and mcap."""
+    if prio and not _can_fifo():
+        pytest.skip('SCHED_FIFO not permitted here (needs root or CAP_SYS_NICE)')
+    before = graph_processes()
+    proc, bag = _run(tmp_path, mode, duration, prio)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    data = read_bag(bag)
+    for topic, fields in contract(2, 2).items():
+        assert topic in data.topics, topic
+        assert data.topics[topic].fields == fields
+    n_state = len(data['/servo/state'])
+    assert np.all(np.diff(data['/servo/state'].sorted_by('t')['t']) > 0)
+    if mode == 'lockstep':
+        for topic in contract(2, 2):
+            # the reference grid runs to t = duration inclusive: one sample more
+            expected = 3001 if topic == '/servo/desired' else 3000
+            assert len(data[topic]) == expected, topic
+        assert data.message_counts['/clock'] == 3000
+    else:
+        # The plant ticks on a wall-clock timer: on this VM some cycles are missed, and the
+        # run reports them; but at least half must run.
+        assert n_state > 0.5 * duration / 1e-3
+        assert_commands_answer_states(data)
+        st = data['/servo/state']['t']
+        assert 0.0 <= st[0] < 0.1 and st[-1] > duration - 0.1
+    counts = read_with_mcap(bag)
+    for topic in contract(2, 2):
+        assert counts[topic] == len(data[topic])
+    assert data.custom_data['arc_servo.recorder_lost'] == '0'     # no sequence gap on any topic
+    cfg = json.loads(data.custom_data[CONFIG_KEY])
+    expected_cfg = load_scenario('paper').to_dict()
+    expected_cfg['run']['duration'] = duration
+    assert cfg == expected_cfg
+    metrics = json.loads((bag / 'metrics.json').read_text())
+    assert metrics['mode'] == mode and metrics['samples'] > 0
+    assert metrics['e_max_abs'] is not None and np.isfinite(metrics['e_max_abs'])
+    if mode == 'lockstep':
+        assert metrics['e_max_abs'] < 1e-3     # lockstep = offline: 3.7e-4 after 2 s
+    if mode == 'realtime':
+        loop = metrics['loop']
+        assert 0.0 <= loop['on_time_fraction'] <= 1.0
+        assert loop['latency']['median'] is not None and loop['latency']['median'] > 0
+        assert loop['skipped_states'] == n_state - len(data['/servo/command'])
+    for name in FIGURE_NAMES:
+        assert (bag / name).is_file(), name
+    # No process and no shared-memory segment outlives the run.
+    assert graph_processes() <= before
+    assert clean_shm().removed == 0
+
+
+def test_run_rejects_invalid_scenario(tmp_path: Path) -> None:
+    """An invalid field stops the run before any node starts, naming the field."""
+    bag = tmp_path / 'bag'
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'lockstep', '--duration',
+                           '1', '--bag', str(bag), '--quiet', '--set', 'plant.substeps=0'],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 2
+    assert 'plant.substeps' in proc.stderr
+
+
+def test_run_refuses_existing_bag(tmp_path: Path) -> None:
+    """An existing bag folder is never overwritten."""
+    bag = tmp_path / 'bag'
+    bag.mkdir()
+    proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--bag', str(bag), '--quiet'],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert 'exists' in proc.stderr
+
+
+def test_run_refuses_a_non_positive_stall_timeout(tmp_path: Path) -> None:
+    bag = tmp_path / 'bag'
+    proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'lockstep', '--bag', str(bag),
+                           '--quiet', '--stall-timeout', '0'], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert '--stall-timeout must be > 0 s' in proc.stderr
+    rt = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--bag', str(bag),
+                         '--quiet', '--stall-timeout', '5'], capture_output=True, text=True, timeout=60)
+    assert rt.returncode == 2 and 'lockstep runs only' in rt.stderr, rt.stderr
+
+
+def test_run_reports_killed_node(tmp_path: Path) -> None:
+    """A node that dies mid-run makes ``arc-servo run`` exit non-zero, naming the node."""
+    bag = tmp_path / 'bag'
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    before = graph_processes()
+    proc = subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration',
+                             '20', '--bag', str(bag), '--quiet', '--no-figures'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    victim = None
+    deadline = time.monotonic() + 60
+    while victim is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+        for pid, cmd in command_lines('arc_servo_ros.arc_controller').items():
+            if cmd not in before:
+                victim = pid
+    assert victim is not None, 'controller process never appeared'
+    time.sleep(3.0)                          # mid-run
+    os.kill(victim, signal.SIGKILL)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1, err
+    assert 'arc_controller' in err and 'died' in err
+    assert graph_processes() <= before
+    assert clean_shm().removed == 0          # the launcher already removed the dead node's segments
+
+
+def test_run_stops_on_divergence(tmp_path: Path) -> None:
+    """The literal (18) at T = 1 ms blows up (actuator unlimited): plant_sim stops with exit 3 and the run says so."""
+    bag = tmp_path / 'bag'
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    before = graph_processes()
+    proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'lockstep', '--duration', '2',
+                           '--bag', str(bag), '--quiet', '--no-figures', '--set', 'controller.robust=remark1',
+                           '--set', 'safety.u_limit=1e15'],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 1, proc.stderr
+    assert 'plant_sim' in proc.stderr and 'diverged' in proc.stderr
+    assert graph_processes() <= before
+
+
+def test_injected_stall_is_survived_and_reported(tmp_path: Path) -> None:
+    """plant_sim stalls itself for 100 ms every second: the loop rides through, the metrics say so."""
+    bag = tmp_path / 'bag'
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration', '4',
+                           '--bag', str(bag), '--quiet', '--no-figures',
+                           '--param', 'plant_sim.inject.stall_period=1.0',
+                           '--param', 'plant_sim.inject.stall_duration=0.1'],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    m = json.loads((bag / 'metrics.json').read_text())
+    assert m['loop']['stalls']['longest'] >= 0.1                # reported, not hidden
+    assert m['loop']['stalls']['count'] >= 3
+    # During 100 ms with the command held the error grows to ~1e-2 (the plant does not
+    # wait); afterwards the loop recovers: nothing runs away.
+    assert m['e_max_abs'] is not None and m['e_max_abs'] < 0.1
+    assert m['s_max_abs_window'] < 5.0
+
+
+def _cli(*args: str, env: dict[str, str], timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, '-m', 'arc_servo.cli', *args], capture_output=True, text=True,
+                          env=env, timeout=timeout)
+
+
+def _private_domain() -> dict[str, str]:
+    """The test's environment on a domain of its own: no other node can answer."""
+    return dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(fresh_domain_id()))
+
+
+def test_nodes_started_one_by_one_as_in_the_readme(tmp_path: Path) -> None:
+    """The README's manual procedure: a params file, the four installed console scripts,
+    ``arc-servo start``, SIGINT after plant_sim's "done" (the recorder last): a full bag."""
+    env = _private_domain()
+    bag, params = tmp_path / 'bag', tmp_path / 'params.yaml'
+    made = _cli('params', '--scenario', 'paper', '--mode', 'realtime', '--duration', '3', '--bag', str(bag),
+                '--out', str(params), env=env)
+    assert made.returncode == 0, made.stderr
+    lib = Path(__file__).resolve().parents[2] / 'ros2_ws' / 'install' / 'arc_servo_ros' / 'lib' / 'arc_servo_ros'
+    nodes: dict[str, subprocess.Popen[bytes]] = {}
+    logs = {name: tmp_path / f'{name}.log' for name in ('recorder', 'plant_sim', 'arc_controller', 'trajectory')}
+    try:
+        for name, log in logs.items():
+            with open(log, 'wb') as fh:
+                nodes[name] = subprocess.Popen([str(lib / name), '--ros-args', '--params-file', str(params)],
+                                               stdout=fh, stderr=subprocess.STDOUT, env=env)
+        started = _cli('start', '--expect', '3', env=env)     # the recorder needs no start stamp
+        assert started.returncode == 0, started.stderr
+        assert '3 node(s) subscribed' in started.stdout
+        deadline = time.monotonic() + 60
+        while 'done after' not in logs['plant_sim'].read_text():
+            assert time.monotonic() < deadline and all(p.poll() is None for p in nodes.values()), \
+                {n: log.read_text()[-300:] for n, log in logs.items()}
+            time.sleep(0.1)
+        for name in ('plant_sim', 'arc_controller', 'trajectory', 'recorder'):     # the recorder last
+            nodes[name].send_signal(signal.SIGINT)
+            assert nodes[name].wait(30) == 0, logs[name].read_text()[-500:]
+            assert logs[name].read_text().rstrip().endswith('stopped (exit code 0)'), name
+    finally:
+        if any(p.poll() is None for p in nodes.values()):
+            for p in nodes.values():
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
+            clean_shm()                  # what the killed nodes left must not fail later tests
+    data = read_bag(bag)
+    n_state = len(data['/servo/state'])
+    assert n_state > 0.5 * 3000
+    assert_commands_answer_states(data)
+    expected_cfg = load_scenario('paper').to_dict()
+    expected_cfg['run']['duration'] = 3.0
+    assert json.loads(data.custom_data[CONFIG_KEY]) == expected_cfg
+    assert clean_shm().removed == 0
+    analyzed = _cli('analyze', str(bag), '--no-figures', env=env)          # the README's last step
+    assert analyzed.returncode == 0, analyzed.stderr
+    m = json.loads((bag / 'metrics.json').read_text())
+    assert 0.5 * n_state <= m['samples'] <= n_state      # the states a command answered
+    assert m['loop']['on_time_fraction'] is not None     # the realtime loop statistics, from the bag alone
+
+
+def test_start_without_listeners_fails() -> None:
+    """Nobody on the domain: ``arc-servo start`` says so and exits 1 instead of printing a count."""
+    env = _private_domain()
+    quick = _cli('start', '--wait', '0.1', env=env)
+    assert quick.returncode == 1 and 'no node got it' in quick.stderr, quick.stderr
+    waited = _cli('start', '--expect', '2', '--timeout', '1', env=env)
+    assert waited.returncode == 1 and 'only 0 of 2 node(s) listened within 1 s' in waited.stderr, waited.stderr
