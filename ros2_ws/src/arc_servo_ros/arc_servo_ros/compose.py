@@ -51,7 +51,7 @@ def _realtime(plant: PlantSim, ctrl: ArcControllerNode, traj: TrajectoryNode, ex
               stop: Callable[[], bool]) -> None:
     plant.deadlines = Deadlines(plant.period, time.monotonic() + max(-plant.gate.now(), 0.0))
     serve = next_traj = time.monotonic()
-    while not (stop() or plant.finished_run):
+    while not (stop() or plant.finished_run or plant.shut_down):
         plant.deadlines.sleep()
         while (got := plant.commands.take()) is not None:
             plant.on_command_raw(*got)
@@ -68,7 +68,7 @@ def _realtime(plant: PlantSim, ctrl: ArcControllerNode, traj: TrajectoryNode, ex
 
 def _lockstep(plant: PlantSim, ctrl: ArcControllerNode, executor: Any, stop: Callable[[], bool]) -> None:
     passes = 0
-    while not (stop() or plant.finished_run or plant.exit_code):
+    while not (stop() or plant.finished_run or plant.exit_code or plant.shut_down):
         busy = _controller_pass(ctrl)
         while (got := plant.commands.take()) is not None:
             plant.on_command_raw(*got)        # applies it and publishes the next state
@@ -103,7 +103,7 @@ def spin_composed(nodes: list[Any], stop: Callable[[], bool]) -> None:
             _lockstep(plant, ctrl, executor, stop)
         # done (or diverged): stay until SIGINT, so the writers outlive the delivery of the
         # last samples to the recorder
-        while not (stop() or plant.exit_code != 0):
+        while not (stop() or plant.exit_code != 0 or plant.shut_down):
             executor.spin_once(timeout_sec=SERVICE_PERIOD)
     for node in nodes:
         executor.remove_node(node)

@@ -352,7 +352,7 @@ class ServoDriver(ManagedLoopNode):
         """Counters of the last diagnostics window (arc_servo_ros.diagnostics)."""
         window = self.window.close(seconds, self.gate.started and not self.finished_run,
                                    {'cycles': self.k, 'late': self.late_total, 'invalid': self.cmd_valid.invalid,
-                                    'trips': self.guard.trips, 'links_lost': self.link_losses},
+                                    'trips': self.guard.trips},
                                    latency_median=self.latency, watchdog_active=self.safe)
         lost, self._links_lost = self.link_losses - self._links_lost, self.link_losses
         return window, {'link_losses': str(lost), 'connections': str(self.links), 'resets': str(self.resets),
