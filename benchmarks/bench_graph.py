@@ -11,8 +11,10 @@ Each repeat runs, one after the other (never two timing jobs at once):
 3. the same with ``--compose`` (plant_sim, arc_controller, trajectory in one process);
 4. ``arc-servo run --mode lockstep`` for ``duration`` s of simulated time, and composed;
 5. the driver path: ``arc-servo device`` on a pty and ``arc-servo run --plant driver``;
-6. with ``--live``: the realtime graph of (2) again with ``--live`` (the Foxglove view, no
-   viewer connected), for its CPU and the on-time fraction beside (2)'s.
+6. with ``--live``: the realtime graph of (2) again with ``--live`` (the Foxglove view,
+   hosted by the recorder) and a viewer subscribed to every channel all the time (a
+   WebSocket client in a thread of this process, as Foxglove would be; its own CPU is not the
+   graph's), for the graph's CPU and on-time fraction beside (2)'s.
 
 It prints the on-time fraction and the state→command latency median of (1) and (2) and
 their ratios measured in the same repeat, the plant's achieved state rate, the lockstep
@@ -35,9 +37,10 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 HERE = Path(__file__).resolve().parent
 
@@ -190,6 +193,57 @@ def graph(mode: str, duration: float, work: Path, prio: int, extra: Sequence[str
     return metrics
 
 
+def viewer(port: int, stop: threading.Event, seen: dict[str, Any]) -> None:
+    """A Foxglove client: connect (retrying while the server comes up), subscribe to every channel, count."""
+    from websockets.exceptions import ConnectionClosed, InvalidHandshake  # noqa: PLC0415 - only with --live
+    from websockets.sync.client import connect  # noqa: PLC0415 - only with --live
+
+    while not stop.is_set():
+        try:
+            ws = connect(f'ws://127.0.0.1:{port}', subprotocols=['foxglove.sdk.v1'], open_timeout=1.0)
+            break
+        except (OSError, InvalidHandshake, TimeoutError):
+            time.sleep(0.1)
+    else:
+        return
+    with ws:
+        while not stop.is_set():
+            try:
+                frame = ws.recv(timeout=0.5)
+            except TimeoutError:
+                continue
+            except ConnectionClosed:
+                break
+            if isinstance(frame, str):
+                op = json.loads(frame)
+                if op.get('op') == 'advertise':
+                    subs = [{'id': i + 1 + seen['channels'], 'channelId': ch['id']}
+                            for i, ch in enumerate(op['channels'])]
+                    seen['channels'] += len(subs)
+                    ws.send(json.dumps({'op': 'subscribe', 'subscriptions': subs}))
+            else:
+                seen['messages'] += 1
+
+
+def live_graph(duration: float, work: Path, prio: int) -> dict[str, object]:
+    """The realtime graph with ``--live`` and a viewer subscribed to every channel."""
+    with socket.socket() as s:        # a free loopback port for the view
+        s.bind(('127.0.0.1', 0))
+        port = s.getsockname()[1]
+    stop, seen = threading.Event(), {'channels': 0, 'messages': 0}
+    client = threading.Thread(target=viewer, args=(port, stop, seen), daemon=True)
+    client.start()
+    try:
+        metrics = graph('realtime', duration, work, prio, ['--live', f'127.0.0.1:{port}'])
+    finally:
+        stop.set()
+        client.join(5)
+    if not seen['channels'] or not seen['messages']:
+        raise SystemExit(f'the viewer got nothing from the live view: {seen}')
+    metrics['viewer'] = seen
+    return metrics
+
+
 def _cpu_line(cpu: dict[str, float]) -> str:
     parts = ', '.join(f'{k} {v:.3f}' for k, v in cpu.items() if k != 'total')
     return f'{parts}; total {cpu.get("total", math.nan):.3f}'
@@ -218,10 +272,7 @@ def main() -> int:
             if not args.no_driver:
                 runs['driver'] = driver(args.duration, Path(tmp), prio)
             if args.live:
-                with socket.socket() as s:        # a free loopback port for the view
-                    s.bind(('127.0.0.1', 0))
-                    port = s.getsockname()[1]
-                runs['live'] = graph('realtime', args.duration, Path(tmp), prio, ['--live', f'127.0.0.1:{port}'])
+                runs['live'] = live_graph(args.duration, Path(tmp), prio)
             g, ls = runs['realtime'], runs['lockstep']
             loop = g['loop']
             row = {
@@ -245,8 +296,10 @@ def main() -> int:
                            driver_state_rate=dl['rates']['/servo/state'])
             if 'live' in runs:
                 lc = runs['live']['cpu']
-                row.update(live_on_time=runs['live']['loop']['on_time_fraction'], live_cpu=lc.get('live', math.nan),
-                           live_extra_cpu=lc.get('total', math.nan) - row['graph_cpu'])
+                row.update(live_on_time=runs['live']['loop']['on_time_fraction'],
+                           live_recorder_cpu=lc.get('recorder', math.nan) - g['cpu'].get('recorder', math.nan),
+                           live_extra_cpu=lc.get('total', math.nan) - row['graph_cpu'],
+                           live_messages=runs['live']['viewer']['messages'] / args.duration)
             row['on_time_ratio'] = row['graph_on_time'] / row['echo_on_time']
             row['latency_ratio'] = row['graph_latency_ms'] / row['echo_latency_ms']
             row['composed_on_time_ratio'] = row['composed_on_time'] / row['echo_on_time']
@@ -276,8 +329,8 @@ def main() -> int:
           f'latency median {med["composed_latency_ms"]:.3f} ms, state rate {med["composed_state_rate"]:.1f} Hz')
     if 'live_on_time' in med:
         print(f'  with --live    : on time {med["live_on_time"]:.4f} (without: {med["graph_on_time"]:.4f}), '
-              f'live process {med["live_cpu"]:.3f} cores, whole graph {med["live_extra_cpu"]:+.3f} cores '
-              f'(target <= 0.1 extra)')
+              f'recorder {med["live_recorder_cpu"]:+.3f} cores, whole graph {med["live_extra_cpu"]:+.3f} cores '
+              f'(target <= 0.1 extra), a viewer on every channel got {med["live_messages"]:.0f} messages/s')
     print(f'  lockstep graph : {med["lockstep_rtf"]:.2f}x real time (target >= 4), max|e| {med["lockstep_e_max"]:.3g}; '
           f'composed {med["lockstep_composed_rtf"]:.2f}x (target >= 10)')
     print('  CPU (cores, steady state, median per process over the repeats):')

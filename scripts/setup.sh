@@ -18,6 +18,7 @@ export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( ($$ % 90) + 10 ))}"
 PIP_PACKAGES=(
   ros-rclpy ros-std-msgs ros-rosgraph-msgs ros-diagnostic-msgs ros-lifecycle-msgs ros-sensor-msgs ros-rmw-fastrtps-cpp
   numpy pyyaml "rosbags>=0.11" mcap mcap-ros2-support matplotlib pyserial "foxglove-sdk>=0.30" pytest
+  "dask>=2026.8.0" "distributed>=2026.8.0"
   colcon-core colcon-ros colcon-python-setup-py colcon-common-extensions
 )
 

@@ -20,6 +20,15 @@ class BagError(ArcServoError):
     """A bag cannot be written or read."""
 
 
+class BagDamagedError(BagError):
+    """A bag is damaged: a CRC or the Statistics record disagrees with its data, or it is truncated or unfinished.
+
+    Unlike other bag errors this is not a usage error: the input exists and is a bag, but
+    what it holds is not what was written. The message says what is lost and how to
+    repair it (``arc-servo bag repair``).
+    """
+
+
 class ScenarioError(ArcServoError):
     """A scenario file or dictionary is invalid.
 

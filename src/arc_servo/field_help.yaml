@@ -43,3 +43,9 @@ sensor.seed: seed of the measurement noise
 safety.u_limit: actuator limit |u| <= u_limit applied by the plant side
 safety.watchdog: 'realtime: seconds without a valid command before safe_u is applied'
 safety.safe_u: command applied while the watchdog has tripped
+run.diverged_e_max: 'diverged once |e| = |x1 - yd| exceeds this; null: derived from the reference and x0 (docs/deviations.md, row 27)'
+run.diverged_x_max: 'diverged once |x_i| exceeds entry i (n entries); null: derived from the reference, x0 and lambda (row 27)'
+run.diverged_saturation_time: 'diverged once u stays beyond safety.u_limit longer than this (s); null: 1/(2 (mb)_min k_s1) (row 27)'
+run.degraded_on_time: 'realtime: a run with a smaller fraction of commands on time is marked degraded'
+run.degraded_stall: 'realtime: a run with a longer plant cycle (s) is marked degraded'
+run.degraded_trips: 'realtime: a run with more watchdog trips is marked degraded'

@@ -129,8 +129,42 @@ LIMITS: Mapping[str, Limit] = {
     'trajectory.ramp': _POSITIVE,
     'run.duration': _POSITIVE,
     'run.transient': _NONNEG,
+    'run.diverged_e_max': _POSITIVE,
+    'run.diverged_x_max': _POSITIVE,
+    'run.diverged_saturation_time': _POSITIVE,
+    'run.degraded_on_time': Limit(0.0, 1.0),
+    'run.degraded_stall': _POSITIVE,
+    'run.degraded_trips': Limit(0, 10**9, integer=True),
 }
 """Range of each numeric scenario field that has one of its own."""
+
+
+MAX_STEPS = 10**8
+"""Most RK4 steps one run may take: run.duration / controller.period × plant.substeps.
+
+The paper run takes 80,000; 10⁸ is some 7 simulated hours of it at 1 kHz and several
+minutes of wall time offline, so a duration, period or substep count that asks for more is a
+typo (``1e9`` for ``1e3``), refused before anything runs instead of running for hours.
+"""
+
+
+def steps_error(duration: float, period: float, substeps: int) -> str | None:
+    """Why a run of ``duration`` s at ``period`` with ``substeps`` RK4 steps a period is too long.
+
+    Args:
+        duration: ``run.duration`` (s).
+        period: ``controller.period`` (s).
+        substeps: ``plant.substeps``.
+
+    Returns:
+        ``'duration/period x substeps = 4e+12 RK4 steps exceeds 1e+08 (limits.MAX_STEPS)'``,
+        or None if the run fits.
+    """
+    steps = duration / period * substeps
+    if steps <= MAX_STEPS:
+        return None
+    return (f'duration/period x substeps = {duration:g}/{period:g} x {substeps} = {steps:.3g} RK4 steps '
+            f'exceeds {MAX_STEPS:.0e} (limits.MAX_STEPS)')
 
 
 def limit_error(name: str, value: float) -> str | None:

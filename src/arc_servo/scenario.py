@@ -19,14 +19,15 @@ from typing import Any, Mapping
 
 import yaml
 
-from .control.arc import ControllerConfig, gain_cap
+from .control.arc import ControllerConfig, gain_cap, inert_under_gain_cap
 from .control.baselines import ANTIWINDUP_KINDS, InverseConfig, PIDConfig, inverse_boxes, inverse_defaults
 from .control.factory import CONTROLLER_TYPES
 from .control.robust import ROBUST_KINDS
 from .errors import ScenarioError
-from .limits import value_error
+from .limits import steps_error, value_error
 from .model.backlash import BacklashBounds, BacklashParams
 from .model.bounds import Interval, ParameterBounds, theta_true
+from .model.divergence import DIVERGED_FIELDS, DivergenceRule
 from .model.plant import PlantParams, PlantSpec
 from .model.safety import SafetyConfig, parse_safety
 from .model.sensor import SensorConfig, parse_sensor
@@ -108,15 +109,36 @@ def _range(lo: float, hi: float, field_lo: str, field_hi: str) -> Interval:
 
 @dataclass(frozen=True)
 class RunSettings:
-    """Run length and the metrics window.
+    """Run length, the metrics window, and when a realtime run counts as degraded.
+
+    The ``degraded_*`` thresholds mark a realtime run of the node graph ``degraded``
+    (:func:`arc_servo.analysis.loopstats.degraded_reasons`): its loop did not hold its
+    timing well enough for the result to stand for the method. The defaults are passed by
+    the paper run on the 2-core development VM under ``--rt-priority 50`` (2026-12-15: on
+    time 0.994-0.996, longest stall 4-11 ms, 0-1 watchdog trips: this VM stalls every process
+    now and then, SCHED_FIFO or not) and failed by the erratic normal-scheduling runs of
+    issue 14 (watchdog trips with stalls of tens of ms).
 
     Attributes:
         duration: Experiment length (s).
         transient: Start of the steady-state metrics window (s).
+        degraded_on_time: A smaller fraction of cycles with their command on time is degraded.
+        degraded_stall: A longer plant cycle (s) is degraded (the default: the default watchdog).
+        degraded_trips: More watchdog trips are degraded.
+        diverged_e_max: ``run.diverged_e_max`` as given (None: derived; the rule itself is
+            :attr:`Scenario.divergence`, :mod:`arc_servo.model.divergence`).
+        diverged_x_max: ``run.diverged_x_max`` as given, n entries (None: derived).
+        diverged_saturation_time: ``run.diverged_saturation_time`` as given (None: derived).
     """
 
     duration: float = DEFAULT_DURATION
     transient: float = DEFAULT_TRANSIENT
+    degraded_on_time: float = 0.95
+    degraded_stall: float = 0.02
+    degraded_trips: int = 2
+    diverged_e_max: float | None = None
+    diverged_x_max: tuple[float, ...] | None = None
+    diverged_saturation_time: float | None = None
 
 
 @dataclass(frozen=True)
@@ -168,6 +190,19 @@ class Scenario:
     def period(self) -> float:
         """Control period T (s)."""
         return self.controller.period
+
+    @property
+    def divergence(self) -> DivergenceRule:
+        """When a run of this scenario counts as diverged (``run.diverged_*``, defaults filled in)."""
+        return DivergenceRule.from_config(self.raw)
+
+    @property
+    def inert_under_gain_cap(self) -> tuple[str, ...]:
+        """Controller fields that do not change the command u here, since the gain cap always binds.
+
+        See :func:`~arc_servo.control.arc.inert_under_gain_cap` (docs/robust_term.md).
+        """
+        return inert_under_gain_cap(self.controller, self.bounds.mb.hi, self.bounds.delta_bar_max)
 
     def to_dict(self) -> dict[str, Any]:
         """Complete configuration with defaults filled in; :func:`load_scenario` accepts it."""
@@ -426,8 +461,7 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
         raise ScenarioError('plant.b', f'true value {params.b} outside bounds [{bounds.b.lo}, {bounds.b.hi}]')
     bl = params.backlash
     if not bounds.backlash.contains(bl):
-        raise ScenarioError('plant.backlash', f'm={bl.m}, mB_r={bl.m * bl.B_r:.6g}, '
-                            f'mB_l={bl.m * bl.B_l:.6g} violate the bounds of Assumption 4')
+        raise ScenarioError('plant.backlash', _assumption4_failure(bl, bounds.backlash))
     ct = _section(raw, 'controller', CONTROLLER_KEYS)
     cfg = parse_controller(ct, bounds)
     ctype = parse_controller_type(ct)
@@ -439,9 +473,14 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
     if not isinstance(tr, Mapping):
         raise ScenarioError('trajectory', 'expected a mapping')
     make_trajectory(tr)
-    rn = _section(raw, 'run', {'duration', 'transient'}) if 'run' in raw else {}
-    run = RunSettings(_num(rn, 'duration', 'run', DEFAULT_DURATION),
-                      _num(rn, 'transient', 'run', DEFAULT_TRANSIENT))
+    run_fields = fields(RunSettings)
+    rn = _section(raw, 'run', {f.name for f in run_fields}) if 'run' in raw else {}
+    run = RunSettings(**{f.name: (_int if f.type == 'int' else _num)(rn, f.name, 'run', f.default)
+                         for f in run_fields if f.name not in DIVERGED_FIELDS},
+                      **dict(zip(DIVERGED_FIELDS, _diverged_fields(rn, spec.order), strict=True)))
+    err = steps_error(run.duration, cfg.period, substeps)
+    if err is not None:
+        raise ScenarioError('run.duration', err)
     bb = bounds.backlash
     norm = {
         'name': name, 'description': desc,
@@ -460,10 +499,32 @@ def _parse(raw: Mapping[str, Any]) -> Scenario:
         **({'pid': pid.to_dict()} if pid is not None else {}),
         **({'inverse': inverse.to_dict()} if inverse is not None else {}),
         'trajectory': copy.deepcopy(dict(tr)),
-        'run': {'duration': run.duration, 'transient': run.transient},
+        'run': {f.name: _plain(getattr(run, f.name)) for f in run_fields},
     }
     return Scenario(name, desc, spec, params, substeps, bounds, cfg, norm['trajectory'], run, norm, sensor,
                     ctype, pid, inverse, safety)
+
+
+def _plain(v: Any) -> Any:
+    """A value of the normalised configuration: tuples as lists (YAML and JSON)."""
+    return list(v) if isinstance(v, tuple) else v
+
+
+def _assumption4_failure(bl: BacklashParams, bb: BacklashBounds) -> str:
+    """Which bound of Assumption 4 the true backlash breaks, with the numbers."""
+    checks = (('m', 'm', bl.m, bb.m_min, bb.m_max), ('mB_r', 'mBr', bl.m * bl.B_r, bb.mBr_min, bb.mBr_max),
+              ('mB_l', 'mBl', bl.m * bl.B_l, bb.mBl_min, bb.mBl_max))
+    fails = [f'{name} = {v:.6g} ' + (f'< bounds.{key}_min = {lo:g}' if v < lo else f'> bounds.{key}_max = {hi:g}')
+             for name, key, v, lo, hi in checks if not lo <= v <= hi]
+    return '; '.join(fails) + f' (Assumption 4; m = {bl.m:g}, B_r = {bl.B_r:g}, B_l = {bl.B_l:g})'
+
+
+def _diverged_fields(rn: Mapping[str, Any], n: int) -> tuple[float | None, tuple[float, ...] | None, float | None]:
+    """``run.diverged_e_max``, ``diverged_x_max`` (n entries), ``diverged_saturation_time``; None: derived."""
+    e_max, x_max, sat = (rn.get(k) for k in DIVERGED_FIELDS)
+    return (None if e_max is None else _num(rn, 'diverged_e_max', 'run'),
+            None if x_max is None else _nums(rn, 'diverged_x_max', 'run', n),
+            None if sat is None else _num(rn, 'diverged_saturation_time', 'run'))
 
 
 def builtin_scenarios() -> list[str]:
@@ -493,14 +554,37 @@ def load_scenario(source: str | Path | Mapping[str, Any]) -> Scenario:
             text = path.read_text()
         except OSError as exc:
             raise ScenarioError('', f'cannot read scenario file {path}: {exc.strerror}') from None
+        except UnicodeDecodeError as exc:
+            raise ScenarioError('', f'{path} is no scenario file: not UTF-8 text (byte {exc.start}: '
+                                f'{exc.reason})') from None
+        return _own_name(_parse(_yaml(text, source)), path)
     else:
         res = resources.files('arc_servo') / 'scenarios' / f'{source}.yaml'
         if not res.is_file():
             raise ScenarioError('', f'unknown scenario {str(source)!r}; built-in: '
                                 f'{", ".join(builtin_scenarios())}, or give a path to a .yaml file')
         text = res.read_text()
+    return _parse(_yaml(text, source))
+
+
+def _yaml(text: str, source: str | Path) -> Any:
     try:
-        raw = yaml.safe_load(text)
+        return yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ScenarioError('', f'invalid YAML in {source}: {exc}') from None
-    return _parse(raw)
+
+
+def _body(config: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in config.items() if k not in ('name', 'description')}
+
+
+def _own_name(sc: Scenario, path: Path) -> Scenario:
+    """A file that carries a built-in's name but not its content is named after the file.
+
+    ``arc-servo scenario show paper > my_plant.yaml`` copies ``name: paper``; once the plant is
+    edited, the runs and bags of that file (``bags/<name>_<mode>_<time>``) must not pass for
+    the paper's. An unchanged copy keeps the name: it is that scenario.
+    """
+    if sc.name not in builtin_scenarios() or _body(sc.raw) == _body(load_scenario(sc.name).raw):
+        return sc
+    return _parse({**sc.raw, 'name': path.stem})

@@ -7,7 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from arc_servo.shm import CKPT_PREFIX, clean_shm
+from arc_servo.shm import CKPT_PREFIX, WORK_PREFIX, clean_shm
 
 
 def test_removes_unused_fastdds_files_and_dead_checkpoints(tmp_path: Path) -> None:
@@ -24,8 +24,15 @@ def test_removes_unused_fastdds_files_and_dead_checkpoints(tmp_path: Path) -> No
     for d in (dead_ckpt, live_ckpt):
         d.mkdir()
         (d / 'arc_controller_estimates.json').write_text('{}')
+    work = tmp_path / 'tmp'
+    dead_work, live_work = work / f'{WORK_PREFIX}{dead.stdout.strip()}_x', work / f'{WORK_PREFIX}{os.getpid()}_x'
+    for d in (dead_work, live_work):
+        d.mkdir(parents=True)
+        (d / 'params.yaml').write_text('{}')
     with open(held, 'rb'):                      # a live process (this one) has it open
-        report = clean_shm(tmp_path)
+        report = clean_shm(tmp_path, work_root=work)
     assert report.removed == 1 and report.in_use == 1 and report.checkpoints_removed == 1
+    assert report.work_removed == 1
     assert not stale.exists() and held.exists() and other.exists()
     assert not dead_ckpt.exists() and live_ckpt.exists()
+    assert not dead_work.exists() and live_work.exists()

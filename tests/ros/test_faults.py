@@ -150,13 +150,19 @@ def test_stalled_processes_survive_and_are_reported(tmp_path: Path, no_leaks: No
     m = json.loads((bag / 'metrics.json').read_text())
     loop = m['loop']
     assert loop['stalls']['longest'] >= 0.1               # the plant's own stall, integrated over
-    assert loop['watchdog']['trips'] >= 1                 # the controller's: the plant went safe
+    # the controller's stall and the plant's own (its watchdog trips inside the gap, 20 ms in)
+    assert loop['watchdog']['trips'] >= 2
     assert loop['watchdog']['safe_time'] >= 0.05
     assert loop['longest_gap'][TOPIC_COMMAND] >= 0.1
     data = read_bag(bag)
     assert np.all(np.isfinite(data[TOPIC_STATE]['x1']))
-    e_max, _ = tracking_error(bag, 2.0)          # measured 1.8e-3 (2.4e-4 once past the stalls)
-    assert e_max < 5e-3, e_max
+    # The plant's own 100 ms stall trips its watchdog 20 ms in (a drive's hardware timer):
+    # u = safe_u = 0 for ~80 ms, measured max |e| 2.0e-2 (1.8e-3 when the held command acted
+    # through the whole stall); afterwards the loop recovers to the undisturbed level.
+    e_max, _ = tracking_error(bag, 2.0)
+    assert e_max < 0.05, e_max
+    e_end, _ = tracking_error(bag, 5.5)
+    assert e_end < 1e-3, e_end
 
 
 def test_lockstep_run_with_a_stopped_controller_ends_as_stalled(tmp_path: Path, no_leaks: None,
@@ -176,8 +182,10 @@ def test_lockstep_run_with_a_stopped_controller_ends_as_stalled(tmp_path: Path, 
     # the launcher woke the stopped node to take its SIGINT (not SIGKILLed after 5 s)
     log = (bag / 'logs' / 'arc_controller.log').read_text()
     assert log.rstrip().splitlines()[-1].endswith('stopped (exit code 0)'), log[-500:]
-    st = read_bag(bag)[TOPIC_STATE]['t']                    # the bag was closed properly
+    data = read_bag(bag)
+    st = data[TOPIC_STATE]['t']                    # the bag was closed properly
     assert 0 < st.max() < 60.0
+    assert data.custom_data['arc_servo.status'].startswith('interrupted: lockstep run stalled at t = ')
     # it stalled where the controller stopped: at the last state (progress comes every 0.1 s)
     t_stall = float(err.split('stalled at t = ')[1].split()[0])
     assert st.max() - 0.15 < t_stall <= st.max(), (t_stall, st.max())

@@ -53,8 +53,11 @@ def running(tmp_path_factory: pytest.TempPathFactory):
 
 def test_topic_node_param_on_a_running_graph(running) -> None:
     domain, _, _ = running
-    topics = _cli('topic', 'list', '-t', '--domain-id', domain)
-    assert topics.returncode == 0, topics.stderr
+    for _ in range(3):          # discovery of a new participant takes 2-3 s here now and then
+        topics = _cli('topic', 'list', '-t', '--domain-id', domain)
+        assert topics.returncode == 0, topics.stderr
+        if '/servo/state' in topics.stdout:
+            break
     assert '/servo/state [std_msgs/msg/Float64MultiArray]' in topics.stdout.splitlines()
     assert '/diagnostics [diagnostic_msgs/msg/DiagnosticArray]' in topics.stdout.splitlines()
     nodes = _cli('node', 'list', '--domain-id', domain).stdout.split()

@@ -29,15 +29,8 @@ from websockets.typing import Subprotocol
 from arc_servo.bag import read_bag
 from arc_servo.contract import MSGTYPE, PLANT_TIMING_FIELDS, contract
 from arc_servo.shm import clean_shm
-from arc_servo_ros.live import (
-    DEFAULT_HOST,
-    DEFAULT_PORT,
-    DEFAULT_RATE,
-    LAYOUT_FILE,
-    channel_fields,
-    layout_text,
-    parse_address,
-)
+from arc_servo_ros.live import LAYOUT_FILE, channel_fields, layout_text, parse_address
+from arc_servo_ros.params import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_RATE
 
 from .graph_procs import command_lines
 
@@ -166,8 +159,10 @@ def _check_against_bag(seen: Seen, bag: Path, rate: float, timing: bool) -> None
         cycles = [m for _, m in seen.messages['/live/timing']]
         assert all(m['late_total'] == late[m['t']] and 0.0 <= m['on_time'] <= 1.0 for m in cycles)
         assert np.all(np.diff([m['missed'] for m in cycles]) >= 0)
-    log = (bag / 'logs' / 'live.log').read_text()
+    # the recorder hosts the view of a run: no reader of its own on the loop's topics
+    log = (bag / 'logs' / 'recorder.log').read_text()
     assert 'Foxglove WebSocket server on ws://127.0.0.1:' in log and 'live view closed' in log
+    assert not (bag / 'logs' / 'live.log').exists()
 
 
 def _live_processes() -> set[str]:

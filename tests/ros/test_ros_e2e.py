@@ -70,12 +70,17 @@ def test_run_records_bag(tmp_path: Path, mode: str, duration: float, prio: int) 
     for topic in contract(2, 2):
         assert counts[topic] == len(data[topic])
     assert data.custom_data['arc_servo.recorder_lost'] == '0'     # no sequence gap on any topic
+    assert data.custom_data['arc_servo.status'] == 'complete'
+    assert (bag / 'logs' / 'recorder.log').is_file() and not list(tmp_path.glob('.arc_servo_logs.*'))
     cfg = json.loads(data.custom_data[CONFIG_KEY])
     expected_cfg = load_scenario('paper').to_dict()
     expected_cfg['run']['duration'] = duration
     assert cfg == expected_cfg
     metrics = json.loads((bag / 'metrics.json').read_text())
     assert metrics['mode'] == mode and metrics['samples'] > 0
+    assert metrics['status'] == 'complete'
+    if mode == 'lockstep':        # no loop timing to judge (realtime: tests/core/analysis/test_degraded.py)
+        assert metrics['degraded'] is False and metrics['degraded_reasons'] == []
     assert metrics['e_max_abs'] is not None and np.isfinite(metrics['e_max_abs'])
     if mode == 'lockstep':
         assert metrics['e_max_abs'] < 1e-3     # lockstep = offline: 3.7e-4 after 2 s
@@ -149,7 +154,7 @@ def test_run_reports_killed_node(tmp_path: Path) -> None:
 
 
 def test_run_stops_on_divergence(tmp_path: Path) -> None:
-    """The literal (18) at T = 1 ms blows up (actuator unlimited): plant_sim stops with exit 3 and the run says so."""
+    """The literal (18) at T = 1 ms blows up (actuator unlimited): plant_sim stops the loop, the run exits 3."""
     bag = tmp_path / 'bag'
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     before = graph_processes()
@@ -157,8 +162,10 @@ def test_run_stops_on_divergence(tmp_path: Path) -> None:
                            '--bag', str(bag), '--quiet', '--no-figures', '--set', 'controller.robust=remark1',
                            '--set', 'safety.u_limit=1e15'],
                           capture_output=True, text=True, env=env, timeout=120)
-    assert proc.returncode == 1, proc.stderr
-    assert 'plant_sim' in proc.stderr and 'diverged' in proc.stderr
+    assert proc.returncode == 3, proc.stderr          # the bag stands and is analysed
+    assert 'DIVERGED' in proc.stdout and json.loads((bag / 'metrics.json').read_text())['diverged'] is True
+    status = read_bag(bag).custom_data['arc_servo.status']
+    assert status.startswith('diverged: plant_sim stopped the loop (exit code 3); t reached '), status
     assert graph_processes() <= before
 
 
@@ -175,6 +182,10 @@ def test_injected_stall_is_survived_and_reported(tmp_path: Path) -> None:
     m = json.loads((bag / 'metrics.json').read_text())
     assert m['loop']['stalls']['longest'] >= 0.1                # reported, not hidden
     assert m['loop']['stalls']['count'] >= 3
+    # a drive's watchdog is a hardware timer: 20 ms into a 100 ms stall the safe command acts
+    # (unless a late command, e.g. from a controller held up by a loaded machine, arrived in it)
+    assert m['loop']['watchdog']['trips'] >= 1 and m['loop']['watchdog']['safe_time'] >= 0.08
+    assert m['degraded'] is True and any('longest plant cycle' in r for r in m['degraded_reasons'])
     # During 100 ms with the command held the error grows to ~1e-2 (the plant does not
     # wait); afterwards the loop recovers: nothing runs away.
     assert m['e_max_abs'] is not None and m['e_max_abs'] < 0.1

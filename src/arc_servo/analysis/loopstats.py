@@ -18,14 +18,17 @@ These are turned into the numbers the run reports next to its tracking metrics.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
 from ..bag import BagData
 from ..contract import TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_PLANT_TIMING, TOPIC_STATE, TOPIC_TRUTH
 
-__all__ = ['STALL_THRESHOLD', 'loop_stats', 'missed_cycles']
+if TYPE_CHECKING:
+    from ..scenario import RunSettings
+
+__all__ = ['STALL_THRESHOLD', 'degraded_reasons', 'loop_stats', 'missed_cycles']
 
 STALL_THRESHOLD = 0.002     # s: a cycle this late counts as a stall of the process
 
@@ -102,4 +105,28 @@ def loop_stats(bag: BagData, period: float) -> dict[str, Any]:
         out['watchdog'] = {'trips': _total(tm['watchdog_trips']), 'safe_cycles': int(np.sum(safe)),
                            'safe_time': float(np.sum(tm['dt'][safe])),
                            'limited_commands': _total(tm['limited_total'])}
+    return out
+
+
+def degraded_reasons(loop: Mapping[str, Any], run: RunSettings) -> list[str]:
+    """Why a realtime run's loop did not hold its timing, by the scenario's ``run.degraded_*``.
+
+    Args:
+        loop: :func:`loop_stats` of the run (without the plant's timing topic, nothing is judged).
+        run: The scenario's run settings (the thresholds).
+
+    Returns:
+        One reason per threshold crossed, e.g. ``'on time 0.9312 < run.degraded_on_time 0.95'``;
+        empty: the run is not degraded.
+    """
+    out = []
+    on_time = loop.get('on_time_fraction')
+    if on_time is not None and on_time < run.degraded_on_time:
+        out.append(f'on time {on_time:.4f} < run.degraded_on_time {run.degraded_on_time:g}')
+    longest = loop.get('stalls', {}).get('longest')
+    if longest is not None and longest > run.degraded_stall:
+        out.append(f'longest plant cycle {longest * 1e3:.1f} ms > run.degraded_stall {run.degraded_stall * 1e3:g} ms')
+    trips = loop.get('watchdog', {}).get('trips')
+    if trips is not None and trips > run.degraded_trips:
+        out.append(f'{trips} watchdog trips > run.degraded_trips {run.degraded_trips}')
     return out

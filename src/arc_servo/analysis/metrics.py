@@ -23,7 +23,7 @@ from ..contract import TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_ST
 from ..errors import ArcServoError, BagError
 from ..model.backlash import gap_mask
 from ..model.bounds import midpoint_d_c, theta_true
-from ..model.divergence import DIVERGENCE_LIMIT
+from ..model.divergence import DivergenceRule
 from ..scenario import DEFAULT_TRANSIENT, parse_bounds
 from ..sim.result_bag import divergence_from_custom_data
 
@@ -205,10 +205,11 @@ def _inside(s: np.ndarray, env: np.ndarray) -> np.ndarray | None:
 def divergence(run: RunSeries) -> tuple[float | None, str | None]:
     """When and why the run diverged, by the rule of :mod:`arc_servo.model.divergence`.
 
-    The producer's word counts first (``run.extra['diverged_at']``: the simulator also
-    stops on a sample it could not compute, which leaves no trace in the data); otherwise
-    the first sample whose command or state is non-finite or beyond
-    :data:`~arc_servo.model.divergence.DIVERGENCE_LIMIT`.
+    The configuration's :class:`~arc_servo.model.divergence.DivergenceRule` applied to the
+    data (|e|, |x| beyond ``run.diverged_*``, u at the actuator limit too long, non-finite or
+    absurd values), or the producer's word (``run.extra['diverged_at']``: the simulator also
+    stops on a sample it could not compute, which leaves no trace in the data), whichever
+    comes first.
 
     Args:
         run: The run.
@@ -216,22 +217,13 @@ def divergence(run: RunSeries) -> tuple[float | None, str | None]:
     Returns:
         (t of the first diverged sample, reason), or (None, None).
     """
-    if 'diverged_at' in run.extra:
-        at = run.extra['diverged_at']
-        return (None, None) if at is None else (float(at), run.extra.get('diverged_reason'))
-    lim = DIVERGENCE_LIMIT
-    with np.errstate(invalid='ignore'):
-        bad = ~(np.abs(run.u) <= lim)
-        if run.x is not None:
-            bad |= ~np.all(np.abs(run.x) <= lim, axis=1)
-        else:
-            bad |= ~(np.abs(run.y) <= lim)
-    if not bad.any():
-        return None, None
-    k = int(np.argmax(bad))
-    u = float(run.u[k])
-    what = f'|u| = {abs(u):.3g}' if not abs(u) <= lim else 'the state'
-    return float(run.t[k]), f'{what} non-finite or > {lim:g}'
+    x = run.x if run.x is not None else run.y[:, None]
+    k, why = DivergenceRule.from_config(run.config).first_diverged(run.t, run.y - run.yd, x, run.u)
+    found = (None, None) if k is None else (float(run.t[k]), why)
+    at = run.extra.get('diverged_at')
+    if at is not None and (found[0] is None or float(at) < found[0]):
+        return float(at), run.extra.get('diverged_reason')
+    return found
 
 
 def theta_at_bound(run: RunSeries) -> np.ndarray | None:
@@ -271,7 +263,7 @@ def outcome_notes(m: Mapping[str, Any]) -> list[str]:
         m: Output of :func:`compute_metrics`.
 
     Returns:
-        Short notes such as ``'DIVERGED at t = 0.001 s'``,
+        Short notes such as ``'DIVERGED at t = 0.357 s: |e| = 25.3 > run.diverged_e_max = 21'``,
         ``'u saturated 98.8 % of the time (beyond safety.u_limit, clamped)'``,
         ``'ENVELOPE VIOLATED: |s| <= envelope in only 6.94 % of the samples'``; empty for a
         clean run.
@@ -281,7 +273,8 @@ def outcome_notes(m: Mapping[str, Any]) -> list[str]:
 
     notes = []
     if m.get('diverged'):
-        notes.append(f"DIVERGED at t = {m['diverged_at']:g} s")
+        why = m.get('diverged_reason')
+        notes.append(f"DIVERGED at t = {m['diverged_at']:g} s" + (f': {why}' if why else ''))
     if m.get('u_limited_fraction'):
         notes.append(f"u saturated {pct(m['u_limited_fraction'])} of the time (beyond safety.u_limit, clamped)")
     if m.get('envelope_violated'):

@@ -1,10 +1,16 @@
 """Monte Carlo over the uncertainty box: many plants, one controller, the batch simulator.
 
-:func:`run_montecarlo` draws N plants uniformly from the boxes of Assumptions 1 and 4
-(:func:`~arc_servo.sim.simulate.draw_parameters` with ``np.random.default_rng(seed)``), runs
-them through :func:`~arc_servo.sim.simulate.simulate_batch` — the controller, backlash and RK4
-code of a single run and of the nodes, on arrays — and reduces the (K, N) signals to one
-row of metrics per plant (:func:`plant_metrics`):
+:func:`run_montecarlo` draws N plants uniformly from the boxes of Assumptions 1 and 4, plant
+i from its own random stream (:func:`~arc_servo.sim.simulate.draw_plants`:
+``SeedSequence(entropy=seed, spawn_key=(i,))``), so plant i is the same for any N and any
+split of the study. It cuts the plants into shards (:class:`ShardTask`) and runs each
+(:func:`run_shard`) through :func:`~arc_servo.sim.simulate.stream_batch` — the controller,
+backlash and RK4 code of a single run and of the nodes, on arrays — which hands every
+sample to a :class:`MetricsStream` instead of recording it: memory does not grow with the
+duration or N. The shards run in this process, on a local process pool or on a Dask
+cluster (:mod:`arc_servo.analysis.parallel`); with a store directory each finished shard is
+saved at once (:func:`save_shard`), so an interrupted study continues (``resume``) and a
+dead worker costs its shard only. The per-plant metrics:
 
 - ``e_max_abs``, ``e_rms``: max |e| and RMS e of e = x1 − y_d in the window
   t ≥ ``run.transient`` (the definitions of :func:`arc_servo.analysis.metrics.compute_metrics`);
@@ -17,11 +23,22 @@ row of metrics per plant (:func:`plant_metrics`):
   |s|/envelope from the second sample on (the envelope starts at |s(0)|, ratio 1 by
   construction); ≤ 1: never violated, and how close it came. NaN when the controller
   promises no envelope (``robust: none``);
-- ``diverged`` / ``diverged_at``: whether ``res.extra['diverged_at']`` is finite.
+- ``diverged`` / ``diverged_at``: the first diverged sample by the scenario's rule
+  (:attr:`~arc_servo.scenario.Scenario.divergence`, :mod:`arc_servo.model.divergence`: |e|
+  or |x_i| beyond ``run.diverged_*``, the command beyond ``safety.u_limit`` for longer than
+  ``run.diverged_saturation_time``, or a non-finite or absurd state or command), fed to a
+  :class:`~arc_servo.model.divergence.DivergenceMonitor` sample by sample: the sample
+  :func:`~arc_servo.sim.simulate.simulate_batch` finds on the record, and the one
+  :func:`~arc_servo.sim.simulate.simulate` finds for the plant's scenario (the rule does not
+  depend on the true plant).
 
-For a diverged plant the reductions run over the samples that were computed (the batch
-fills the rest with NaN), so its values show the blow-up; the quantiles of the summary are
-taken over the plants that did not diverge, and the diverged ones are counted apart.
+For a diverged plant the reductions run over the samples up to and including its first
+diverged one, so its values show the blow-up; the quantiles of the summary are taken over
+the plants that did not diverge, and the diverged ones are counted apart.
+
+Every reduction is elementwise per plant and sequential in time, so a plant's metrics do
+not depend on which other plants share its shard: ``per_plant.csv`` and ``summary.json``
+are byte-identical for any number of workers, shard size or cluster (tested).
 
 The worst cases — the ``worst`` non-diverged plants with the largest max |e|, and up to
 ``worst`` diverged plants (earliest divergence first) — become scenario dictionaries:
@@ -34,26 +51,32 @@ column (same code, same floating-point operations up to NumPy's vs math's last b
 
 This module computes; :mod:`arc_servo.analysis.montecarlo_report` writes the results
 (``arc-servo montecarlo``: summary table, per-plant CSV, worst-case scenario files,
-histograms).
+histograms, progress).
 """
 
 from __future__ import annotations
 
+import json
 import math
-import warnings
-from dataclasses import dataclass, field
-from typing import Any, Callable
+import os
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
 from ..errors import ModelError
 from ..scenario import Scenario, load_scenario
-from ..sim.simulate import BatchParams, SimResult, draw_parameters, simulate, simulate_batch
+from ..sim.simulate import BatchParams, SimResult, check_batch, draw_plants, simulate, stream_batch
 from .metrics import metrics_from_result
+from .parallel import RunStats, check_scheduler, run_tasks
 
 __all__ = [
-    'DEFAULT_N', 'DEFAULT_WORST', 'METRIC_NAMES', 'QUANTILES', 'VERIFY_TOL', 'MonteCarloResult', 'PlantMetrics',
-    'WorstCase', 'case_config', 'plant_metrics', 'run_montecarlo', 'select_worst', 'verify_worst',
+    'DEFAULT_N', 'DEFAULT_SHARD_SIZE', 'DEFAULT_WORST', 'METRIC_NAMES', 'PLAN_FILE', 'QUANTILES', 'SHARD_DIR',
+    'VERIFY_TOL', 'MetricsStream', 'MonteCarloResult', 'PlantMetrics', 'ShardResult', 'ShardTask', 'StudyInterrupted',
+    'WorstCase', 'case_config', 'load_shard', 'plant_metrics', 'run_montecarlo', 'run_shard', 'save_shard',
+    'select_worst', 'shard_ranges', 'verify_worst',
 ]
 
 QUANTILES: tuple[tuple[str, float], ...] = (('min', 0.0), ('p5', 0.05), ('median', 0.5),
@@ -70,6 +93,15 @@ DEFAULT_N = 1000
 
 DEFAULT_WORST = 5
 """Default number of worst cases written out."""
+
+DEFAULT_SHARD_SIZE = 4000
+"""Largest default shard (plants per batch); the batch kernel gains little beyond (docs/montecarlo.md)."""
+
+SHARD_DIR = 'shards'
+"""Folder of the store with the finished shards and the plan."""
+
+PLAN_FILE = 'plan.json'
+"""The settings of a stored study (in :data:`SHARD_DIR`); ``resume`` requires the same."""
 
 
 @dataclass(frozen=True)
@@ -111,6 +143,125 @@ class PlantMetrics:
             raise ModelError(f'unknown Monte Carlo metric {name!r} (known: {", ".join(METRIC_NAMES)})')
         return getattr(self, name)
 
+    @classmethod
+    def concat(cls, parts: Sequence[PlantMetrics]) -> PlantMetrics:
+        """The metrics of consecutive groups of plants as one (plant order kept).
+
+        Args:
+            parts: Metrics of the groups, in plant order (at least one).
+
+        Returns:
+            The joined metrics; ``has_envelope`` if any group had one (the envelope of the
+            first sample, finite unless ``robust: none``, decides it for every plant alike).
+        """
+        names = (*METRIC_NAMES, 'diverged', 'diverged_at')
+        cols = {k: np.concatenate([getattr(m, k) for m in parts]) for k in names}
+        return cls(**cols, has_envelope=any(m.has_envelope for m in parts))
+
+
+class MetricsStream:
+    """The per-plant metrics of the module docstring, reduced one sample at a time.
+
+    Each :meth:`update` folds sample k of every plant into running maxima, sums and counts
+    (sequentially in k, as a reduction over the time axis of recorded (K, N) arrays would);
+    a plant's samples after its first diverged one are left out. Nothing grows with K.
+
+    Args:
+        size: N, the number of plants.
+        transient: Start of the metrics window (s).
+    """
+
+    def __init__(self, size: int, transient: float) -> None:
+        self.size = size
+        self.transient = transient
+        nan = np.full(size, np.nan)
+        self.e_max, self.u_max, self.ratio_max, self.diverged_at = nan, nan.copy(), nan.copy(), nan.copy()
+        self.e_sq, self.du_sq = np.zeros(size), np.zeros(size)
+        self.e_n, self.du_n = np.zeros(size, np.int64), np.zeros(size, np.int64)
+        self.viol, self.viol_w = np.zeros(size, np.int64), np.zeros(size, np.int64)
+        self.comp, self.comp_w = np.zeros(size, np.int64), np.zeros(size, np.int64)
+        self.alive = np.ones(size, dtype=bool)
+        self.n_alive = size
+        self.any_envelope = False
+        self._u_prev: np.ndarray | None = None
+
+    def update(self, k: int, t: float, x1: Any, yd: float, u: Any, s: Any, envelope: Any, bad: np.ndarray) -> bool:
+        """Fold in sample k.
+
+        Args:
+            k: Sample index (0, 1, … in order).
+            t: Its time.
+            x1: Output x1 of every plant (N,).
+            yd: Reference y_d(t).
+            u: The controller's command (N,).
+            s: Sliding variable (N,).
+            envelope: The controller's envelope (N,).
+            bad: Per plant, whether it has diverged by this sample (this one included;
+                :attr:`~arc_servo.model.divergence.DivergenceMonitor.diverged`): its first
+                diverged sample is the last one folded in.
+
+        Returns:
+            Whether any plant is still running (has not diverged).
+        """
+        comp = self.alive          # computed: up to and including a plant's first diverged sample
+        masked = self.n_alive < self.size
+        win = t >= self.transient
+        au = np.abs(u)
+        np.fmax(self.u_max, np.where(comp, au, np.nan) if masked else au, out=self.u_max)
+        if win:
+            e = x1 - yd
+            e2 = e * e
+            ok = e2 == e2              # not NaN (nanmean's count)
+            ae = np.abs(e)
+            if masked:
+                ok &= comp
+                ae = np.where(comp, ae, np.nan)
+            np.fmax(self.e_max, ae, out=self.e_max)
+            self.e_sq += np.where(ok, e2, 0.0)
+            self.e_n += ok
+            if self._u_prev is not None:
+                d = u - self._u_prev
+                d2 = d * d
+                okd = d2 == d2
+                if masked:
+                    okd &= comp
+                self.du_sq += np.where(okd, d2, 0.0)
+                self.du_n += okd
+            self._u_prev = u
+        abs_s = np.abs(s)
+        if not self.any_envelope:
+            self.any_envelope = bool(np.any(~np.isnan(envelope) & comp))
+        viol = ~(abs_s <= envelope)     # a NaN |s| or envelope counts as outside
+        if masked:
+            viol &= comp
+        self.viol += viol
+        self.comp += comp
+        if win:
+            self.viol_w += viol
+            self.comp_w += comp
+        if k >= 1:          # the envelope starts at |s(0)|: a ratio of 1 by construction
+            ratio = np.where(envelope > 0, abs_s / envelope, np.where(abs_s > 0, np.inf, 0.0))
+            np.fmax(self.ratio_max, np.where(comp, ratio, np.nan) if masked else ratio, out=self.ratio_max)
+        newly = bad & comp
+        if newly.any():
+            self.diverged_at[newly] = t
+            self.alive = comp & ~bad
+            self.n_alive = int(self.alive.sum())
+        return self.n_alive > 0
+
+    def result(self) -> PlantMetrics:
+        """The metrics of the samples folded in so far (NaN where a plant had no sample to reduce)."""
+        with np.errstate(all='ignore'):      # 0/0: a plant without samples in the window
+            e_rms = np.sqrt(self.e_sq / self.e_n)
+            du_rms = np.sqrt(self.du_sq / self.du_n)
+            frac = self.viol / self.comp
+            frac_w = self.viol_w / np.maximum(self.comp_w, 1)
+        ratio = self.ratio_max
+        if not self.any_envelope:
+            frac = frac_w = ratio = np.full(self.size, np.nan)
+        return PlantMetrics(self.e_max.copy(), e_rms, self.u_max.copy(), du_rms, frac, frac_w, ratio.copy(),
+                            np.isfinite(self.diverged_at), self.diverged_at.copy(), self.any_envelope)
+
 
 @dataclass(frozen=True)
 class WorstCase:
@@ -142,14 +293,14 @@ class MonteCarloResult:
     Attributes:
         scenario: The scenario whose box was sampled (controller, reference, x0 from it).
         n: Number of plants.
-        seed: Seed of ``np.random.default_rng``.
+        seed: Seed of the study (plant i: ``SeedSequence(entropy=seed, spawn_key=(i,))``).
         duration: Simulated seconds per plant.
         steps: Control periods per plant.
         params: The drawn parameters.
         metrics: Per-plant metrics.
         worst: The worst cases.
-        wall_time: Seconds the batch simulation took (the loop only).
-        extra: ``diverged_reason`` of the batch.
+        wall_time: Seconds the batch loops of all shards took, summed (busy worker time).
+        extra: ``diverged_reason``; ``timing``: how the study ran (:meth:`timing`).
     """
 
     scenario: Scenario
@@ -165,11 +316,14 @@ class MonteCarloResult:
 
     @property
     def plant_steps_per_s(self) -> float:
-        """N × steps / wall time of the batch loop."""
+        """N × steps / summed wall time of the batch loops: plant-steps per second per busy worker."""
         return self.n * self.steps / self.wall_time if self.wall_time > 0 else math.nan
 
     def summary(self) -> dict[str, Any]:
-        """JSON-serialisable summary: settings, quantiles, counts, timing, worst cases.
+        """JSON-serialisable summary: settings, quantiles, counts, worst cases (no timing).
+
+        Nothing in it depends on how the study was split or where it ran (timing is in
+        :meth:`timing`), so the same settings give the same summary byte for byte.
 
         Returns:
             ``quantiles[metric][min|p5|median|p95|max]`` over the plants that did not
@@ -192,7 +346,8 @@ class MonteCarloResult:
             'scenario': sc.name,
             'n': self.n,
             'seed': self.seed,
-            'draw': f'draw_parameters(scenario, {self.n}, np.random.default_rng({self.seed}))',
+            'draw': f'plant i: draw_parameters(scenario, 1, np.random.default_rng('
+                    f'np.random.SeedSequence(entropy={self.seed}, spawn_key=(i,))))',
             'duration': self.duration,
             'steps': self.steps,
             'period': sc.period,
@@ -207,11 +362,24 @@ class MonteCarloResult:
             'diverged': int(mt.diverged.sum()),
             'diverged_indices': [int(i) for i in np.flatnonzero(mt.diverged)],
             'diverged_reason': self.extra.get('diverged_reason'),
-            'wall_time': self.wall_time,
-            'plant_steps_per_s': _json_num(self.plant_steps_per_s),
             'worst': [{'index': w.index, 'name': w.name, 'e_max_abs': _json_num(w.e_max_abs),
                        'diverged': w.diverged, 'clipped': w.clipped} for w in self.worst],
         }
+
+    def timing(self) -> dict[str, Any]:
+        """How the study ran: workers, shards, wall times, rates (varies from run to run).
+
+        Returns:
+            ``elapsed`` (s, this call of :func:`run_montecarlo`), ``batch_wall_time`` (the
+            batch loops of all shards, summed), ``plant_steps_per_s`` (plant-steps of the
+            shards run in this call / elapsed), ``plant_steps_per_s_per_worker``
+            (:attr:`plant_steps_per_s`), the backend, workers, shard size and counts
+            (``shards_resumed``: taken from the store), ``restarts`` after dead workers.
+        """
+        out = dict(self.extra.get('timing', {}))
+        out['batch_wall_time'] = self.wall_time
+        out['plant_steps_per_s_per_worker'] = _json_num(self.plant_steps_per_s)
+        return out
 
     def parameter_columns(self) -> dict[str, np.ndarray]:
         """Drawn parameters by column name: a1…ap, b, m, B_r, B_l, mB_r, mB_l."""
@@ -220,19 +388,21 @@ class MonteCarloResult:
         cols.update(b=p.b, m=p.m, B_r=p.B_r, B_l=p.B_l, mB_r=p.m * p.B_r, mB_l=p.m * p.B_l)
         return cols
 
-    def rows(self) -> list[dict[str, Any]]:
-        """One dict per plant: index, drawn parameters, metrics, diverged, diverged_at."""
+    def iter_rows(self) -> Iterator[dict[str, Any]]:
+        """One dict per plant, in index order: index, drawn parameters, metrics, diverged, diverged_at."""
         cols = self.parameter_columns()
         mt = self.metrics
-        out = []
         for j in range(self.n):
             row: dict[str, Any] = {'index': j}
             row.update({k: float(v[j]) for k, v in cols.items()})
             row.update({k: float(mt.column(k)[j]) for k in METRIC_NAMES})
             row['diverged'] = int(mt.diverged[j])
             row['diverged_at'] = float(mt.diverged_at[j])
-            out.append(row)
-        return out
+            yield row
+
+    def rows(self) -> list[dict[str, Any]]:
+        """:meth:`iter_rows` as a list."""
+        return list(self.iter_rows())
 
 
 def _json_num(v: Any) -> float | None:
@@ -241,7 +411,9 @@ def _json_num(v: Any) -> float | None:
 
 
 def plant_metrics(res: SimResult, transient: float) -> PlantMetrics:
-    """Reduce a batch result to per-plant metrics, vectorised over the (K, N) arrays.
+    """Reduce a recorded run to per-plant metrics with :class:`MetricsStream`, sample by sample.
+
+    The divergence of each plant is the result's own (``res.extra['diverged_at']``).
 
     Args:
         res: Result of :func:`~arc_servo.sim.simulate.simulate_batch` (a single run of
@@ -262,37 +434,319 @@ def plant_metrics(res: SimResult, transient: float) -> PlantMetrics:
         diverged_at = np.array([np.nan if dv is None else float(dv)])
     else:
         diverged_at = np.asarray(res.extra['diverged_at'], dtype=float)
-    win = t >= transient
-    if not win.any():
+    if not np.any(t >= transient):
         raise ModelError(f'the metrics window t >= run.transient = {transient:g} s is empty: '
                          f'the run ends at t = {t[-1] if t.size else 0:g} s; lengthen the duration '
                          'or lower run.transient')
-    diverged = np.isfinite(diverged_at)
-    # samples that were computed: up to and including the first diverged one (NaN after it)
-    computed = ~(t[:, None] > np.where(diverged, diverged_at, np.inf)[None, :])
-    has_env = not bool(np.all(np.isnan(env)))
-    with np.errstate(all='ignore'), warnings.catch_warnings():
-        warnings.simplefilter('ignore', RuntimeWarning)     # all-NaN windows of diverged plants
-        e = x1[win] - res.xd[win, 0][:, None]
-        e_max = np.nanmax(np.abs(e), axis=0)
-        e_rms = np.sqrt(np.nanmean(e * e, axis=0))
-        u_max = np.nanmax(np.abs(u), axis=0)
-        du = np.diff(u[win], axis=0)
-        du_rms = np.sqrt(np.nanmean(du * du, axis=0)) if du.shape[0] else np.full(e_max.shape, np.nan)
-        abs_s = np.abs(s)
-        if has_env:
-            viol = ~(abs_s <= env) & computed           # NaN |s| or envelope counts as outside
-            frac = viol.sum(axis=0) / computed.sum(axis=0)
-            cw = computed[win]
-            frac_w = viol[win].sum(axis=0) / np.maximum(cw.sum(axis=0), 1)
-            ratio = np.where(env > 0, abs_s / env, np.where(abs_s > 0, np.inf, 0.0))
-            # from the second sample on: the envelope starts at |s(0)|, a ratio of 1 by construction
-            ratio_max = np.nanmax(np.where(computed, ratio, np.nan)[1:], axis=0) if len(t) > 1 \
-                else np.full(e_max.shape, np.nan)
-        else:
-            frac = frac_w = ratio_max = np.full(e_max.shape, np.nan)
-    return PlantMetrics(e_max, e_rms, u_max, du_rms, frac.astype(float), frac_w.astype(float),
-                        ratio_max, diverged, diverged_at, has_env)
+    acc = MetricsStream(x1.shape[1], transient)
+    with np.errstate(all='ignore'):
+        for k in range(len(t)):
+            tk = float(t[k])
+            if not acc.update(k, tk, x1[k], float(res.xd[k, 0]), u[k], s[k], env[k], diverged_at == tk):
+                break
+    return replace(acc.result(), diverged=np.isfinite(diverged_at), diverged_at=diverged_at)
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    """Plants ``start … stop − 1`` of a study, as a picklable task for :func:`run_shard`.
+
+    Attributes:
+        config: ``scenario.to_dict()`` (every worker loads the same scenario from it).
+        seed: Seed of the study.
+        start: First plant index.
+        stop: One past the last.
+        duration: Seconds per plant.
+    """
+
+    config: dict[str, Any]
+    seed: int
+    start: int
+    stop: int
+    duration: float
+
+
+@dataclass
+class ShardResult:
+    """The drawn parameters and metrics of one shard.
+
+    Attributes:
+        start: First plant index.
+        stop: One past the last.
+        params: The drawn parameters.
+        metrics: Their metrics.
+        wall_time: Seconds of the batch loop.
+        pid: Process that ran it.
+    """
+
+    start: int
+    stop: int
+    params: BatchParams
+    metrics: PlantMetrics
+    wall_time: float
+    pid: int = 0
+
+
+_SCENARIOS: dict[str, Scenario] = {}
+
+
+def _scenario_of(config: dict[str, Any]) -> Scenario:
+    """``load_scenario(config)``, once per process and configuration (a worker runs many shards)."""
+    key = json.dumps(config, sort_keys=True)
+    if key not in _SCENARIOS:
+        _SCENARIOS.clear()
+        _SCENARIOS[key] = load_scenario(config)
+    return _SCENARIOS[key]
+
+
+def run_shard(task: ShardTask) -> ShardResult:
+    """Draw and simulate the plants of one shard, reducing each sample as it comes.
+
+    Args:
+        task: The shard.
+
+    Returns:
+        Parameters and metrics of its plants.
+
+    Raises:
+        ModelError: A scenario or duration the batch simulator cannot run (:func:`~arc_servo.sim.simulate.check_batch`).
+        ScenarioError: The configuration does not load.
+    """
+    sc = _scenario_of(task.config)
+    params = draw_plants(sc, task.seed, task.start, task.stop)
+    acc = MetricsStream(params.size, sc.run.transient)
+    monitor = sc.divergence.monitor((params.size,))     # the rule simulate_batch applies to its record
+
+    def observe(k: int, t: float, x: Sequence[Any], xd: Sequence[float], out: Any, plant: Any) -> bool:
+        u = out.u
+        bad = monitor.update(np.array((t,)), (x[0] - xd[0])[None], np.stack(x)[None], u[None])
+        return acc.update(k, t, x[0], xd[0], u, out.s, out.envelope, bad)
+
+    _, wall = stream_batch(sc, params, observe, task.duration)
+    return ShardResult(task.start, task.stop, params, acc.result(), wall, os.getpid())
+
+
+def shard_ranges(n: int, shard_size: int) -> list[tuple[int, int]]:
+    """The shards of N plants: [0, S), [S, 2S), …, the last one shorter.
+
+    Args:
+        n: Number of plants.
+        shard_size: S.
+
+    Returns:
+        (start, stop) pairs.
+    """
+    return [(a, min(a + shard_size, n)) for a in range(0, n, shard_size)]
+
+
+def _shard_path(store: Path, start: int, stop: int) -> Path:
+    return store / SHARD_DIR / f'{start:09d}-{stop:09d}.npz'
+
+
+_SHARD_FIELDS = (*METRIC_NAMES, 'diverged', 'diverged_at')
+
+
+def save_shard(result: ShardResult, store: Path | str) -> Path:
+    """Write a finished shard into ``store/shards`` (atomically: a file there is complete).
+
+    Args:
+        result: The shard.
+        store: The study's directory.
+
+    Returns:
+        The file.
+    """
+    path = _shard_path(Path(store), result.start, result.stop)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
+    p, mt = result.params, result.metrics
+    with tmp.open('wb') as fh:
+        np.savez(fh, start=result.start, stop=result.stop, a=p.a, b=p.b, m=p.m, B_r=p.B_r, B_l=p.B_l,
+                 has_envelope=mt.has_envelope, wall_time=result.wall_time,
+                 **{k: getattr(mt, k) for k in _SHARD_FIELDS})
+    os.replace(tmp, path)
+    return path
+
+
+def load_shard(path: Path | str) -> ShardResult:
+    """Read a shard written by :func:`save_shard`.
+
+    Args:
+        path: The file.
+
+    Returns:
+        The shard (floats exactly as computed).
+
+    Raises:
+        ModelError: The file is not a readable shard.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            params = BatchParams(z['a'], z['b'], z['m'], z['B_r'], z['B_l'])
+            mt = PlantMetrics(**{k: z[k] for k in _SHARD_FIELDS}, has_envelope=bool(z['has_envelope']))
+            return ShardResult(int(z['start']), int(z['stop']), params, mt, float(z['wall_time']))
+    except (OSError, KeyError, ValueError) as exc:
+        raise ModelError(f'cannot read the shard {path}: {exc}; delete it to have it re-run') from None
+
+
+class StudyInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped :func:`run_montecarlo`; the shards finished before are in the store.
+
+    Attributes:
+        done: Shards finished (stored, if there is a store).
+        total: Shards of the study.
+        store: The directory (None: nothing was kept).
+    """
+
+    def __init__(self, done: int, total: int, store: Path | None) -> None:
+        super().__init__(f'{done} of {total} shards done')
+        self.done, self.total, self.store = done, total, store
+
+
+def _plan(scenario: Scenario, seed: int, duration: float, shard_size: int) -> dict[str, Any]:
+    return {'seed': int(seed), 'duration': float(duration), 'shard_size': int(shard_size),
+            'scenario': scenario.to_dict()}
+
+
+def _open_store(store: Path, plan: dict[str, Any], resume: bool, shard_size_given: bool) -> dict[str, Any]:
+    """Write (or, resuming, check and adopt) the plan of a stored study."""
+    path = store / SHARD_DIR / PLAN_FILE
+    if resume and path.is_file():
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ModelError(f'cannot read {path}: {exc}') from None
+        if not shard_size_given:
+            plan = {**plan, 'shard_size': old.get('shard_size')}
+        for key in ('seed', 'duration', 'shard_size', 'scenario'):
+            if json.dumps(old.get(key), sort_keys=True) != json.dumps(plan[key], sort_keys=True):
+                raise ModelError(f'cannot resume: {key} differs from the stored study in {store} '
+                                 f'({old.get(key) if key != "scenario" else "the scenario"!s}); '
+                                 'use the same settings, or another directory')
+        return plan
+    if resume:
+        raise ModelError(f'nothing to resume in {store}: no {SHARD_DIR}/{PLAN_FILE}')
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(plan, indent=2) + '\n')
+    return plan
+
+
+def run_montecarlo(scenario: Scenario, n: int = DEFAULT_N, seed: int = 1, duration: float | None = None,
+                   worst: int = DEFAULT_WORST, *, workers: int = 1, scheduler: str | None = None,
+                   shard_size: int | None = None, store: Path | str | None = None, resume: bool = False,
+                   progress: Callable[[int, int], None] | None = None) -> MonteCarloResult:
+    """Run N plants drawn from the uncertainty box of ``scenario`` and summarise them.
+
+    Args:
+        scenario: Supplies the boxes (``bounds``), the controller, reference, initial
+            conditions and metrics window; its own true plant is not used.
+        n: Number of plants.
+        seed: Seed of the study (>= 0); plant i is drawn from its own stream of it, so the
+            same seed gives the same plants, and the metrics bit for bit, whatever N and
+            however the work is split.
+        duration: Seconds per plant (default: the scenario's ``run.duration``).
+        worst: Number of worst cases to turn into scenarios (module docstring).
+        workers: Local worker processes (1: this process), or the size of a ``'local'``
+            Dask cluster (:func:`~arc_servo.analysis.parallel.run_tasks`).
+        scheduler: None, ``'local'`` or a Dask scheduler address.
+        shard_size: Plants per shard (default: N / workers, at most :data:`DEFAULT_SHARD_SIZE`;
+            resuming: the stored study's).
+        store: Directory to keep the plan and the finished shards in (``store/shards``).
+        resume: Reuse the shards already in ``store`` (same scenario, seed, duration and
+            shard size; a different N reuses the shards it shares).
+        progress: ``progress(plants_done, n)``, at the start and as each shard finishes.
+
+    Returns:
+        The result; its worst cases are validated scenarios.
+
+    Raises:
+        ModelError: n < 1, worst < 0, a negative seed, a non-positive duration or shard
+            size, a duration of more than :data:`~arc_servo.limits.MAX_STEPS` RK4 steps per
+            plant, an empty metrics window, a scenario the batch simulator cannot run (a
+            sensor section), settings that differ from the stored study on ``resume``.
+        StudyInterrupted: Ctrl-C (finished shards are in ``store``).
+        ScenarioError: A worst-case dictionary does not validate (would be a bug: the
+            draws lie inside the boxes the scenario checks).
+    """
+    def count(v: Any, what: str, least: int) -> int:
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
+            raise ModelError(f'{what} must be an integer >= {least}, got {v!r}')
+        return int(v)
+
+    n = count(n, 'the number of plants', 1)
+    worst = count(worst, 'the number of worst cases', 0)
+    seed = count(seed, 'the seed', 0)
+    workers = count(workers, 'the number of workers', 1)
+    dur = scenario.run.duration if duration is None else float(duration)
+    if not (math.isfinite(dur) and dur > 0):
+        raise ModelError(f'the duration must be > 0, got {dur}')
+    steps = int(round(dur / scenario.period))
+    if steps * scenario.period <= scenario.run.transient:
+        raise ModelError(f'the metrics window t >= run.transient = {scenario.run.transient:g} s is empty '
+                         f'for a {dur:g} s run; lengthen --duration or lower run.transient')
+    check_batch(scenario, dur)
+    check_scheduler(scheduler)
+    given = shard_size is not None
+    size = count(shard_size, 'the shard size', 1) if given else min(DEFAULT_SHARD_SIZE, -(-n // workers))
+    plan = _plan(scenario, seed, dur, size)
+    root = None if store is None else Path(store)
+    if root is not None:
+        plan = _open_store(root, plan, resume, given)
+        size = int(plan['shard_size'])
+    ranges = shard_ranges(n, size)
+    shards: dict[int, ShardResult] = {}
+    for start, stop in ranges:
+        path = None if root is None or not resume else _shard_path(root, start, stop)
+        if path is not None and path.is_file():
+            shards[start] = load_shard(path)
+    resumed = len(shards)
+    todo = [(a, b) for a, b in ranges if a not in shards]
+    cfg = plan['scenario']
+    tasks = [ShardTask(cfg, seed, a, b, dur) for a, b in todo]
+    done_plants = sum(r.stop - r.start for r in shards.values())
+    if progress is not None:
+        progress(done_plants, n)
+
+    def on_done(i: int, res: ShardResult) -> None:
+        nonlocal done_plants
+        if root is not None:
+            save_shard(res, root)
+        shards[res.start] = res
+        done_plants += res.stop - res.start
+        if progress is not None:
+            progress(done_plants, n)
+
+    t0 = time.perf_counter()
+    try:
+        stats = run_tasks(run_shard, tasks, on_done, workers=workers, scheduler=scheduler)
+    except KeyboardInterrupt:
+        raise StudyInterrupted(len(shards), len(ranges), root) from None
+    elapsed = time.perf_counter() - t0
+    parts = [shards[a] for a, _ in ranges]
+    params = BatchParams(np.concatenate([r.params.a for r in parts], axis=1),
+                         *(np.concatenate([getattr(r.params, k) for r in parts]) for k in ('b', 'm', 'B_r', 'B_l')))
+    mt = PlantMetrics.concat([r.metrics for r in parts])
+    n_div = int(mt.diverged.sum())
+    reason = f'{n_div} of {n} plants: {scenario.divergence.describe()}' if n_div else None
+    cases = []
+    for j in select_worst(mt, worst):
+        name = f'{scenario.name}_mc{seed}_{j}'
+        what = (f'diverged at t = {mt.diverged_at[j]:g} s' if mt.diverged[j]
+                else f'max|e| = {mt.e_max_abs[j]:.4g} in t >= {scenario.run.transient:g} s')
+        desc = (f'Monte Carlo worst case: plant {j} of {n} drawn (seed {seed}) from the boxes of '
+                f'{scenario.name}; in the batch it {what}.')
+        c, moved = case_config(scenario, params, j, name, dur, desc)
+        cases.append(WorstCase(j, name, c, load_scenario(c), float(mt.e_max_abs[j]), bool(mt.diverged[j]), moved))
+    run_now = sum(b - a for a, b in todo)
+    timing = {'elapsed': elapsed, 'plant_steps_per_s': _json_num(run_now * steps / elapsed) if elapsed > 0 else None,
+              **_stats_dict(stats), 'shard_size': size, 'shards': len(ranges), 'shards_resumed': resumed}
+    return MonteCarloResult(scenario, n, seed, dur, steps, params, mt, cases, sum(r.wall_time for r in parts),
+                            {'diverged_reason': reason, 'timing': timing})
+
+
+def _stats_dict(stats: RunStats) -> dict[str, Any]:
+    return {'backend': stats.backend, 'workers': stats.workers, 'scheduler': stats.address,
+            'restarts': stats.restarts, 'rerun': stats.rerun}
 
 
 def _into_box(scenario: Scenario, params: BatchParams, j: int) -> tuple[dict[str, Any], bool]:
@@ -374,61 +828,6 @@ def select_worst(metrics: PlantMetrics, count: int) -> list[int]:
     ok = idx[~metrics.diverged]
     ok = ok[np.argsort(-metrics.e_max_abs[ok], kind='stable')][:count]
     return [int(i) for i in div] + [int(i) for i in ok]
-
-
-def run_montecarlo(scenario: Scenario, n: int = DEFAULT_N, seed: int = 1, duration: float | None = None,
-                   worst: int = DEFAULT_WORST,
-                   progress: Callable[[int, int], None] | None = None) -> MonteCarloResult:
-    """Run N plants drawn from the uncertainty box of ``scenario`` and summarise them.
-
-    Args:
-        scenario: Supplies the boxes (``bounds``), the controller, reference, initial
-            conditions and metrics window; its own true plant is not used.
-        n: Number of plants.
-        seed: Seed of ``np.random.default_rng``; the same seed gives the same draws and,
-            the simulation being deterministic, the same metrics bit for bit.
-        duration: Seconds per plant (default: the scenario's ``run.duration``).
-        worst: Number of worst cases to turn into scenarios (module docstring).
-        progress: ``progress(done, steps)`` from the batch loop, every 500 samples.
-
-    Returns:
-        The result; its worst cases are validated scenarios.
-
-    Raises:
-        ModelError: n < 1, worst < 0, a non-positive duration, an empty metrics window, or
-            a scenario the batch simulator cannot run (a sensor section).
-        ScenarioError: A worst-case dictionary does not validate (would be a bug: the
-            draws lie inside the boxes the scenario checks).
-    """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ModelError(f'the number of plants must be an integer >= 1, got {n!r}')
-    if isinstance(worst, bool) or not isinstance(worst, (int, np.integer)) or worst < 0:
-        raise ModelError(f'the number of worst cases must be an integer >= 0, got {worst!r}')
-    dur = scenario.run.duration if duration is None else float(duration)
-    if not (math.isfinite(dur) and dur > 0):
-        raise ModelError(f'the duration must be > 0, got {dur}')
-    steps = int(round(dur / scenario.period))
-    if steps * scenario.period <= scenario.run.transient:
-        raise ModelError(f'the metrics window t >= run.transient = {scenario.run.transient:g} s is empty '
-                         f'for a {dur:g} s run; lengthen --duration or lower run.transient')
-    params = draw_parameters(scenario, int(n), np.random.default_rng(seed))
-    res = simulate_batch(scenario, params, duration=dur, progress=progress)
-    mt = plant_metrics(res, scenario.run.transient)
-    reason = res.extra.get('diverged_reason')
-    wall = res.wall_time
-    del res                                  # (K, N) arrays: ~3.5 GB for 1,000 × 20 s
-    cases = []
-    for j in select_worst(mt, int(worst)):
-        name = f'{scenario.name}_mc{seed}_{j}'
-        what = (f'diverged at t = {mt.diverged_at[j]:g} s' if mt.diverged[j]
-                else f'max|e| = {mt.e_max_abs[j]:.4g} in t >= {scenario.run.transient:g} s')
-        desc = (f'Monte Carlo worst case: plant {j} of {n} drawn (seed {seed}) from the boxes of '
-                f'{scenario.name}; in the batch it {what}.')
-        cfg, moved = case_config(scenario, params, j, name, dur, desc)
-        cases.append(WorstCase(j, name, cfg, load_scenario(cfg), float(mt.e_max_abs[j]),
-                               bool(mt.diverged[j]), moved))
-    return MonteCarloResult(scenario, int(n), seed, dur, steps, params, mt, cases, wall,
-                            {'diverged_reason': reason})
 
 
 VERIFY_TOL = 1e-9

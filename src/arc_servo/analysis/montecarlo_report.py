@@ -11,13 +11,18 @@ the output folder of the command:
   (:func:`write_worst_cases`);
 - :data:`HISTOGRAM_FILE`: histograms of the metrics (:func:`write_histograms`).
 
-:func:`progress_bar` is the console callback of the batch loop.
+- :data:`TIMING_FILE`: how the study ran (workers, shards, wall times, plant-steps/s), apart
+  from the summary so that the summary does not change from run to run.
+
+:class:`StudyProgress` is the console progress of a study, across all its shards.
 """
 
 from __future__ import annotations
 
 import csv
+import itertools
 import sys
+import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, TextIO
 
@@ -28,8 +33,8 @@ from .montecarlo import QUANTILES, MonteCarloResult
 from .plotting import pyplot
 
 __all__ = [
-    'HISTOGRAM_FILE', 'PER_PLANT_FILE', 'WORST_DIR', 'progress_bar', 'summary_table', 'write_histograms',
-    'write_per_plant_csv', 'write_worst_cases',
+    'HISTOGRAM_FILE', 'PER_PLANT_FILE', 'TIMING_FILE', 'WORST_DIR', 'StudyProgress', 'summary_table',
+    'write_histograms', 'write_per_plant_csv', 'write_worst_cases',
 ]
 
 SUMMARY_FILE = 'summary.json'
@@ -44,9 +49,12 @@ HISTOGRAM_FILE = 'histograms.png'
 WORST_DIR = 'worst'
 """Folder of the worst-case scenario files (:func:`write_worst_cases`)."""
 
+TIMING_FILE = 'timing.json'
+"""How the study ran (:meth:`~arc_servo.analysis.montecarlo.MonteCarloResult.timing`)."""
+
 
 def write_per_plant_csv(result: MonteCarloResult, path: Path | str) -> Path:
-    """Write one CSV row per plant (:meth:`MonteCarloResult.rows`; floats at full precision).
+    """Write one CSV row per plant (:meth:`MonteCarloResult.iter_rows`; floats at full precision, ``repr``).
 
     Args:
         result: The Monte Carlo result.
@@ -56,11 +64,12 @@ def write_per_plant_csv(result: MonteCarloResult, path: Path | str) -> Path:
         The path.
     """
     path = Path(path)
-    rows = result.rows()
+    rows = result.iter_rows()
+    first = next(rows)
     with path.open('w', newline='') as fh:
-        wr = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        wr = csv.DictWriter(fh, fieldnames=list(first))
         wr.writeheader()
-        for row in rows:
+        for row in itertools.chain((first,), rows):
             wr.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in row.items()})
     return path
 
@@ -144,11 +153,12 @@ def write_histograms(result: MonteCarloResult, path: Path | str) -> Path:
     return path
 
 
-def summary_table(summary: Mapping[str, Any]) -> list[str]:
+def summary_table(summary: Mapping[str, Any], timing: Mapping[str, Any] | None = None) -> list[str]:
     """Lines of a plain-text table of :meth:`MonteCarloResult.summary`.
 
     Args:
         summary: The summary dict.
+        timing: :meth:`MonteCarloResult.timing`, for a last line on speed (optional).
 
     Returns:
         Lines, without newlines.
@@ -165,30 +175,75 @@ def summary_table(summary: Mapping[str, Any]) -> list[str]:
     lines.append(f"plants with |s| > envelope at some sample: {'n/a' if ev is None else ev} "
                  f"(in the window: {'n/a' if ev is None else summary['envelope_violated_window']}); "
                  f"diverged: {summary['diverged']}")
-    lines.append(f"batch wall time {summary['wall_time']:.2f} s, {fmt(summary['plant_steps_per_s'])} plant-steps/s")
+    if timing is not None:
+        where = timing['backend'] + (f" at {timing['scheduler']}" if timing.get('scheduler') else '')
+        lines.append(f"{timing['elapsed']:.2f} s on {timing['workers']} worker(s) ({where}), "
+                     f"{timing['shards']} shards of {timing['shard_size']} ({timing['shards_resumed']} resumed, "
+                     f"{timing['rerun']} re-run): {fmt(timing['plant_steps_per_s'])} plant-steps/s, "
+                     f"{fmt(timing['plant_steps_per_s_per_worker'])} per busy worker")
     return lines
 
 
-def progress_bar(period: float, stream: TextIO | None = None, width: int = 30) -> Callable[[int, int], None]:
-    r"""A plain-text progress bar for the ``progress(done, steps)`` callback of the batch loop.
+def _clock(seconds: float) -> str:
+    s = int(round(seconds))
+    return f'{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}'
 
-    It rewrites one line, ``\r[#########.....................]  30% 6.0/20 s``; the caller
-    ends the line when the run is over.
+
+class StudyProgress:
+    r"""Progress of a study across all its shards: the ``progress(done, total)`` callback of run_montecarlo.
+
+    On a terminal it rewrites one line,
+    ``\r[############..................]  40% 400/1000 plants, 52.3 plants/s, 0:00:11 left``;
+    elsewhere (a log, a pipe) it writes the same text as a plain line at most every
+    ``interval`` seconds, and on the first and the last call. The rate counts the plants
+    simulated since the first call (shards taken from a store are not).
 
     Args:
-        period: Control period T (s), to show simulated seconds.
         stream: Where to write (default: ``sys.stderr`` at call time).
+        tty: Draw the bar (default: whether the stream is a terminal).
+        interval: Seconds between plain lines.
         width: Characters of the bar.
-
-    Returns:
-        The callback.
+        clock: Monotonic time source (seconds).
     """
-    def show(done: int, steps: int) -> None:
-        out = sys.stderr if stream is None else stream
-        frac = done / steps if steps else 1.0
-        full = int(round(width * frac))
-        out.write(f'\r[{"#" * full}{"." * (width - full)}] {frac * 100:3.0f}% '
-                  f'{done * period:.1f}/{steps * period:g} s')
+
+    def __init__(self, stream: TextIO | None = None, tty: bool | None = None, interval: float = 10.0,
+                 width: int = 30, clock: Callable[[], float] = time.monotonic) -> None:
+        self.stream, self.tty, self.interval, self.width, self.clock = stream, tty, interval, width, clock
+        self._start: tuple[float, int] | None = None
+        self._last = -float('inf')
+        self._drawn = False
+
+    def _out(self) -> TextIO:
+        return sys.stderr if self.stream is None else self.stream
+
+    def text(self, done: int, total: int, now: float) -> str:
+        """The progress text for ``done`` of ``total`` plants at time ``now``."""
+        t0, d0 = self._start if self._start is not None else (now, done)
+        frac = done / total if total else 1.0
+        rate = (done - d0) / (now - t0) if now > t0 and done > d0 else None
+        left = '' if rate is None else f', {rate:.1f} plants/s, {_clock((total - done) / rate)} left'
+        return f'{frac * 100:3.0f}% {done}/{total} plants{left}'
+
+    def __call__(self, done: int, total: int) -> None:
+        """Report ``done`` of ``total`` plants."""
+        now = self.clock()
+        if self._start is None:
+            self._start = (now, done)
+        out = self._out()
+        tty = self.tty if self.tty is not None else bool(getattr(out, 'isatty', lambda: False)())
+        text = self.text(done, total, now)
+        if tty:
+            full = int(round(self.width * (done / total if total else 1.0)))
+            out.write(f'\r[{"#" * full}{"." * (self.width - full)}] {text}\033[K')
+            self._drawn = True
+        elif done >= total or now - self._last >= self.interval:
+            out.write(f'progress: {text}\n')
+            self._last = now
         out.flush()
 
-    return show
+    def close(self) -> None:
+        """End the bar's line (nothing for plain lines)."""
+        if self._drawn:
+            self._out().write('\n')
+            self._out().flush()
+            self._drawn = False

@@ -15,7 +15,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .metrics import RunSeries
+from .metrics import RunSeries, outcome_notes
 from .plotting import pyplot
 
 __all__ = [
@@ -85,6 +85,9 @@ def metrics_table(runs: Sequence[Run]) -> str:
 def write_comparison(runs: Sequence[Run], outdir: Path | str, figures: bool = True) -> list[Path]:
     """Write :data:`COMPARISON_FILE` and (optionally) overlaid plots of e, u and |s| into ``outdir``.
 
+    A run that diverged, saturated or left its envelope is named above the plots with its
+    :func:`~arc_servo.analysis.metrics.outcome_notes`, in red.
+
     Args:
         runs: The runs, at least one.
         outdir: Directory (created if missing).
@@ -112,6 +115,9 @@ def write_comparison(runs: Sequence[Run], outdir: Path | str, figures: bool = Tr
     for ax in axes:
         ax.grid(alpha=0.3)
     axes[0].legend(loc='upper right', fontsize=8)
+    notes = [f'{r.label}: {"; ".join(outcome_notes(r.metrics))}' for r in runs if outcome_notes(r.metrics)]
+    if notes:     # as on every figure of one run (analysis.figures): what must not be missed, in red
+        fig.suptitle('\n'.join(notes), color='crimson', fontsize=8, fontweight='bold')
     fig.tight_layout()
     path = outdir / COMPARISON_PLOT
     fig.savefig(path, dpi=110)

@@ -42,7 +42,7 @@ from ..errors import ArcServoError
 from ..scenario import Scenario, load_scenario
 from ..sim.result_bag import write_result_bag
 from ..sim.simulate import simulate
-from .metrics import RunSeries, compute_metrics, series_from_bag, series_from_result
+from .metrics import RunSeries, compute_metrics, divergence, series_from_bag, series_from_result
 from .sidebyside import TABLE_COLUMNS
 
 __all__ = [
@@ -252,9 +252,8 @@ def case_metrics(series: RunSeries) -> dict[str, Any]:
 
 
 def _diverged(series: RunSeries, steps: int) -> bool:
-    if len(series.t) < steps:
-        return True
-    return not (np.all(np.isfinite(series.u)) and np.all(np.isfinite(series.y)))
+    """A lockstep case diverged: the graph stopped early, or by the rule of :mod:`arc_servo.model.divergence`."""
+    return len(series.t) < steps or divergence(series)[0] is not None
 
 
 def run_offline_case(case: Case, scenario: Scenario, bag: Path) -> CaseResult:

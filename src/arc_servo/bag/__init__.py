@@ -4,6 +4,10 @@ Bags are rosbag2 version 9 directories with one MCAP file, written with
 :mod:`rosbags`. They can be played with ``ros2 bag play`` and read with the
 ``mcap`` library. Servo topics follow :mod:`arc_servo.contract`.
 
+Every chunk carries its CRC, and a closed file its data-section and summary CRCs
+(:class:`CrcMcapWriter`); :func:`read_bag` checks them and the Statistics record
+(:mod:`.integrity`) and refuses a damaged bag (:class:`~arc_servo.errors.BagDamagedError`).
+
 The run configuration is stored in the bag's ``custom_data`` (see
 :func:`make_custom_data`) under :data:`CONFIG_KEY` as a JSON string, next to
 :data:`VERSION_KEY` and :data:`SOURCE_KEY`.
@@ -17,10 +21,11 @@ bytes, which rclpy (Fast CDR) leaves uninitialized while we write zeros.
 """
 
 # each module names its public API in its __all__; the package re-exports them (PEP 8's use of import *)
-from . import codec, metadata, reader, writer
+from . import codec, integrity, metadata, reader, writer
 from .codec import *  # noqa: F403
+from .integrity import *  # noqa: F403
 from .metadata import *  # noqa: F403
 from .reader import *  # noqa: F403
 from .writer import *  # noqa: F403
 
-__all__ = [*codec.__all__, *metadata.__all__, *reader.__all__, *writer.__all__]
+__all__ = [*codec.__all__, *integrity.__all__, *metadata.__all__, *reader.__all__, *writer.__all__]

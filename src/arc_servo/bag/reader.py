@@ -14,8 +14,9 @@ from rosbags.rosbag2 import Reader, ReaderError
 from rosbags.serde import SerdeError
 
 from ..contract import MSGTYPE
-from ..errors import BagError, ContractError
+from ..errors import BagDamagedError, BagError, ContractError
 from .codec import decode_multiarray, get_codec, get_store
+from .integrity import REPAIR_HINT, bag_files, check_file, damage_line, rosbag2_metadata
 from .metadata import CONFIG_KEY
 
 if TYPE_CHECKING:
@@ -24,7 +25,7 @@ if TYPE_CHECKING:
 
     from numpy.typing import NDArray
 
-__all__ = ['BagData', 'TopicSeries', 'read_bag', 'read_messages', 'read_with_mcap']
+__all__ = ['BagData', 'TopicSeries', 'read_bag', 'read_messages', 'read_with_mcap', 'verify_bag']
 
 
 # --------------------------------------------------------------------------
@@ -145,35 +146,68 @@ def _series(topic: str, stamps: list[int], raws: list[bytes]) -> TopicSeries:
     return TopicSeries(labels, log_time, data)
 
 
-def read_bag(path: Path | str, *, topics: Iterable[str] | None = None) -> BagData:
+def verify_bag(path: Path | str) -> None:
+    """Check a bag before it is read for analysis: metadata.yaml, then every MCAP file (:mod:`.integrity`).
+
+    Chunk CRCs, the data-section CRC and the Statistics record are checked; a bag without
+    CRCs (written before they were) is checked on its statistics only.
+
+    Args:
+        path: Bag directory, or a single .mcap file (a .db3 file is not checked).
+
+    Raises:
+        BagError: Path missing or not a bag.
+        BagDamagedError: ``metadata.yaml`` missing (a recording that was not closed) or
+            unreadable, or an MCAP file damaged, truncated or unfinished; the message says
+            what is lost and how to repair it.
+    """
+    path = Path(path)
+    if not path.exists():
+        msg = f'{path} does not exist.'
+        raise BagError(msg)
+    if path.is_dir():
+        if not (path / 'metadata.yaml').exists():
+            if not any(path.glob('*.mcap')):
+                msg = f'{path} is not a rosbag2 directory (no metadata.yaml).'
+                raise BagError(msg)
+            msg = (f'{path} is not a closed rosbag2 directory (no metadata.yaml, but an .mcap file: probably a '
+                   f'recording that was not closed); {REPAIR_HINT.format(path=path)}, or read it with '
+                   'read_with_mcap(path, allow_truncated=True).')
+            raise BagDamagedError(msg)
+        files = bag_files(path, rosbag2_metadata(path))
+    else:
+        files = [path] if path.suffix == '.mcap' else []
+    checks = [check_file(x) for x in files]
+    if any(x.damaged for x in checks):
+        raise BagDamagedError(damage_line(path, checks))
+
+
+def read_bag(path: Path | str, *, topics: Iterable[str] | None = None, verify: bool = True) -> BagData:
     """Read a bag written by :class:`BagWriter` or ``ros2 bag record``.
 
-    Only Float64MultiArray topics are decoded; other topics are only counted.
+    Only Float64MultiArray topics are decoded; other topics are only counted. The bag is
+    checked first (:func:`verify_bag`), and the messages decoded are compared with the
+    counts of its metadata: data that is not what was written never passes as a record.
 
     Args:
         path: Bag directory (or a single .mcap/.db3 file, without custom_data).
         topics: Decode only these topics.
+        verify: Check the bag first (:func:`verify_bag`); off only for a bag just checked.
 
     Returns:
         Bag contents.
 
     Raises:
         BagError: Path missing, not a bag, or messages not decodable.
+        BagDamagedError: The bag is damaged (:func:`verify_bag`), or fewer or more messages
+            were read than its metadata counts.
 
     """
     path = Path(path)
-    if not path.exists():
+    if verify:
+        verify_bag(path)
+    elif not path.exists():
         msg = f'{path} does not exist.'
-        raise BagError(msg)
-    if path.is_dir() and not (path / 'metadata.yaml').exists():
-        hint = ''
-        if any(path.glob('*.mcap')):
-            hint = (
-                ' It has an .mcap file: probably a recording that was not closed; '
-                'repair it with `arc-servo bag repair DIR`, or read it with '
-                'read_with_mcap(path, allow_truncated=True).'
-            )
-        msg = f'{path} is not a rosbag2 directory (no metadata.yaml).{hint}'
         raise BagError(msg)
     wanted = set(topics) if topics is not None else None
     try:
@@ -196,9 +230,15 @@ def read_bag(path: Path | str, *, topics: Iterable[str] | None = None) -> BagDat
                 for conn, stamp, raw in reader.messages(connections=selected):
                     stamps[conn.topic].append(stamp)
                     raws[conn.topic].append(raw)
-    except (ReaderError, OSError, KeyError, ValueError) as exc:
-        msg = f'Cannot read bag {path}: {exc}'
+    except (ReaderError, OSError, KeyError, ValueError, TypeError, AttributeError) as exc:
+        msg = f'Cannot read bag {path}: {exc}; {REPAIR_HINT.format(path=path)} if it is damaged'
         raise BagError(msg) from exc
+    differ = {name: (counts[name], len(raws[name])) for name in raws if len(raws[name]) != counts[name]}
+    if differ:
+        text = ', '.join(f'{name} {want} -> {got}' for name, (want, got) in sorted(differ.items()))
+        msg = f'{path} is DAMAGED: its metadata counts other messages than were read ({text}); ' + \
+            REPAIR_HINT.format(path=path)
+        raise BagDamagedError(msg)
 
     try:
         series = {name: _series(name, stamps[name], raws[name]) for name in sorted(stamps)}

@@ -1,4 +1,4 @@
-"""Inspection and repair of rosbag2 (MCAP) bags whose writer was killed.
+"""Inspection and repair of damaged rosbag2 (MCAP) bags: a killed writer, corrupted bytes.
 
 A SIGKILLed :class:`~arc_servo.bag.BagWriter` (the recorder node) leaves an MCAP file
 without summary and footer and no ``metadata.yaml``; rosbags cannot open such a folder and
@@ -11,17 +11,23 @@ the mcap library's seeking reader refuses the file. What it does leave:
   chunks uncompressed, so the complete message records at its start are recovered too;
 * :data:`~arc_servo.bag.SIDECAR_FILE` with the custom_data (run configuration) as of open.
 
-:func:`repair_bag` reads the file(s) linearly: a framing pass over the record headers finds
-the last complete top-level record, the ``mcap`` library's :class:`~mcap.stream_reader.StreamReader`
-reads up to there (its :class:`~mcap.exceptions.EndOfFile` at a file without footer is
-expected and caught), and a truncated uncompressed chunk at the end is salvaged record by
-record. It then writes a new, closed bag (summary, ``metadata.yaml``) with the recovered
-messages, topics (types, message definitions, QoS) and custom_data, so ``read_bag``,
-``read_with_mcap`` and ``arc-servo analyze`` work on it. :func:`bag_info` reports the same
+A closed bag can be damaged too, by bytes changed on disk: :mod:`arc_servo.bag.integrity`
+finds them by the chunk and data-section CRCs (:class:`~arc_servo.bag.writer.CrcMcapWriter`
+writes them) and by the Statistics record, which must count what is read.
+
+:func:`repair_bag` reads the file(s) linearly with :func:`~arc_servo.bag.integrity.check_file`:
+every chunk whose CRC matches (or, in an older bag without CRCs, whose records parse) is
+kept, a chunk that fails is dropped and its messages counted as lost, and a truncated
+uncompressed chunk at the end is salvaged record by record; the ``mcap`` library's
+:class:`~mcap.stream_reader.StreamReader` parses the records kept. It then writes a new,
+closed bag (summary, ``metadata.yaml``, CRCs) with the recovered messages, topics (types,
+message definitions, QoS) and custom_data, so ``read_bag``, ``read_with_mcap`` and
+``arc-servo analyze`` work on it. :func:`bag_info` reports the same
 without writing. Both back the ``arc-servo bag info|repair`` commands.
 
 What a kill loses at most: the messages written after the last flush (the pending chunk
-lives in memory) plus what the recorder had not taken from its subscriptions yet.
+lives in memory) plus what the recorder had not taken from its subscriptions yet. What
+corruption loses: the chunks it hit (about 1 MiB each, ~1.5 s of a 1 kHz recording).
 """
 
 from __future__ import annotations
@@ -29,7 +35,6 @@ from __future__ import annotations
 import io
 import json
 import shutil
-import struct
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +45,21 @@ from rosbags.rosbag2 import Reader, ReaderError
 from rosbags.rosbag2.metadata import parse_qos
 
 from ..errors import BagError
+from ..runstatus import COMPLETE, DIVERGED, INTERRUPTED, status_kind
 from .codec import get_store
+from .integrity import (
+    CHUNK_HEAD,
+    CRC_OK,
+    HEAD,
+    MAGIC,
+    OP_CHUNK,
+    U32,
+    U64,
+    FileCheck,
+    check_file,
+    metadata_problem,
+    stream_records,
+)
 from .metadata import SIDECAR_FILE, STATUS_KEY
 from .writer import BagWriter
 
@@ -49,8 +68,7 @@ if TYPE_CHECKING:
 
     from mcap.records import McapRecord
 
-MAGIC = b'\x89MCAP0\r\n'
-"""MCAP magic bytes (start and end of a file)."""
+__all__ = ['DAMAGED_SUFFIX', 'MAGIC', 'REPAIR_KEY', 'BagInfo', 'RepairReport', 'TopicInfo', 'bag_info', 'repair_bag']
 
 REPAIR_KEY = 'arc_servo.repair'
 """custom_data key set by :func:`repair_bag`: JSON with what was recovered and lost."""
@@ -59,12 +77,6 @@ DAMAGED_SUFFIX = '.damaged'
 """Suffix given to the original files when a bag is repaired in place."""
 
 _TMP_DIR = '.arc_servo_repair'
-_OP_CHUNK = 0x06
-_OP_FOOTER = 0x02
-_HEAD = struct.Struct('<BQ')
-_CHUNK_HEAD = struct.Struct('<QQQI')
-_U32 = struct.Struct('<I')
-_U64 = struct.Struct('<Q')
 _NO_HASH = 'RIHS01_' + '0' * 64
 
 
@@ -91,7 +103,8 @@ class BagInfo:
 
     Attributes:
         path: Bag folder.
-        ok: Closed properly: ``metadata.yaml`` readable, every MCAP file with footer.
+        ok: Closed properly and intact: ``metadata.yaml`` readable, every MCAP file with
+            footer, no CRC mismatch, the Statistics record equal to what is read.
         problems: Why the bag is damaged (empty if ``ok``).
         files: The MCAP files.
         topics: Topic -> type and message count (for a damaged bag: recoverable messages).
@@ -102,6 +115,9 @@ class BagInfo:
             ``mcap metadata``, ``sidecar`` or ``none``.
         file_bytes: Total size of the MCAP files.
         lost_bytes: Bytes of the MCAP files that cannot be recovered.
+        checks: The integrity check of each MCAP file (:func:`~arc_servo.bag.integrity.check_file`).
+        lost: Messages lost per topic (the Statistics record minus what is recoverable, or
+            what the damaged chunks held); empty if none is known to be lost.
     """
 
     path: Path
@@ -115,6 +131,13 @@ class BagInfo:
     custom_data_from: str
     file_bytes: int
     lost_bytes: int
+    checks: tuple[FileCheck, ...] = ()
+    lost: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def unchecked(self) -> bool:
+        """Whether the bag has no CRCs to check (written before arc-servo recorded them)."""
+        return bool(self.checks) and all(x.unchecked for x in self.checks)
 
     @property
     def duration(self) -> float:
@@ -123,22 +146,45 @@ class BagInfo:
             return 0.0
         return (self.end_ns - self.start_ns) / 1e9
 
+    def run_line(self) -> str:
+        """What the bag says of its run's end (``arc_servo.status``, :mod:`arc_servo.runstatus`)."""
+        status = self.custom_data.get(STATUS_KEY)
+        kind = status_kind(status)
+        if kind == COMPLETE:
+            return 'complete (the plant side reached the end of the run)'
+        if kind in (INTERRUPTED, DIVERGED):
+            return f'{kind.upper()}{status[len(kind):]}'
+        if status is None:
+            return 'unknown (no arc_servo.status)'
+        return status
+
     def lines(self) -> list[str]:
         """Human-readable summary, like ``ros2 bag info``."""
         total = sum(x.count for x in self.topics.values())
-        state = 'ok' if self.ok else 'DAMAGED: ' + '; '.join(self.problems)
-        out = [f'bag:        {self.path}', f'status:     {state}',
-               f'files:      {", ".join(x.name for x in self.files)} ({self.file_bytes} bytes)']
         if not self.ok:
-            out.append(f'recoverable: {total} messages; {self.lost_bytes} bytes lost '
-                       '(repair with `arc-servo bag repair DIR`)')
+            state = 'DAMAGED: ' + '; '.join(self.problems)
+        elif self.unchecked:
+            state = 'unchecked (no CRCs recorded: an older bag; the Statistics record matches what is read)'
+        elif all(c.crc == CRC_OK for x in self.checks for c in x.chunks):
+            state = 'ok'
+        else:
+            state = 'ok (some CRCs not recorded: those parts unchecked)'
+        out = [f'bag:        {self.path}', f'status:     {state}', f'run:        {self.run_line()}',
+               f'files:      {", ".join(x.name for x in self.files)} ({self.file_bytes} bytes)']
+        out.extend(f'integrity:  {x.crc_line()}' for x in self.checks)
+        if not self.ok:
+            lost = sum(self.lost.values())
+            out.append(f'recoverable: {total} messages; {lost} messages and {self.lost_bytes} bytes lost '
+                       f'(repair with `arc-servo bag repair {self.path}`)')
         out.append(f'duration:   {self.duration:.3f} s (log time: the wall clock while recording)')
         if self.start_ns is not None and self.end_ns is not None:
             out.append(f'start/end:  {self.start_ns / 1e9:.6f} / {self.end_ns / 1e9:.6f} s')
         out.append(f'messages:   {total}')
         width = max((len(x) for x in self.topics), default=0)
         out.append('topics:')
-        out.extend(f'  {name:<{width}}  {t.count:>9}  {t.msgtype}' for name, t in sorted(self.topics.items()))
+        out.extend(f'  {name:<{width}}  {t.count:>9}  {t.msgtype}'
+                   + (f'  ({self.lost[name]} lost)' if self.lost.get(name) else '')
+                   for name, t in sorted(self.topics.items()))
         keys = ', '.join(sorted(self.custom_data)) or '(none)'
         out.append(f'custom_data ({self.custom_data_from}): {keys}')
         return out
@@ -161,6 +207,8 @@ class RepairReport:
         file_bytes: Size of the damaged MCAP file(s).
         lost_bytes: Bytes of the damaged file(s) not recovered.
         kept: Originals kept next to the repaired bag (in-place repair), e.g. ``*.mcap.damaged``.
+        lost_messages: Messages lost per topic (see :attr:`BagInfo.lost`).
+        dropped_chunks: Chunks dropped for a CRC mismatch or records that do not parse.
     """
 
     path: Path
@@ -175,11 +223,14 @@ class RepairReport:
     file_bytes: int
     lost_bytes: int
     kept: tuple[Path, ...] = ()
+    lost_messages: dict[str, int] = field(default_factory=dict)
+    dropped_chunks: int = 0
 
     def lines(self) -> list[str]:
         """Human-readable summary."""
         if not self.damaged:
-            return [f'{self.path}: not damaged (metadata.yaml and MCAP summary present); nothing changed']
+            return [f'{self.path}: not damaged (metadata.yaml, MCAP summary, CRCs and statistics check out); '
+                    'nothing changed']
         total = sum(self.messages.values())
         span = ('no messages' if self.start_ns is None or self.end_ns is None
                 else f'{(self.end_ns - self.start_ns) / 1e9:.3f} s of log time')
@@ -188,8 +239,14 @@ class RepairReport:
                'not recoverable',
                f'metadata.yaml was {"present" if self.metadata_present else "missing"}; '
                f'custom_data restored from {self.custom_data_from}']
+        lost = sum(self.lost_messages.values())
+        if lost or self.dropped_chunks:
+            out.append(f'dropped {self.dropped_chunks} damaged chunk(s); lost {lost} messages'
+                       + ('' if lost else ' (none the file counts)'))
         width = max((len(x) for x in self.messages), default=0)
-        out.extend(f'  {name:<{width}}  {n:>9}' for name, n in sorted(self.messages.items()))
+        out.extend(f'  {name:<{width}}  {n:>9}'
+                   + (f'  ({self.lost_messages[name]} lost)' if self.lost_messages.get(name) else '')
+                   for name, n in sorted(self.messages.items()))
         out.append(f'wrote {self.out}' + (f' (originals kept: {", ".join(x.name for x in self.kept)})'
                                           if self.kept else ''))
         return out
@@ -199,90 +256,15 @@ class RepairReport:
 # reading a possibly truncated MCAP file
 
 
-@dataclass
-class _Frame:
-    """Outcome of the framing pass over one sequence of records."""
-
-    end: int                      # end of the last complete record
-    complete: bool = False        # footer and closing magic found, nothing after
-    partial: tuple[int, int] | None = None   # (offset, opcode) of a truncated last record
-    problem: str = ''
-
-
-def _frame(stream: BinaryIO, start: int, size: int, *, top: bool) -> _Frame:
-    """Walk record headers (opcode, u64 length) from ``start`` without reading the bodies.
-
-    Args:
-        stream: Seekable binary stream.
-        start: Offset of the first record.
-        size: Number of bytes available.
-        top: Top level of a file (footer and magic expected), not the inside of a chunk.
-
-    Returns:
-        The framing.
-    """
-    pos = start
-    while pos < size:
-        stream.seek(pos)
-        head = stream.read(_HEAD.size)
-        if len(head) < _HEAD.size:
-            return _Frame(pos, partial=(pos, head[0]), problem=f'truncated record header at byte {pos}')
-        op, length = _HEAD.unpack(head)
-        end = pos + _HEAD.size + length
-        if op == 0 or (top and op > 0x7F):
-            return _Frame(pos, problem=f'invalid record (opcode {op:#x}) at byte {pos}')
-        if end > size:
-            return _Frame(pos, partial=(pos, op), problem=f'record truncated at byte {pos} ({size - pos} of '
-                                                          f'{end - pos} bytes)')
-        pos = end
-        if top and op == _OP_FOOTER:
-            stream.seek(pos)
-            if stream.read(len(MAGIC)) == MAGIC and pos + len(MAGIC) == size:
-                return _Frame(size, complete=True)
-            return _Frame(pos, problem='bytes after the footer are not the closing magic')
-    return _Frame(pos, problem='no footer (writer did not close the file)' if top else '')
-
-
-class _Window(io.RawIOBase):
-    """Read-only view of ``stream`` that ends at ``end``, so a reader sees a clean end of file."""
-
-    def __init__(self, stream: BinaryIO, start: int, end: int) -> None:
-        super().__init__()
-        stream.seek(start)
-        self._stream = stream
-        self._left = end - start
-
-    def readable(self) -> bool:
-        """Always readable."""
-        return True
-
-    def readinto(self, buffer: memoryview) -> int:  # type: ignore[override]
-        """Read up to the window's end."""
-        n = min(len(buffer), self._left)
-        if n <= 0:
-            return 0
-        got = self._stream.readinto(memoryview(buffer)[:n])  # type: ignore[attr-defined]
-        self._left -= got
-        return int(got)
-
-
-def _stream_records(raw: io.RawIOBase | BinaryIO, *, skip_magic: bool) -> Iterator[McapRecord]:
-    """Records of the mcap StreamReader up to the end of ``raw``; its EndOfFile there is expected.
-
-    Raises:
-        BagError: A record cannot be parsed although it is complete.
-    """
-    from mcap.exceptions import EndOfFile, McapError  # noqa: PLC0415 - lazy: mcap only to scan a file record by record
-    from mcap.stream_reader import StreamReader  # noqa: PLC0415 - lazy: mcap only to scan a file record by record
-
-    reader = StreamReader(raw, skip_magic=skip_magic)  # type: ignore[arg-type]
-    try:
-        yield from reader.records
-    except EndOfFile:
-        return
-    except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
-        msg = f'corrupt record: {exc!r}'
-        raise BagError(msg) from exc
+def _complete_records(data: bytes) -> int:
+    """Length of the run of complete records at the start of ``data`` (the inside of a chunk)."""
+    pos = 0
+    while pos + HEAD.size <= len(data):
+        op, length = HEAD.unpack_from(data, pos)
+        if op == 0 or pos + HEAD.size + length > len(data):
+            break
+        pos += HEAD.size + length
+    return pos
 
 
 def _salvage_chunk(stream: BinaryIO, offset: int, size: int) -> tuple[bytes, int]:
@@ -297,20 +279,19 @@ def _salvage_chunk(stream: BinaryIO, offset: int, size: int) -> tuple[bytes, int
         (records, end): bytes of the complete inner records and the file offset after them;
         ``(b'', offset)`` if nothing can be salvaged (compressed, header cut).
     """
-    if size - offset <= _HEAD.size:
+    if size - offset <= HEAD.size:
         return b'', offset
-    stream.seek(offset + _HEAD.size)
-    body = stream.read(size - offset - _HEAD.size)
-    fixed = _CHUNK_HEAD.size
+    stream.seek(offset + HEAD.size)
+    body = stream.read(size - offset - HEAD.size)
+    fixed = CHUNK_HEAD.size
     if len(body) < fixed + 4:
         return b'', offset
-    (clen,) = _U32.unpack_from(body, fixed)
-    data_at = fixed + 4 + clen + _U64.size
+    (clen,) = U32.unpack_from(body, fixed)
+    data_at = fixed + 4 + clen + U64.size
     if clen != 0 or len(body) < data_at:          # compressed: cannot decode a part
         return b'', offset
-    inner = io.BytesIO(body[data_at:])
-    frame = _frame(inner, 0, len(body) - data_at, top=False)
-    return body[data_at:data_at + frame.end], offset + _HEAD.size + data_at + frame.end
+    n = _complete_records(body[data_at:])
+    return body[data_at:data_at + n], offset + HEAD.size + data_at + n
 
 
 @dataclass
@@ -325,16 +306,26 @@ class _Recovered:
     lost_bytes: int = 0
     rosbag2_meta: dict | None = None
     problems: list[str] = field(default_factory=list)
+    checks: list[FileCheck] = field(default_factory=list)
+    lost: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    dropped: int = 0
 
 
-def _scan_file(file: Path, index: int, rec: _Recovered, writer: BagWriter | None) -> bool:
-    """Read one MCAP file as far as it is complete; count (and write) every message.
+def _scan_file(file: Path, index: int, rec: _Recovered, writer: BagWriter | None,
+               check: FileCheck | None = None) -> bool:
+    """Read the usable records of one MCAP file; count (and write) every message.
+
+    Usable: what :func:`~arc_servo.bag.integrity.check_file` found intact (chunks with a
+    matching CRC, or none recorded and records that parse; schema, channel and metadata
+    records), the summary's schemas and channels (so a dropped first chunk does not take
+    the topics with it), and the complete records at the start of a chunk cut off by a kill.
 
     Args:
         file: MCAP file.
         index: Number of the file (channel ids are per file).
-        rec: Accumulates topics, counts and bytes.
+        rec: Accumulates topics, counts, bytes and losses.
         writer: Where to write the messages, None to only count.
+        check: The file's check, if done already.
 
     Returns:
         Whether the file was complete (footer present).
@@ -344,36 +335,38 @@ def _scan_file(file: Path, index: int, rec: _Recovered, writer: BagWriter | None
     """
     from mcap.records import Channel, Message, Metadata, Schema  # noqa: PLC0415 - lazy: mcap only to scan a file record by record
 
-    size = file.stat().st_size
-    rec.file_bytes += size
+    check = check or check_file(file)
+    rec.checks.append(check)
+    rec.file_bytes += check.size
+    rec.problems.extend(check.problems)
+    rec.dropped += len(check.dropped)
+    for topic, n in check.lost().items():
+        rec.lost[topic] += n
     schemas: dict[int, Schema] = {}
     with file.open('rb') as stream:
-        magic = stream.read(len(MAGIC))
-        if magic != MAGIC[:len(magic)] or (size >= len(MAGIC) and magic != MAGIC):
-            msg = f'{file} is not an MCAP file (bad magic {magic[:8]!r}).'
-            raise BagError(msg)
-        if size <= len(MAGIC):
-            rec.problems.append(f'{file.name}: empty (killed before the first flush)')
-            rec.lost_bytes += size
-            return False
-        frame = _frame(stream, len(MAGIC), size, top=True)
-        if frame.problem:
-            rec.problems.append(f'{file.name}: {frame.problem}')
-        used = frame.end
-        tail = b''
-        if frame.partial is not None and frame.partial[1] == _OP_CHUNK:
-            tail, used = _salvage_chunk(stream, frame.partial[0], size)
-        rec.lost_bytes += size - used
+        tail, lost = b'', check.lost_bytes
+        if check.partial is not None and check.partial[1] == OP_CHUNK:
+            tail, used = _salvage_chunk(stream, check.partial[0], check.size)
+            lost -= used - check.partial[0]
+        rec.lost_bytes += lost
+
+        def pieces() -> Iterator[bytes]:
+            if check.summary is not None:
+                stream.seek(check.summary[0])
+                yield stream.read(check.summary[1] - check.summary[0])
+            for _, offset, length in check.records:
+                stream.seek(offset)
+                yield stream.read(length)
+            yield tail
 
         def records() -> Iterator[McapRecord]:
-            yield from _stream_records(_Window(stream, 0, frame.end), skip_magic=False)
-            if tail:
-                yield from _stream_records(io.BytesIO(tail), skip_magic=True)
+            for piece in pieces():
+                yield from stream_records(io.BytesIO(piece), skip_magic=True)
 
         try:
             for item in records():
                 if isinstance(item, Schema):
-                    schemas[item.id] = item
+                    schemas.setdefault(item.id, item)
                 elif isinstance(item, Channel) and (index, item.id) not in rec.channels:
                     _add_channel(file, index, item, schemas, rec, writer)
                 elif isinstance(item, Message):
@@ -385,7 +378,7 @@ def _scan_file(file: Path, index: int, rec: _Recovered, writer: BagWriter | None
                         pass
         except BagError as exc:
             rec.problems.append(f'{file.name}: {exc} (stopped there)')
-    return frame.complete
+    return check.complete
 
 
 def _add_channel(file: Path, index: int, channel: object, schemas: dict, rec: _Recovered,
@@ -458,23 +451,20 @@ def _closed_metadata(path: Path, files: list[Path]) -> tuple[bool, list[str], di
     Returns:
         (present, problems, custom_data from the yaml if it parses).
     """
-    meta = path / 'metadata.yaml'
-    if not meta.is_file():
+    if not (path / 'metadata.yaml').is_file():
         return False, ['metadata.yaml missing (writer did not close the bag)'], None
-    custom: dict[str, str] | None = None
-    try:
-        info = yaml.safe_load(meta.read_text()).get('rosbag2_bagfile_information', {})
-        custom = {str(k): str(v) for k, v in (info.get('custom_data') or {}).items()}
-        listed = {path / x for x in info.get('relative_file_paths', [])}
-    except (yaml.YAMLError, AttributeError, OSError) as exc:
-        return True, [f'metadata.yaml unreadable: {exc}'], None
+    info, problem = metadata_problem(path)
+    if info is None:
+        return True, [problem], None
+    custom = {str(k): str(v) for k, v in (info.get('custom_data') or {}).items()}
+    listed = {path / str(x) for x in info.get('relative_file_paths') or []}
     problems = [f'metadata.yaml lists missing file {x.name}' for x in sorted(listed) if not x.exists()]
     problems += [f'{x.name} is not listed in metadata.yaml' for x in files if x not in listed]
     if not problems:
         try:
             with Reader(path):
                 pass
-        except (ReaderError, OSError, KeyError, ValueError) as exc:
+        except (ReaderError, OSError, KeyError, ValueError, TypeError, AttributeError) as exc:
             problems.append(f'rosbags cannot open it: {exc}')
     return True, problems, custom
 
@@ -504,24 +494,17 @@ def _restored_custom(path: Path, yaml_custom: dict[str, str] | None,
     return {}, 'none'
 
 
-def _scan(path: Path, writer: BagWriter | None = None) -> tuple[_Recovered, bool]:
+def _scan(path: Path, writer: BagWriter | None = None,
+          checks: tuple[FileCheck, ...] | None = None) -> tuple[_Recovered, bool]:
     """Scan every MCAP file of a bag; returns what was recovered and whether all files were complete."""
     rec = _Recovered()
     complete = True
     for i, file in enumerate(_mcap_files(path)):
-        complete &= _scan_file(file, i, rec, writer)
+        complete &= _scan_file(file, i, rec, writer, checks[i] if checks is not None else None)
     return rec, complete
 
 
-def _has_footer(file: Path) -> bool:
-    """Cheap check (record headers only) that an MCAP file was closed."""
-    with file.open('rb') as stream:
-        if stream.read(len(MAGIC)) != MAGIC:
-            return False
-        return _frame(stream, len(MAGIC), file.stat().st_size, top=True).complete
-
-
-def _info_ok(path: Path, files: list[Path], custom: dict[str, str] | None) -> BagInfo:
+def _info_ok(path: Path, files: list[Path], custom: dict[str, str] | None, checks: tuple[FileCheck, ...]) -> BagInfo:
     try:
         with Reader(path) as reader:
             topics: dict[str, TopicInfo] = {}
@@ -534,16 +517,18 @@ def _info_ok(path: Path, files: list[Path], custom: dict[str, str] | None) -> Ba
     except (ReaderError, OSError, KeyError, ValueError) as exc:  # pragma: no cover - checked before
         msg = f'Cannot read bag {path}: {exc}'
         raise BagError(msg) from exc
-    size = sum(x.stat().st_size for x in files)
+    size = sum(x.size for x in checks)
     return BagInfo(path, True, (), tuple(files), topics, start, end, custom or {},
-                   'metadata.yaml', size, 0)
+                   'metadata.yaml', size, 0, checks)
 
 
 def bag_info(path: Path | str) -> BagInfo:
     """Topics, counts, duration and custom_data of a bag, and whether it is damaged.
 
-    A damaged bag (see :func:`repair_bag`) is scanned as the repair would read it, so the
-    counts are what a repair recovers.
+    Every MCAP file is checked (:func:`~arc_servo.bag.integrity.check_file`: chunk and
+    data-section CRCs, the Statistics record against what is read). A damaged bag (see
+    :func:`repair_bag`) is scanned as the repair would read it, so the counts are what a
+    repair recovers, and :attr:`BagInfo.lost` what it cannot.
 
     Args:
         path: Bag folder.
@@ -557,9 +542,10 @@ def bag_info(path: Path | str) -> BagInfo:
     path = Path(path)
     files = _mcap_files(path)
     _, problems, yaml_custom = _closed_metadata(path, files)
-    if not problems and all(_has_footer(x) for x in files):
-        return _info_ok(path, files, yaml_custom)
-    rec, _ = _scan(path)
+    checks = tuple(check_file(x) for x in files)
+    if not problems and not any(x.damaged for x in checks):
+        return _info_ok(path, files, yaml_custom, checks)
+    rec, _ = _scan(path, checks=checks)
     custom, source = _restored_custom(path, yaml_custom, rec)
     topics = {name: TopicInfo(msgtype, rec.counts.get(name, 0)) for name, msgtype, _, _ in rec.channels.values()}
     _, side_topics = _sidecar(path)
@@ -567,7 +553,7 @@ def bag_info(path: Path | str) -> BagInfo:
         topics.setdefault(name, TopicInfo(msgtype, 0))
     all_problems = tuple(problems + rec.problems) or ('incomplete MCAP file',)
     return BagInfo(path, False, all_problems, tuple(files), topics, rec.start_ns, rec.end_ns,
-                   custom, source, rec.file_bytes, rec.lost_bytes)
+                   custom, source, rec.file_bytes, rec.lost_bytes, checks, dict(rec.lost))
 
 
 def _free_name(path: Path) -> Path:
@@ -581,14 +567,15 @@ def _free_name(path: Path) -> Path:
 
 
 def repair_bag(path: Path | str, *, out: Path | str | None = None) -> RepairReport:
-    """Recover a bag whose writer was killed into a valid, closed rosbag2 bag.
+    """Recover a damaged bag (a killed writer, corrupted bytes) into a valid, closed rosbag2 bag.
 
     Every complete message of the MCAP file(s) is kept (see the module docstring), with
-    its topic, type, QoS and log time, and the custom_data is restored from
+    its topic, type, QoS and log time; a chunk that fails its CRC is dropped, and its
+    messages are counted as lost (:attr:`RepairReport.lost_messages`). The custom_data is restored from
     ``metadata.yaml``, the MCAP metadata record or :data:`~arc_servo.bag.SIDECAR_FILE`
     (in that order). The new bag also gets :data:`~arc_servo.bag.STATUS_KEY` =
-    ``'repaired'`` and :data:`REPAIR_KEY` (what was lost). A bag that is not damaged is
-    left unchanged.
+    ``'repaired'`` (``'repaired: <the status it had>'`` when that was still readable) and
+    :data:`REPAIR_KEY` (what was lost). A bag that is not damaged is left unchanged.
 
     Args:
         path: Bag folder.
@@ -627,18 +614,19 @@ def repair_bag(path: Path | str, *, out: Path | str | None = None) -> RepairRepo
         # rosbags names the file after the folder: keep the original file name if there is one
         target = tmp_root / (info.files[0].stem if len(info.files) == 1 else path.name)
     custom = dict(info.custom_data)
-    custom.pop(STATUS_KEY, None)
+    before = custom.pop(STATUS_KEY, None)      # how the run ended, if the bag still said it
     writer = BagWriter(target, {}, custom_data=custom)
     try:
         writer.open()
-        rec, _ = _scan(path, writer)
+        rec, _ = _scan(path, writer, info.checks)
         for name, t in info.topics.items():          # topics known only from the sidecar
             if name not in writer.topics and t.msgtype in get_store().fielddefs:
                 _writer_topic(writer, name, t.msgtype, None, [])
         writer.set_custom_data(REPAIR_KEY, json.dumps({
             'problems': list(info.problems), 'lost_bytes': rec.lost_bytes, 'file_bytes': rec.file_bytes,
-            'metadata_present': present, 'custom_data_from': info.custom_data_from}, sort_keys=True))
-        writer.close(status='repaired')
+            'metadata_present': present, 'custom_data_from': info.custom_data_from,
+            'lost_messages': dict(rec.lost), 'dropped_chunks': rec.dropped}, sort_keys=True))
+        writer.close(status=f'repaired: {before}' if before else 'repaired')
     except BagError:
         shutil.rmtree(tmp_root if tmp_root is not None else target, ignore_errors=True)
         raise
@@ -657,4 +645,5 @@ def repair_bag(path: Path | str, *, out: Path | str | None = None) -> RepairRepo
             raise BagError(msg) from exc
         target = path
     return RepairReport(path, target, True, info.problems, present, info.custom_data_from, dict(rec.counts),
-                        rec.start_ns, rec.end_ns, rec.file_bytes, rec.lost_bytes, tuple(kept))
+                        rec.start_ns, rec.end_ns, rec.file_bytes, rec.lost_bytes, tuple(kept), dict(rec.lost),
+                        rec.dropped)

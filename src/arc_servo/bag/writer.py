@@ -5,12 +5,23 @@ from __future__ import annotations
 import json
 import operator
 import os
+import struct
+import zlib
 from dataclasses import dataclass
+from io import BytesIO
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+from rosbags.rosbag2.storage_mcap import (
+    McapWriter,
+    write_record,
+    write_string,
+    write_uint16,
+    write_uint32,
+    write_uint64,
+)
 
 from ..contract import CLOCK_MSGTYPE, MSGTYPE, TOPIC_CLOCK
 from ..errors import BagError
@@ -25,7 +36,146 @@ if TYPE_CHECKING:
     from numpy.typing import NDArray
     from rosbags.interfaces import Connection, Qos
 
-__all__ = ['BagWriter']
+__all__ = ['BagWriter', 'CrcMcapWriter']
+
+
+# --------------------------------------------------------------------------
+# MCAP storage with CRCs
+
+_FOOTER = struct.Struct('<BQQQI')       # opcode 0x02, length 20, summary_start, summary_offset_start, summary_crc
+_DATA_END = struct.Struct('<BQI')       # opcode 0x0F, length 4, data_section_crc
+_MAGIC_SIZE = 8
+
+
+class CrcMcapWriter(McapWriter):
+    """rosbags' MCAP storage writer, with the CRCs the MCAP specification provides for.
+
+    rosbags writes 0 ("not recorded") into every CRC field. This writer stores
+
+    * ``uncompressed_crc`` of each Chunk: CRC-32 (:func:`zlib.crc32`) of the chunk's
+      uncompressed records, computed once when the chunk is closed (every 1 MiB or at
+      :meth:`BagWriter.flush`), never per message;
+    * ``data_section_crc`` of the DataEnd record: CRC-32 of every byte from the start of
+      the file (leading magic included) up to the DataEnd record, accumulated chunk by
+      chunk as the file is written;
+    * ``summary_crc`` of the Footer: CRC-32 of the summary and summary-offset sections and
+      the footer's fields before it.
+
+    Every chunk of a SIGKILLed writer thus carries its CRC; the DataEnd and Footer CRCs
+    exist only in a file that was closed. The layout is rosbags' own, byte for byte, except
+    for these fields.
+    """
+
+    def __init__(self, path: Path, compression: object) -> None:
+        """Open the file (magic and header written by rosbags) and start the data-section CRC.
+
+        Args:
+            path: Bag directory; the file is ``<path>/<name>.mcap``.
+            compression: rosbags' compression mode.
+        """
+        super().__init__(path, compression)  # type: ignore[arg-type]
+        self._crc = 0
+        self._crc_upto = 0
+        self._crc_catch_up()
+
+    def _crc_catch_up(self) -> None:
+        """Add the bytes written to the file since the last update to the data-section CRC."""
+        pos = self.bio.tell()
+        if pos == self._crc_upto:
+            return
+        self.bio.flush()
+        with self.path.open('rb') as stream:
+            stream.seek(self._crc_upto)
+            self._crc = zlib.crc32(stream.read(pos - self._crc_upto), self._crc)
+        self._crc_upto = pos
+
+    def _crc_write(self, data: bytes | memoryview) -> None:
+        self.bio.write(data)
+        self._crc = zlib.crc32(data, self._crc)
+        self._crc_upto += len(data)
+
+    def close_chunk(self) -> None:
+        """Write the pending chunk with its CRC, its message indexes, and start a new chunk."""
+        self._crc_catch_up()
+        pending = self.chunk
+        raw = pending.bio.getbuffer()
+        compressed = self.compressor(raw)  # type: ignore[arg-type]
+        head = BytesIO()
+        write_uint64(head, pending.message_start_time)
+        write_uint64(head, pending.message_end_time)
+        write_uint64(head, len(raw))
+        write_uint32(head, zlib.crc32(raw))
+        write_string(head, self.compression)
+        write_uint64(head, len(compressed))
+        chunk_start = self.bio.tell()
+        self._crc_write(b'\x06' + (head.tell() + len(compressed)).to_bytes(8, 'little') + head.getvalue())
+        self._crc_write(compressed)
+        chunk_end = self.bio.tell()
+
+        index = BytesIO()
+        offsets: list[tuple[int, int]] = []
+        for cid, msgs in pending.msgs.items():
+            offsets.append((cid, chunk_end + index.tell()))
+            rec = BytesIO()
+            write_uint16(rec, cid)
+            write_uint32(rec, len(msgs) * 16)
+            for ts, offset in msgs:
+                write_uint64(rec, ts)
+                write_uint64(rec, offset)
+            write_record(index, 0x07, rec)   # type: ignore[arg-type]
+        self._crc_write(index.getbuffer())
+
+        rec = BytesIO()
+        write_uint64(rec, pending.message_start_time)
+        write_uint64(rec, pending.message_end_time)
+        write_uint64(rec, chunk_start)
+        write_uint64(rec, chunk_end - chunk_start)
+        write_uint32(rec, len(offsets) * 10)
+        for cid, offset in offsets:
+            write_uint16(rec, cid)
+            write_uint64(rec, offset)
+        write_uint64(rec, self.bio.tell() - chunk_end)
+        write_string(rec, self.compression)
+        write_uint64(rec, len(compressed))
+        write_uint64(rec, pending.bio.tell())
+        self.chunks.append(rec)
+        self.chunk = type(pending)(2**63 - 1, 0, BytesIO(), type(pending.msgs)(list))
+
+    def close(self, version: int, metadata: str) -> None:
+        """Write summary and footer (rosbags), then fill in the DataEnd and Footer CRCs.
+
+        Args:
+            version: rosbag2 version.
+            metadata: Serialized rosbag2 metadata, stored in an MCAP metadata record.
+        """
+        if self.chunk.bio.tell():
+            self.close_chunk()
+        self._crc_catch_up()
+        crc, upto = self._crc, self._crc_upto
+        super().close(version, metadata)
+        with self.path.open('r+b') as stream:
+            size = stream.seek(0, os.SEEK_END)
+            at = size - _MAGIC_SIZE - _FOOTER.size
+            stream.seek(at)
+            op, length, summary_start, _, _ = _FOOTER.unpack(stream.read(_FOOTER.size))
+            data_end = (summary_start or at) - _DATA_END.size
+            stream.seek(data_end)
+            if (op, length) != (0x02, 20) or _DATA_END.unpack(stream.read(_DATA_END.size))[:2] != (0x0F, 4):
+                return                            # not the layout this class knows: leave the CRCs 0
+            stream.seek(upto)
+            crc = zlib.crc32(stream.read(data_end - upto), crc)     # the rosbag2 metadata record
+            stream.seek(data_end + _DATA_END.size - 4)
+            stream.write(crc.to_bytes(4, 'little'))
+            if summary_start:
+                stream.seek(summary_start)
+                summary = stream.read(at + _FOOTER.size - 4 - summary_start)
+                stream.write(zlib.crc32(summary).to_bytes(4, 'little'))
+
+
+class _Writer(Writer):
+    """rosbags' rosbag2 writer with :class:`CrcMcapWriter` as its MCAP storage."""
+
+    STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.MCAP: CrcMcapWriter}
 
 
 # --------------------------------------------------------------------------
@@ -53,7 +203,9 @@ class BagWriter:
     Data safety: rosbags keeps the current MCAP chunk in memory until it
     exceeds 1 MiB; the summary and ``metadata.yaml`` are written only by
     :meth:`close`, the custom_data also at :meth:`open`, to :data:`SIDECAR_FILE`.
-    See :meth:`flush` for what survives a SIGKILL.
+    See :meth:`flush` for what survives a SIGKILL. Every chunk carries its CRC, and the
+    closed file its data-section and summary CRCs (:class:`CrcMcapWriter`), which
+    :func:`~arc_servo.bag.read_bag` and ``arc-servo bag info`` check.
 
     """
 
@@ -142,7 +294,7 @@ class BagWriter:
             msg = f'{self.path} was opened already.'
             raise BagError(msg)
         try:
-            writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+            writer = _Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
             writer.open()
         except (WriterError, OSError) as exc:
             msg = f'Cannot create bag {self.path}: {exc}'

@@ -5,7 +5,7 @@ Subcommands are registered in :data:`SUBCOMMANDS` (name → :class:`Subcommand`)
 one entry in its module's ``COMMANDS`` and its name in the list there, nothing else. Every
 handler returns an exit code, or raises :class:`CommandError` (printed as ``arc-servo COMMAND:
 message``, its code returned); a library error (:class:`~arc_servo.errors.ArcServoError`) is
-printed as one line on stderr and gives 2.
+printed as one line on stderr and gives 2, a damaged bag 1 (:data:`~arc_servo.cli.common.EXIT_DAMAGED`).
 
 Examples::
 
@@ -21,9 +21,9 @@ import argparse
 import sys
 from typing import Sequence
 
-from ..errors import ArcServoError
+from ..errors import ArcServoError, BagDamagedError
 from . import bags, device, graph, introspect, offline, scenarios, study
-from .common import PROG, CommandError, Subcommand
+from .common import EXIT_DAMAGED, PROG, CommandError, Subcommand
 
 __all__ = ['SUBCOMMANDS', 'CommandError', 'Subcommand', 'build_parser', 'main']
 
@@ -54,7 +54,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         argv: Arguments without the program name (default: ``sys.argv[1:]``).
 
     Returns:
-        Exit code: 0 success, 2 usage or library error, or the handler's (a
+        Exit code: 0 success, 2 usage or library error, 1 (``EXIT_DAMAGED``) a damaged bag
+        (:class:`~arc_servo.errors.BagDamagedError`), or the handler's (a
         :class:`CommandError`'s) code.
     """
     parser = build_parser()
@@ -70,6 +71,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CommandError as exc:
         print(f'{PROG} {args.command}: {exc.message}', file=sys.stderr)
         return exc.code
+    except BagDamagedError as exc:     # the data is damaged, not the usage
+        print(f'{PROG} {args.command}: {" ".join(str(exc).split())}', file=sys.stderr)
+        return EXIT_DAMAGED
     except ArcServoError as exc:
         msg = ' '.join(str(exc).split())
         print(f'{PROG}: error: {msg}', file=sys.stderr)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 
@@ -14,10 +15,37 @@ PROG = 'arc-servo'
 BAG_DIR = 'bag'
 """Name of the rosbag2 directory inside ``--out``."""
 METRICS_FILE = 'metrics.json'
+EXIT_DAMAGED = 1
+"""Exit code for a damaged bag (:class:`~arc_servo.errors.BagDamagedError`: a CRC or the Statistics
+record disagrees with the data, a truncated or unclosed file, an unreadable metadata.yaml).
+
+Not 2: the input exists and is a bag, the command was used right; what failed is the data,
+as ``bag info`` has always said with 1. ``arc-servo bag repair`` makes such a bag readable."""
 EXIT_DIVERGED = 3
-"""Exit code of a run whose closed loop diverged (its record up to the blow-up is written)."""
+"""Exit code of a run whose closed loop diverged (:mod:`arc_servo.model.divergence`; its record is written)."""
 EXIT_ENVELOPE_VIOLATED = 4
 """Exit code of ``simulate`` when the run completed but |s| left the controller's Theorem-1 envelope."""
+
+
+def outcome_code(m: Mapping[str, Any], *, envelope: bool = True) -> int:
+    """Exit code of a run that was recorded, from its metrics: the worst outcome wins.
+
+    Precedence: :data:`EXIT_DIVERGED` (3) over :data:`EXIT_ENVELOPE_VIOLATED` (4) over 0; a
+    diverged run has left its envelope too, and divergence is what a script must see first.
+    (2, nothing was run, is decided before any run.)
+
+    Args:
+        m: Output of :func:`~arc_servo.analysis.metrics.compute_metrics`.
+        envelope: Whether a violated envelope counts (``simulate``: yes; ``run``: reported only).
+
+    Returns:
+        3, 4 or 0.
+    """
+    if m.get('diverged'):
+        return EXIT_DIVERGED
+    if envelope and m.get('envelope_violated'):
+        return EXIT_ENVELOPE_VIOLATED
+    return 0
 
 
 @dataclass(frozen=True)
@@ -138,7 +166,18 @@ def apply_overrides(scenario: Any, overrides: Mapping[str, Any]) -> Any:
             sections[sec] = {k: merge(current[sec].get(k), v) for k, v in upd.items()}
         else:
             sections[sec] = upd
-    return scenario.with_overrides(**sections)
+    new = scenario.with_overrides(**sections)
+    from ..control.arc import gain_cap  # noqa: PLC0415 - lazy: keeps numpy off the CLI's start-up
+
+    for name in new.inert_under_gain_cap:
+        sec, key = name.split('.')
+        if isinstance(overrides.get(sec), Mapping) and key in overrides[sec]:
+            print(f'{PROG}: warning: --set {name}={overrides[sec][key]} does not change the command u: the gain cap '
+                  f'k_cap = {gain_cap(new.controller, new.bounds.mb.hi):.4g} binds at every sample, so '
+                  'u_s1 + u_s2 = -k_cap s whatever k_s1 and epsilon are (they change eps_eff and the envelope '
+                  'only; docs/robust_term.md); the stiffness is set by controller.period, gain_margin, '
+                  'loop_delay and bounds (mb)_max', file=sys.stderr)
+    return new
 
 
 
@@ -159,8 +198,7 @@ def summary_lines(m: Mapping[str, Any]) -> list[str]:
 
     w = m['window']
     lines = [f"window {w['rule']}: {m['samples_window']} of {m['samples']} samples"
-             + ('' if m['samples_window'] else ' (empty: the run diverged before it)' if m.get('diverged')
-                else ' (empty: duration <= run.transient)')]
+             + ('' if m['samples_window'] else ' (empty: the record ends before run.transient)')]
     lines.append(f"  max|e| {fmt(m['e_max_abs'])}   rms e {fmt(m['e_rms'])}   "
                  f"max|s| {fmt(m['s_max_abs_window'])}")
     lines.append(f"  max|u| {fmt(m['u_max_abs'])} (window {fmt(m['u_max_abs_window'])})   "
@@ -180,15 +218,33 @@ def summary_lines(m: Mapping[str, Any]) -> list[str]:
 
 
 
-def domain_id(text: str) -> int:
-    """Argparse type of ``--domain-id``: 0–101 (the range Fast DDS supports on Linux)."""
+def int_in_range(text: str, lo: int, hi: int, what: str = '') -> int:
+    """An integer option within lo..hi, for argparse types (a usage error otherwise).
+
+    Args:
+        text: The option's text.
+        lo: Smallest value.
+        hi: Largest value.
+        what: What the range is, for the message (``the SCHED_FIFO priorities``).
+
+    Returns:
+        The integer.
+
+    Raises:
+        argparse.ArgumentTypeError: Not an integer, or outside the range.
+    """
     try:
         v = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f'not an integer: {text!r}') from None
-    if not 0 <= v <= 101:
-        raise argparse.ArgumentTypeError(f'{v} is outside 0-101')
+    if not lo <= v <= hi:
+        raise argparse.ArgumentTypeError(f'{v} is outside {lo}-{hi}' + (f' ({what})' if what else ''))
     return v
+
+
+def domain_id(text: str) -> int:
+    """Argparse type of ``--domain-id``: 0–101 (the range Fast DDS supports on Linux)."""
+    return int_in_range(text, 0, 101)
 
 
 
@@ -234,3 +290,33 @@ def loop_lines(loop: dict[str, Any]) -> list[str]:
     return lines
 
 
+
+
+def record_lines(metrics: dict[str, Any], status: str | None, run: Any) -> list[str]:
+    """Say what a bag's record claims: its run's status, and whether a realtime loop was degraded.
+
+    Sets ``status``, ``degraded`` and ``degraded_reasons`` in ``metrics`` (``arc-servo run`` and
+    ``analyze`` alike).
+
+    Args:
+        metrics: The run's metrics (with ``loop`` for a realtime run).
+        status: The bag's ``arc_servo.status`` (:mod:`arc_servo.runstatus`), None if it has none.
+        run: The scenario's :class:`~arc_servo.scenario.RunSettings` (the ``degraded_*`` thresholds).
+
+    Returns:
+        Warning lines for the summary (empty: a complete record of a loop that held its timing).
+    """
+    from ..analysis.loopstats import degraded_reasons  # noqa: PLC0415 - lazy: numpy only where a bag is read
+    from ..runstatus import COMPLETE, status_kind  # noqa: PLC0415 - lazy: as the import above
+
+    metrics['status'] = status
+    reasons = degraded_reasons(metrics.get('loop', {}), run)
+    metrics['degraded'] = bool(reasons)
+    metrics['degraded_reasons'] = reasons
+    out = []
+    if status_kind(status) != COMPLETE:
+        out.append(f'  WARNING: the record is not complete: {status}')
+    if reasons:
+        out.append(f'  DEGRADED: the loop did not hold its timing ({"; ".join(reasons)}); the result does not '
+                   'stand for the method (docs/benchmarks.md: --rt-priority, --compose)')
+    return out

@@ -17,6 +17,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING, Iterator
 
+from ..bag.metadata import STATUS_KEY
 from ..contract import TOPIC_STATE
 from ..errors import ArcServoError
 from ..shm import clean_shm
@@ -27,10 +28,13 @@ from .common import (
     Subcommand,
     apply_overrides,
     domain_id,
+    int_in_range,
     loop_lines,
     merge,
+    outcome_code,
     parse_node_params,
     parse_set,
+    record_lines,
     summary_lines,
 )
 
@@ -79,6 +83,11 @@ def launcher_errors() -> Iterator[None]:
         raise CommandError(1, str(exc)) from None
     finally:
         clean_shm()
+
+
+def rt_priority(text: str) -> int:
+    """Argparse type of ``--rt-priority``: a SCHED_FIFO priority 1-99, or 0 (the default): normal scheduling."""
+    return int_in_range(text, 0, 99, 'the SCHED_FIFO priorities 1-99, or 0 for normal scheduling')
 
 
 def _add_live(p: argparse.ArgumentParser) -> None:
@@ -139,8 +148,9 @@ def _add_run(p: argparse.ArgumentParser) -> None:
     p.add_argument('--param', dest='node_params', action='append', default=[], metavar='NODE.NAME=VALUE',
                    help='set one node parameter that is not part of the scenario, e.g. '
                         'arc_controller.trigger=timer or trajectory.preview=0.05 (repeatable)')
-    p.add_argument('--rt-priority', type=int, default=0, metavar='N',
-                   help='run plant and controller under SCHED_FIFO priority N (1-99; needs root)')
+    p.add_argument('--rt-priority', type=rt_priority, default=0, metavar='N',
+                   help='run plant and controller under SCHED_FIFO priority N (1-99; needs root; 0, the default: '
+                        'normal scheduling)')
     p.add_argument('--domain-id', type=domain_id, default=None, metavar='N',
                    help='ROS_DOMAIN_ID of the graph (default: a fresh one), e.g. to attach your own nodes')
     p.add_argument('--stall-timeout', type=float, default=None, metavar='S',
@@ -194,26 +204,36 @@ def run_graph(args: argparse.Namespace) -> int:
     lost = data.custom_data.get('arc_servo.recorder_lost')
     metrics['recorder_lost'] = None if lost is None else int(lost)
     metrics['restarts'] = result.restarts
+    if result.diverged and not metrics.get('diverged'):
+        # the plant side stopped where its state could not be computed: after the last sample recorded
+        st = data.topics[TOPIC_STATE]['t']
+        metrics.update(diverged=True, diverged_at=float(st.max()),
+                       diverged_reason=f'{result.diverged} stopped the loop after this sample: its state '
+                                       'could not be computed (exit code 3)')
+    warnings = record_lines(metrics, data.custom_data.get(STATUS_KEY), scenario.run)
     from ..analysis.health_report import diagnostics_lines, diagnostics_summary  # noqa: PLC0415 - lazy: as the other analysis imports
 
     metrics['diagnostics'] = diagnostics_summary(result.bag)
     (result.bag / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + '\n')
     figs = []
     if not args.no_figures:
-        from ..analysis.figures import write_figures  # noqa: PLC0415 - lazy: matplotlib only for figures
+        from ..analysis.figures import plot_series  # noqa: PLC0415 - lazy: matplotlib only for figures
+        from ..analysis.metrics import series_from_bag  # noqa: PLC0415 - lazy: as the import above
 
-        figs = write_figures(data, result.bag)
+        figs = plot_series(series_from_bag(data), result.bag, metrics=metrics)   # the notes of these metrics
     print(f'{scenario.name}: node graph, {args.mode}, {duration:g} s in {result.wall_time:.1f} s wall -> {result.bag}')
     for line in summary_lines(metrics):
         print(line)
     for line in loop_lines(metrics['loop']) + diagnostics_lines(metrics['diagnostics']):
+        print(line)
+    for line in warnings:
         print(line)
     for name, count in result.restarts.items():
         print(f'  WARNING: {name} died and was respawned {count} time(s)')
     if metrics['recorder_lost']:
         print(f'  WARNING: the recorder lost {metrics["recorder_lost"]} messages (sequence gaps)')
     print(f'wrote {result.bag / METRICS_FILE}' + (f', {len(figs)} figures' if figs else ''))
-    return 0
+    return outcome_code(metrics, envelope=False)     # 3 if the loop diverged (arc_servo.model.divergence)
 
 
 

@@ -36,8 +36,8 @@ from .projection import projected_step
 from .robust import RobustTerm, delay_gain_limit
 
 __all__ = [
-    'ARCController', 'ControllerConfig', 'ControlOutput', 'adaptation_interval', 'gain_cap', 'lambda_coefficients',
-    'sliding_variable',
+    'ARCController', 'ControllerConfig', 'ControlOutput', 'adaptation_interval', 'gain_cap', 'inert_under_gain_cap',
+    'lambda_coefficients', 'sliding_variable',
 ]
 
 # attribute -> scenario key of the ControllerConfig fields with a range (arc_servo.limits)
@@ -175,6 +175,29 @@ def gain_cap(config: ControllerConfig, mb_max: float) -> float:
     if config.robust != 'sampled':
         return math.inf
     return config.gain_margin * delay_gain_limit(config.loop_delay) / (config.period * mb_max)
+
+
+def inert_under_gain_cap(config: ControllerConfig, mb_max: float, delta_bar_max: float) -> tuple[str, ...]:
+    """Fields that do not change u because the gain cap of the ``sampled`` term binds at every sample.
+
+    u_s2's gain is k₂ = min(h²/(4ε), k_cap − k_s1) with h ≥ Δ̄_max (the slack sum is ≥ 0), so
+    when Δ̄_max²/(4ε) ≥ k_cap − k_s1 the cap binds always and u_s1 + u_s2 = −k_cap s: neither
+    k_s1 nor ε enters the command (to rounding); they change only ε_eff and the Theorem-1
+    envelope (docs/robust_term.md). The stiffness is then set by k_cap (T, (mb)_max,
+    ``loop_delay``, ``gain_margin``).
+
+    Args:
+        config: Gains.
+        mb_max: (mb)_max of the bounds.
+        delta_bar_max: Δ̄_max of Remark 1 (``ParameterBounds.delta_bar_max``).
+
+    Returns:
+        ``('controller.k_s1', 'controller.epsilon')`` when the cap always binds, else ``()``.
+    """
+    k_cap = gain_cap(config, mb_max)
+    if delta_bar_max * delta_bar_max / (4.0 * config.epsilon) >= k_cap - config.k_s1:
+        return ('controller.k_s1', 'controller.epsilon')
+    return ()
 
 
 class ARCController:

@@ -376,7 +376,25 @@ class VirtualServo:
         h.u = u
 
     def _integrate(self, t: float) -> bool:
-        """Advance the plant to device time t; False if it blew up (stats.diverged set)."""
+        """Advance the plant to device time t; False if it blew up (stats.diverged set).
+
+        The watchdog is a hardware timer: a gap that outlasts it (a stalled process) gets
+        the held input up to the trip and ``safe_u`` after it, and the trip is counted.
+        """
+        t_trip = self.guard.trip_within(self.plant.t, t)
+        if t_trip is not None:
+            if not self._advance(t_trip):
+                return False
+            h = self.held
+            h.u = self.guard.trip()
+            self.plant.apply(h.u)
+            h.watchdog, h.limited = True, False
+            if h.commanded:                   # (not the state before the first command)
+                self.stats.watchdog_trips += 1
+        return self._advance(t)
+
+    def _advance(self, t: float) -> bool:
+        """Advance the plant to t with the held input; False if it blew up (stats.diverged set)."""
         dt = t - self.plant.t
         if dt <= 0:
             return True

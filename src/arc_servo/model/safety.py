@@ -14,13 +14,18 @@ actuator:
 The offline simulator applies the same limit (:meth:`ActuatorGuard.limit`) so that a
 lockstep run of the graph and the simulator still match sample for sample; the watchdog
 only acts in realtime (in simulated time the plant waits for its command).
+
+A drive's watchdog is a hardware timer: it trips ``watchdog`` s after the last valid
+command whether or not the drive's software looks. An emulated drive that could not run for
+a while (a stalled process) integrates the gap the same way: the held command up to the
+trip (:meth:`ActuatorGuard.trip_within`), the safe command from there (:meth:`ActuatorGuard.trip`).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from ..errors import ScenarioError
 from ..limits import value_error
@@ -132,6 +137,40 @@ class ActuatorGuard:
         self.last_valid = t
         self.u = u
         return u
+
+    def trip_within(self, t0: float, t1: float, fed: Sequence[float] = ()) -> float | None:
+        """When the watchdog trips inside the gap (t0, t1) of an emulated drive, if it does.
+
+        Args:
+            t0: Start of the gap (the plant's time).
+            t1: Its end (now).
+            fed: Arrival times of the valid commands that came in the gap, to be latched at
+                t1: each fed the watchdog when it arrived (default: none came).
+
+        Returns:
+            The first instant ``watchdog`` s after a feed (the last valid command, then each
+            arrival) with no feed in between, if it lies strictly inside (t0, t1) and the
+            watchdog has not tripped already; else None.
+        """
+        last = self.last_valid
+        if self.active or last + self.config.watchdog >= t1:   # (every cycle while commands flow: no allocation)
+            return None
+        for arrival in (*sorted(fed), t1):
+            t_trip = last + self.config.watchdog
+            if t_trip < arrival:            # nothing fed it in time
+                return t_trip if t0 < t_trip < t1 else None
+            last = max(last, arrival)
+        return None
+
+    def trip(self) -> float:
+        """Trip the watchdog now (at the instant :meth:`trip_within` gave): count it.
+
+        Returns:
+            ``safe_u``, the command that acts from the trip on.
+        """
+        self.active = True
+        self.trips += 1
+        return self.config.safe_u
 
     def output(self, t: float) -> tuple[float, bool]:
         """What the actuator applies at t.

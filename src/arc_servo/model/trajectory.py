@@ -29,6 +29,9 @@ class Trajectory(Protocol):
     def derivatives(self, t: float, order: int) -> tuple[float, ...]:
         """Return y_d and its first ``order`` derivatives at t."""
 
+    def bounds(self, order: int) -> tuple[float, ...]:
+        """Return bounds on sup_t |y_d⁽ᵏ⁾(t)| for k = 0..order (the reference's size)."""
+
 
 @dataclass(frozen=True)
 class SumOfSines:
@@ -60,6 +63,12 @@ class SumOfSines:
                 g *= w
         return tuple(out)
 
+    def bounds(self, order: int) -> tuple[float, ...]:
+        """|offset| + Σ|A_j| for k = 0, Σ|A_j| |ω_j|ᵏ above (the triangle inequality)."""
+        return tuple((abs(self.offset) if k == 0 else 0.0)
+                     + sum(abs(a) * abs(w) ** k for a, w in zip(self.amplitudes, self.frequencies, strict=False))
+                     for k in range(order + 1))
+
 
 @dataclass(frozen=True)
 class Constant:
@@ -74,6 +83,10 @@ class Constant:
     def derivatives(self, t: float, order: int) -> tuple[float, ...]:
         """Set-point and zero derivatives."""
         return (self.value, *([0.0] * order))
+
+    def bounds(self, order: int) -> tuple[float, ...]:
+        """|value|, then zeros."""
+        return (abs(self.value), *([0.0] * order))
 
 
 @dataclass(frozen=True)
@@ -111,6 +124,20 @@ class SmoothSquare:
             val = sum(ci * tau ** i for i, ci in enumerate(c))
             out.append((a if k == 0 else 0.0) + (b - a) * val / self.ramp ** k)
         return tuple(out)
+
+    def bounds(self, order: int) -> tuple[float, ...]:
+        """max(|low|, |high|), then the largest |derivative| over one transition (τ on a grid of 1001).
+
+        The blend's derivatives are polynomials in τ ∈ [0, 1]; their extremes lie at the ends
+        or inside, and the grid of 1001 points finds them to far better than the factor
+        the divergence bounds put on top (:mod:`arc_servo.model.divergence`).
+        """
+        taus = [i / 1000 for i in range(1001)]
+        peak = [0.0] * (order + 1)
+        for tau in taus:
+            t = tau * self.ramp
+            peak = [max(p, abs(v)) for p, v in zip(peak, self.derivatives(t, order), strict=True)]
+        return (max(abs(self.low), abs(self.high)), *peak[1:])
 
 
 _CLASSES = {'sines': SumOfSines, 'constant': Constant, 'smooth_square': SmoothSquare}

@@ -9,22 +9,27 @@ node graph follows the same order and therefore matches this simulator exactly.
 once on NumPy arrays. Both call :func:`run_loop`, so the control law, the backlash and the
 integrator are the same code in either path.
 
-Divergence. A run whose loop blows up (the literal (18) at T = 1 ms, a bad gain) stops
-instead of raising: a sample counts as diverged by the rule of :mod:`arc_servo.model.divergence`
-(which plant_sim and the virtual drive apply too): computing it raised an arithmetic error
-or a math-domain ``ValueError`` (the float path), or its state or command is non-finite or
-larger than :data:`DIVERGENCE_LIMIT` in magnitude. ``res.extra['diverged_at']`` is the time of
-that first diverged sample (``None`` if there was none) and ``res.extra['diverged_reason']``
-says why. :func:`simulate` *truncates* the recorded arrays: they hold every sample that
-was computed, the first absurd one included when it could be computed (so the blow-up is
-visible), and ``len(res.t) < steps``. :func:`simulate_batch` cannot stop for one plant,
-so it keeps the full length and fills each diverged plant's samples after its first
-diverged sample with NaN; there ``diverged_at`` is an (N,) array, NaN for the plants that
-did not diverge.
+Divergence (:mod:`arc_servo.model.divergence`). A run whose loop blows up (the literal (18)
+at T = 1 ms, a bad gain) stops instead of raising once the next sample cannot be computed
+(an arithmetic error or a math-domain ``ValueError`` on the float path, or a state or
+command that is non-finite or larger than :data:`DIVERGENCE_LIMIT`; plant_sim and the
+virtual drive stop by the same test). Whether and when it *diverged* is the scenario's
+:class:`~arc_servo.model.divergence.DivergenceRule` applied to the record (|e|, |x| beyond
+``run.diverged_*``, u at the actuator limit too long, or that stop), the same rule the
+metrics apply to a bag of the run: ``res.extra['diverged_at']`` is the time of the first
+diverged sample (``None`` if there was none) and ``res.extra['diverged_reason']`` says why.
+:func:`simulate` records on after a bound is crossed and *truncates* the arrays only where it
+stopped: they hold every sample that was computed, the first absurd one included when it
+could be computed (so the blow-up is visible), and then ``len(res.t) < steps``.
+:func:`simulate_batch` cannot stop for one plant, so it keeps the full length and fills each
+diverged plant's samples after its first diverged sample with NaN; there ``diverged_at`` is an
+(N,) array, NaN for the plants that did not diverge.
 """
 
 from __future__ import annotations
 
+import math
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
@@ -34,9 +39,10 @@ import numpy as np
 from ..control.arc import ARCController
 from ..control.factory import Controller, make_controller
 from ..errors import ModelError
+from ..limits import steps_error
 from ..model.backlash import gap_mask, model_error
 from ..model.bounds import midpoint_d_c, theta_true
-from ..model.divergence import DIVERGENCE_ERRORS, DIVERGENCE_LIMIT, is_divergence
+from ..model.divergence import DIVERGENCE_ERRORS, DIVERGENCE_LIMIT, DivergenceRule, is_divergence
 from ..model.ops import ARRAY, SCALAR, Ops
 from ..model.plant import Plant
 from ..model.safety import ActuatorGuard
@@ -96,7 +102,52 @@ class SimResult:
 _SIGNALS = ('u', 'u_applied', 's', 'u_a', 'u_s1', 'u_s2', 'envelope', 'eps_eff', 'w', 'd_b', 'Delta')
 
 
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (``MemAvailable`` of /proc/meminfo), or None if unknown."""
+    try:
+        with open('/proc/meminfo') as f:
+            for line in f:
+                if line.startswith('MemAvailable:'):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf('SC_AVPHYS_PAGES') * os.sysconf('SC_PAGE_SIZE')
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+_USE_PER_RECORD = {(): 8, 'batch': 2}
+"""Memory a run takes per byte of its record: a single run's is written as a bag (every message
+held encoded until the bag closes), then metrics and figures copy it: 1.6 kB per sample of the
+paper run in all, against 224 B of record, so 8; a batch is reduced, not written: 2."""
+
+
+def _check_memory(steps: int, n: int, q: int, shape: tuple[int, ...]) -> None:
+    """Refuse a record that cannot fit before allocating it.
+
+    The record is what :func:`_allocate` makes (the signals, x, ϑ̂, φ, x_true, in_gap, x_d, t);
+    what the run then needs is :data:`_USE_PER_RECORD` times that, and it must fit into the
+    memory available now.
+
+    Raises:
+        ModelError: It would not fit, with the numbers.
+    """
+    per_plant = len(_SIGNALS) + 2 * n + 2 * q + 1
+    record = 8 * steps * (per_plant * math.prod(shape) + n + 2)
+    need = record * _USE_PER_RECORD[() if not shape else 'batch']
+    avail = available_memory()
+    if avail is not None and need > avail:
+        raise ModelError(f'a run of {steps:.4g} samples'
+                         + (f' x {math.prod(shape)} plants' if shape else '')
+                         + f' needs ~{need / 2**30:.3g} GiB (its record and '
+                         + ('what is reduced from it' if shape else 'its bag') + f'), more than the '
+                         f'{avail / 2**30:.3g} GiB available: shorten run.duration'
+                         + (' or draw fewer plants' if shape else ''))
+
+
 def _allocate(steps: int, n: int, q: int, shape: tuple[int, ...], period: float) -> dict[str, np.ndarray]:
+    _check_memory(steps, n, q, shape)
     rec = {k: np.empty((steps, *shape)) for k in _SIGNALS}
     rec['x'] = np.empty((steps, n, *shape))
     rec['theta'] = np.empty((steps, q, *shape))
@@ -146,7 +197,8 @@ def run_loop(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence[flo
              period: float, ops: Ops, shape: tuple[int, ...],
              sense: Callable[[Sequence[float]], Sequence[float]] | None = None,
              progress: Callable[[int, int], None] | None = None,
-             limit: Callable[[Any], Any] | None = None) -> dict[str, Any]:
+             limit: Callable[[Any], Any] | None = None,
+             rule: DivergenceRule | None = None) -> dict[str, Any]:
     """Run ``steps`` control periods of the closed loop and record every signal.
 
     Args:
@@ -166,6 +218,9 @@ def run_loop(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence[flo
         limit: The actuator limit between controller and plant
             (:meth:`~arc_servo.model.safety.ActuatorGuard.limit`); None: none. ``u`` records
             the controller's command, ``u_applied`` what reached the backlash.
+        rule: When a plant of a batch counts as diverged (the scenario's
+            :attr:`~arc_servo.scenario.Scenario.divergence`); None: non-finite or absurd
+            values only. One plant: :func:`simulate` applies the rule to the record.
 
     Returns:
         Arrays of the recorded signals (see :class:`SimResult`), plus ``diverged_at`` and
@@ -174,7 +229,8 @@ def run_loop(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence[flo
     lim = limit if limit is not None else (lambda u: u)
     if ops.name == 'scalar':
         return _loop_scalar(ctrl, plant, ref, steps, period, sense, lim)
-    return _loop_array(ctrl, plant, ref, steps, period, shape, progress, lim)
+    return _loop_array(ctrl, plant, ref, steps, period, shape, progress, lim,
+                       rule or DivergenceRule.limit_only(ctrl.n, period))
 
 
 def _loop_scalar(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence[float]],
@@ -234,9 +290,49 @@ def _loop_scalar(ctrl: Controller, plant: Plant, ref: Callable[[float], Sequence
     return rec
 
 
+BatchObserver = Callable[[int, float, Sequence[Any], Sequence[float], Any, Plant], bool]
+"""``observe(k, t, x, xd, out, plant) -> bool`` of :func:`stream_batch`: sample k seen; False stops the loop."""
+
+
+def _batch_samples(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]], steps: int,
+                   period: float, limit: Callable[[Any], Any], observe: BatchObserver) -> int:
+    """The sample loop of a batch, the one both the recording and the streaming batch run.
+
+    Per sample k: the controller reads x(t_k) and x_d(t_k), its command passes the actuator
+    limit into the backlash, ``observe`` sees the sample, and the plant integrates to t_{k+1}
+    (the order of :func:`_loop_scalar` and of the node graph).
+
+    Args:
+        ctrl: Controller on the array back-end.
+        plant: Plant on the array back-end.
+        ref: Reference as a function of t, returning n + 1 values.
+        steps: Number of samples.
+        period: Control period T.
+        limit: The actuator limit between controller and plant.
+        observe: ``observe(k, t, x, xd, out, plant)`` after the command of sample k reached
+            the backlash, before the plant integrates; False stops the loop.
+
+    Returns:
+        Samples run: ``steps``, or k + 1 where ``observe`` stopped it at sample k.
+    """
+    step, apply, advance = ctrl.step, plant.apply, plant.advance
+    with np.errstate(all='ignore'):       # diverging plants become inf/NaN; the observer finds them
+        for k in range(steps):
+            t = k * period
+            x = plant.x
+            xd = ref(t)
+            out = step(t, x, xd)
+            apply(limit(out.u))
+            if not observe(k, t, x, xd, out, plant):
+                return k + 1
+            advance(period)
+    return steps
+
+
 def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequence[float]],
                 steps: int, period: float, shape: tuple[int, ...],
-                progress: Callable[[int, int], None] | None, limit: Callable[[Any], Any]) -> dict[str, Any]:
+                progress: Callable[[int, int], None] | None, limit: Callable[[Any], Any],
+                rule: DivergenceRule) -> dict[str, Any]:
     """N plants on arrays: same calls per sample; the truth signals are evaluated after the loop.
 
     d_b, Δ and in_gap are elementwise functions of recorded signals (w, u, x, t), so they
@@ -245,23 +341,17 @@ def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequen
     """
     n, q = ctrl.n, len(ctrl.theta)
     rec = _allocate(steps, n, q, shape, period)
-    step, apply, advance = ctrl.step, plant.apply, plant.advance
     record = _recorder(rec, n)
-    done = steps
-    with np.errstate(all='ignore'):       # diverging plants become inf/NaN; found below
-        for k in range(steps):
-            t = k * period
-            x = plant.x
-            xd = ref(t)
-            out = step(t, x, xd)
-            apply(limit(out.u))
-            record(k, x, xd, out, plant)
-            if progress is not None and k % 500 == 499:
-                progress(k + 1, steps)
-            if k % 1024 == 1023 and not np.any(np.abs(out.u) <= DIVERGENCE_LIMIT):
-                done = k + 1                # every plant has diverged: nothing left to run
-                break
-            advance(period)
+
+    def observe(k: int, t: float, x: Sequence[Any], xd: Sequence[float], out: Any, plant: Plant) -> bool:
+        record(k, x, xd, out, plant)
+        if progress is not None and k % 500 == 499:
+            progress(k + 1, steps)
+        # every plant's command non-finite or absurd (diverged by any rule): nothing left to run
+        return not (k % 1024 == 1023 and not np.any(np.abs(out.u) <= DIVERGENCE_LIMIT))
+
+    done = _batch_samples(ctrl, plant, ref, steps, period, limit, observe)
+    with np.errstate(all='ignore'):       # diverging plants became inf/NaN; found below
         if done < steps:
             for key, v in rec.items():
                 if key not in ('t', 'xd', 'in_gap') and v.dtype.kind == 'f':
@@ -273,15 +363,12 @@ def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequen
         tcol = rec['t'].reshape(-1, *([1] * len(shape)))
         rec['Delta'][...] = plant.compiled.disturbance(tcol, *(X[:, i] for i in range(n)))
         rec['in_gap'][...] = gap_mask(w, u, plant.m, plant.B_r, plant.B_l)
-        # divergence, per plant: first sample with a non-finite or absurd state or command
-        bad = ~(np.abs(rec['u']) <= DIVERGENCE_LIMIT)     # the controller's command
-        for i in range(n):
-            bad |= ~(np.abs(X[:, i]) <= DIVERGENCE_LIMIT)
-        any_bad = bad.any(axis=0)
-        first = np.argmax(bad, axis=0)
-        diverged_at = np.where(any_bad, rec['t'][first], np.nan)
+        # divergence, per plant: its first diverged sample by the rule (arc_servo.model.divergence)
+        first, _ = rule.first_index(rec['t'], X[:, 0] - rec['xd'][:, :1], X, rec['u'])
+        any_bad = first < steps
+        diverged_at = np.where(any_bad, rec['t'][np.minimum(first, steps - 1)], np.nan)
         if any_bad.any():
-            after = np.arange(steps)[:, None] > np.where(any_bad, first, steps)[None, :]
+            after = np.arange(steps)[:, None] > first[None, :]
             for key, v in rec.items():
                 if key in ('t', 'xd') or v.dtype.kind != 'f':
                     continue
@@ -292,7 +379,7 @@ def _loop_array(ctrl: ARCController, plant: Plant, ref: Callable[[float], Sequen
                         v[:, i][after] = np.nan
     rec['diverged_at'] = diverged_at
     rec['diverged_reason'] = None if not any_bad.any() else (
-        f'{int(any_bad.sum())} of {any_bad.size} plants: non-finite or |x|, |u| > {DIVERGENCE_LIMIT:g}')
+        f'{int(any_bad.sum())} of {any_bad.size} plants: {rule.describe()}')
     return rec
 
 
@@ -309,11 +396,19 @@ def simulate(scenario: Scenario, duration: float | None = None) -> SimResult:
         duration: Seconds to simulate (default: the scenario's ``run.duration``).
 
     Returns:
-        The recorded run; truncated at a divergence, see ``extra['diverged_at']`` (module
-        docstring).
+        The recorded run; truncated where the next sample could not be computed, and
+        ``extra['diverged_at']`` at the first sample the scenario's
+        :attr:`~arc_servo.scenario.Scenario.divergence` calls diverged (module docstring).
+
+    Raises:
+        ModelError: ``duration`` asks for more than :data:`~arc_servo.limits.MAX_STEPS` RK4
+            steps, or for a record larger than the memory can hold.
     """
     T = scenario.period
     dur = scenario.run.duration if duration is None else duration
+    err = steps_error(dur, T, scenario.substeps)
+    if err is not None:
+        raise ModelError(err)
     steps = int(round(dur / T))
     ctrl = make_controller(scenario, SCALAR)
     plant = Plant.from_params(scenario.spec, scenario.params, period=T, substeps=scenario.substeps)
@@ -323,6 +418,11 @@ def simulate(scenario: Scenario, duration: float | None = None) -> SimResult:
                    limit=ActuatorGuard(scenario.safety).limit)
     wall = time.perf_counter() - t0
     diverged_at, reason = rec.pop('diverged_at'), rec.pop('diverged_reason')
+    # the verdict on the record (what a bag of it shows); the loop's own stop counts where
+    # the sample that blew up could not be computed, and so is not in the record
+    k, why = scenario.divergence.first_diverged(rec['t'], rec['x'][:, 0] - rec['xd'][:, 0], rec['x'], rec['u'])
+    if k is not None:
+        diverged_at, reason = float(rec['t'][k]), why
     x_true = rec.pop('x_true')
     res = SimResult(scenario, wall_time=wall, **rec)
     res.extra['x_true'] = x_true
@@ -382,20 +482,57 @@ def draw_parameters(scenario: Scenario, count: int, rng: np.random.Generator) ->
     return BatchParams(a, b, m, mbr / m, mbl / m)
 
 
-def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | None = None,
-                   progress: Callable[[int, int], None] | None = None) -> SimResult:
-    """Run N plants with the scenario's controller, initial state and reference.
+def plant_stream(seed: int, index: int) -> np.random.Generator:
+    """The random stream of plant ``index`` of a study with ``seed``: its own child of one SeedSequence.
+
+    ``SeedSequence(entropy=seed, spawn_key=(index,))`` is ``SeedSequence(seed).spawn(n)[index]``
+    for every n > index, so plant i is the same whatever the number of plants and however
+    the study is split.
 
     Args:
-        scenario: Controller, structure, reference and initial conditions.
-        params: True parameters of the N plants.
-        duration: Seconds (default: the scenario's).
-
-        progress: Called as ``progress(done, steps)`` every 500 samples (a progress bar).
+        seed: Seed of the study (an integer >= 0).
+        index: Plant index (>= 0).
 
     Returns:
-        Signals with a trailing plant axis of length N; ``extra['diverged_at']`` is (N,),
-        NaN for the plants that did not diverge (module docstring).
+        A generator (PCG64) for that plant alone.
+    """
+    return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(index,)))
+
+
+def draw_plants(scenario: Scenario, seed: int, start: int, stop: int) -> BatchParams:
+    """Plants ``start … stop − 1`` of a study: plant i is ``draw_parameters(scenario, 1, plant_stream(seed, i))``.
+
+    Args:
+        scenario: Supplies the bounds.
+        seed: Seed of the study (>= 0).
+        start: First plant index.
+        stop: One past the last.
+
+    Returns:
+        The parameters of the stop − start plants, in index order.
+
+    Raises:
+        ModelError: A negative seed or an empty range.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ModelError(f'the seed must be an integer >= 0, got {seed!r}')
+    if not 0 <= start < stop:
+        raise ModelError(f'need 0 <= start < stop, got {start}, {stop}')
+    one = [draw_parameters(scenario, 1, plant_stream(int(seed), i)) for i in range(start, stop)]
+    return BatchParams(np.concatenate([d.a for d in one], axis=1),
+                       *(np.concatenate([getattr(d, k) for d in one]) for k in ('b', 'm', 'B_r', 'B_l')))
+
+
+def check_batch(scenario: Scenario, duration: float | None = None) -> None:
+    """Raise unless the batch simulator can run ``scenario`` for ``duration``.
+
+    Args:
+        scenario: The scenario.
+        duration: Seconds per plant (default: the scenario's ``run.duration``).
+
+    Raises:
+        ModelError: A controller other than ARC, a sensor section, or a duration of more
+            than :data:`~arc_servo.limits.MAX_STEPS` RK4 steps per plant (as :func:`simulate`).
     """
     if scenario.controller_type != 'arc':
         raise ModelError(f'the batch simulator runs controller.type arc only, got '
@@ -403,9 +540,18 @@ def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | No
     if not scenario.sensor.ideal:
         raise ModelError('the batch simulator models an exact measurement; remove the sensor section '
                          '(noise and quantization are simulated by simulate() and plant_sim)')
+    err = steps_error(scenario.run.duration if duration is None else duration, scenario.period, scenario.substeps)
+    if err is not None:
+        raise ModelError(err)
+
+
+def _batch_loop_parts(scenario: Scenario, params: BatchParams, duration: float | None
+                      ) -> tuple[ARCController, Plant, Callable[[Any], Any], int]:
+    """Controller, plant, actuator limit and step count of a batch run (checks as :func:`simulate_batch`)."""
+    dur = scenario.run.duration if duration is None else duration
+    check_batch(scenario, dur)
     T = scenario.period
     N = params.size
-    dur = scenario.run.duration if duration is None else duration
     steps = int(round(dur / T))
     p0 = scenario.params
     lo, hi = params.m * (p0.u0 - params.B_r), params.m * (p0.u0 - params.B_l)
@@ -420,12 +566,67 @@ def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | No
     plant = Plant(scenario.spec.compile(ARRAY), tuple(params.a), params.b, params.m, params.B_r,
                   params.B_l, tuple(v * ones for v in p0.x0), p0.w0 * ones, p0.u0 * ones,
                   T / scenario.substeps)
+    return ctrl, plant, ActuatorGuard(scenario.safety, ARRAY).limit, steps
+
+
+def simulate_batch(scenario: Scenario, params: BatchParams, duration: float | None = None,
+                   progress: Callable[[int, int], None] | None = None) -> SimResult:
+    """Run N plants with the scenario's controller, initial state and reference.
+
+    Args:
+        scenario: Controller, structure, reference and initial conditions.
+        params: True parameters of the N plants.
+        duration: Seconds (default: the scenario's).
+
+        progress: Called as ``progress(done, steps)`` every 500 samples (a progress bar).
+
+    Returns:
+        Signals with a trailing plant axis of length N; ``extra['diverged_at']`` is (N,),
+        NaN for the plants that did not diverge (module docstring).
+
+    Raises:
+        ModelError: Not an ARC controller, a sensor section, more than
+            :data:`~arc_servo.limits.MAX_STEPS` RK4 steps, w(0) outside a plant's band, or a
+            record larger than the memory can hold.
+    """
+    ctrl, plant, limit, steps = _batch_loop_parts(scenario, params, duration)
     t0 = time.perf_counter()
-    rec = run_loop(ctrl, plant, _reference(scenario), steps, T, ARRAY, (N,), progress=progress,
-                   limit=ActuatorGuard(scenario.safety, ARRAY).limit)
+    rec = run_loop(ctrl, plant, _reference(scenario), steps, scenario.period, ARRAY, (params.size,),
+                   progress=progress, limit=limit, rule=scenario.divergence)
     wall = time.perf_counter() - t0
     diverged_at, reason = rec.pop('diverged_at'), rec.pop('diverged_reason')
     res = SimResult(scenario, wall_time=wall, **rec)
     res.extra['diverged_at'] = diverged_at
     res.extra['diverged_reason'] = reason
     return res
+
+
+def stream_batch(scenario: Scenario, params: BatchParams, observe: BatchObserver,
+                 duration: float | None = None) -> tuple[int, float]:
+    """Run N plants like :func:`simulate_batch`, handing each sample to ``observe`` instead of recording it.
+
+    The loop is :func:`simulate_batch`'s, the same function (same controller, backlash,
+    actuator limit and RK4 calls in the same order); nothing of size K × N is kept, so memory
+    does not grow with the duration. ``observe(k, t, x, xd, out, plant)`` is called after the
+    command of sample k reached the backlash (``plant.u`` is u_applied, ``plant.w`` the
+    backlash output) and before the plant integrates to sample k + 1; it reduces the sample
+    (per-plant metrics; divergence by the scenario's rule, fed to a
+    ``scenario.divergence.monitor((N,))`` sample by sample, finds what
+    :func:`simulate_batch` finds) and returns False to stop early (every plant has diverged).
+
+    Args:
+        scenario: Controller, structure, reference and initial conditions.
+        params: True parameters of the N plants.
+        observe: The per-sample reduction.
+        duration: Seconds (default: the scenario's).
+
+    Returns:
+        (samples run, wall time of the loop in s).
+
+    Raises:
+        ModelError: As :func:`simulate_batch`.
+    """
+    ctrl, plant, limit, steps = _batch_loop_parts(scenario, params, duration)
+    t0 = time.perf_counter()
+    done = _batch_samples(ctrl, plant, _reference(scenario), steps, scenario.period, limit, observe)
+    return done, time.perf_counter() - t0

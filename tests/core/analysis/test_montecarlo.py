@@ -5,20 +5,37 @@ from __future__ import annotations
 import csv
 import io
 import json
+import re
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 import yaml
 
 from arc_servo.analysis.metrics import metrics_from_result
-from arc_servo.analysis.montecarlo import METRIC_NAMES, MonteCarloResult, case_config, run_montecarlo, select_worst
-from arc_servo.analysis.montecarlo_report import progress_bar
+from arc_servo.analysis.montecarlo import (
+    METRIC_NAMES,
+    MonteCarloResult,
+    case_config,
+    plant_metrics,
+    run_montecarlo,
+    select_worst,
+)
+from arc_servo.analysis.montecarlo_report import StudyProgress
 from arc_servo.cli import main
 from arc_servo.errors import ModelError
 from arc_servo.scenario import Scenario, load_scenario
-from arc_servo.sim.simulate import BatchParams, draw_parameters, simulate
+from arc_servo.sim.simulate import (
+    BatchParams,
+    draw_parameters,
+    draw_plants,
+    plant_stream,
+    simulate,
+    simulate_batch,
+    stream_batch,
+)
 
 N = 8
 DURATION = 2.0
@@ -54,9 +71,21 @@ def test_different_seed_different_draws(scenario: Scenario, result: MonteCarloRe
     for name in ('b', 'm', 'B_r', 'B_l'):
         assert not np.array_equal(getattr(other.params, name), getattr(result.params, name)), name
     assert not np.array_equal(other.params.a, result.params.a)
-    # and they are the draws of draw_parameters with that seed
-    p8 = draw_parameters(scenario, N, np.random.default_rng(8))
-    assert np.array_equal(p8.B_r, other.params.B_r) and np.array_equal(p8.a, other.params.a)
+    # and plant i is draw_parameters on its own stream of that seed
+    p3 = draw_parameters(scenario, 1, plant_stream(8, 3))
+    assert other.params.B_r[3] == p3.B_r[0] and np.array_equal(other.params.a[:, 3], p3.a[:, 0])
+
+
+def test_plant_i_is_the_same_for_any_n(scenario: Scenario) -> None:
+    small, big = draw_plants(scenario, 1, 0, 5), draw_plants(scenario, 1, 0, 200)
+    for name in ('b', 'm', 'B_r', 'B_l'):
+        assert np.array_equal(getattr(small, name), getattr(big, name)[:5]), name
+    assert np.array_equal(small.a, big.a[:, :5])
+    mid = draw_plants(scenario, 1, 3, 5)
+    assert np.array_equal(mid.m, small.m[3:5])
+    # pinned: plant 0 of seed 1 (SeedSequence(entropy=1, spawn_key=(0,)))
+    assert small.b[0] == draw_parameters(scenario, 1, np.random.default_rng(
+        np.random.SeedSequence(1).spawn(1)[0])).b[0]
 
 
 def test_metrics_shapes_and_summary_counts(result: MonteCarloResult) -> None:
@@ -74,7 +103,10 @@ def test_metrics_shapes_and_summary_counts(result: MonteCarloResult) -> None:
     ok = mt.e_max_abs[~mt.diverged]
     assert q['min'] == ok.min() and q['max'] == ok.max()
     assert q['min'] <= q['p5'] <= q['median'] <= q['p95'] <= q['max']
-    assert s['plant_steps_per_s'] == pytest.approx(N * s['steps'] / s['wall_time'])
+    assert 'wall_time' not in s and 'plant_steps_per_s' not in s      # timing is apart: timing()
+    tm = result.timing()
+    assert tm['backend'] == 'serial' and tm['shards'] == 1 and tm['shard_size'] == N
+    assert tm['plant_steps_per_s_per_worker'] == pytest.approx(N * s['steps'] / tm['batch_wall_time'])
     # worst cases: the largest max|e| first
     idx = [w.index for w in result.worst]
     assert idx == list(np.argsort(-mt.e_max_abs, kind='stable')[:3])
@@ -100,9 +132,9 @@ def test_cli_writes_the_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     out = tmp_path / 'mc'
     argv = ['montecarlo', '--n', '6', '--seed', '3', '--duration', '1.5', '--worst', '2',
             '--set', 'run.transient=0.5', '--out', str(out)]
-    assert main(argv) == 0
+    assert main([*argv, '--workers', '1']) == 0
     cap = capsys.readouterr()
-    assert '100% 1.5/1.5 s' in cap.err and '\r[' in cap.err          # the progress bar
+    assert 'progress: 100% 6/6 plants' in cap.err                    # not a terminal: plain lines
     assert 'e_max_abs' in cap.out and 'plant-steps/s' in cap.out     # the summary table
     summary = json.loads((out / 'summary.json').read_text())
     assert summary['n'] == 6 and summary['seed'] == 3 and len(summary['worst']) == 2
@@ -122,18 +154,27 @@ def test_cli_writes_the_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]
                  '--out', str(sim_out)]) == 0
     m = json.loads((sim_out / 'metrics.json').read_text())
     assert abs(m['e_max_abs'] - float(rows[w['index']]['e_max_abs'])) <= 1e-9
+    assert summary['worst_files'] == [f'worst/{w["name"]}.yaml' for w in summary['worst']]
+    timing = json.loads((out / 'timing.json').read_text())
+    assert timing['shards'] == 1 and timing['workers'] == 1
     # a second run into the same DIR needs --force; then it replaces the worst files
     assert main(argv) == 2
     assert 'exists already' in capsys.readouterr().err
-    assert main([*argv[:-2], '--worst', '1', '--force', '--quiet', '--out', str(out)]) == 0
+    assert main([*argv[:-2], '--worst', '1', '--force', '--quiet', '--workers', '1', '--out', str(out)]) == 0
     assert len(list((out / 'worst').glob('*.yaml'))) == 1
 
 
 def test_cli_library_errors_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    # window t >= 2 s empty in a 1 s run; n < 1; a bad override
-    for extra in (['--duration', '1'], ['--n', '0', '--duration', '3'], ['--set', 'controller.k_s1=-1']):
-        assert main(['montecarlo', '--quiet', '--out', str(tmp_path / 'x'), *extra]) == 2
-        assert 'arc-servo: error:' in capsys.readouterr().err
+    # window t >= 2 s empty in a 1 s run; n < 1; a bad override; bad seed, workers, shard size,
+    # scheduler address; nothing to resume; a sensor section
+    for extra in (['--duration', '1'], ['--n', '0', '--duration', '3'], ['--set', 'controller.k_s1=-1'],
+                  ['--seed', '-1', '--duration', '3'], ['--workers', '0', '--duration', '3'],
+                  ['--shard-size', '0', '--duration', '3'], ['--scheduler', 'nohost', '--duration', '3'],
+                  ['--resume', '--duration', '3'], ['--resume', '--force', '--duration', '3'],
+                  ['--set', 'sensor.noise_std=[0.001,0.0]', '--duration', '3']):
+        assert main(['montecarlo', '--quiet', '--out', str(tmp_path / 'x'), *extra]) == 2, extra
+        err = capsys.readouterr().err
+        assert 'error' in err and 'Traceback' not in err and len(err.strip().splitlines()) == 1, (extra, err)
     assert not (tmp_path / 'x').exists()
 
 
@@ -182,8 +223,63 @@ def test_invalid_arguments(scenario: Scenario) -> None:
         run_montecarlo(scenario, 2, 1, duration=TRANSIENT)
 
 
-def test_progress_bar_text() -> None:
+def test_progress_bar_and_lines() -> None:
+    now = [100.0]
     buf = io.StringIO()
-    bar = progress_bar(0.001, buf, width=10)
-    bar(8000, 20000)
-    assert buf.getvalue() == '\r[####......]  40% 8.0/20 s'
+    bar = StudyProgress(buf, tty=True, width=10, clock=lambda: now[0])
+    bar(0, 1000)
+    now[0] = 110.0
+    bar(400, 1000)
+    bar.close()
+    assert buf.getvalue() == ('\r[..........]   0% 0/1000 plants\033[K'
+                              '\r[####......]  40% 400/1000 plants, 40.0 plants/s, 0:00:15 left\033[K\n')
+    buf = io.StringIO()
+    lines = StudyProgress(buf, tty=False, interval=10.0, clock=lambda: now[0])
+    now[0] = 0.0
+    lines(100, 1000)          # resumed: 100 plants from the store, not counted in the rate
+    now[0] = 5.0
+    lines(300, 1000)          # within the interval: no line
+    now[0] = 10.0
+    lines(500, 1000)
+    now[0] = 12.0
+    lines(1000, 1000)         # the last one always
+    assert buf.getvalue().splitlines() == [
+        'progress:  10% 100/1000 plants', 'progress:  50% 500/1000 plants, 40.0 plants/s, 0:00:12 left',
+        'progress: 100% 1000/1000 plants, 75.0 plants/s, 0:00:00 left']
+
+
+@pytest.mark.parametrize('overrides', [
+    {'safety': {'u_limit': 380.0}, 'run': {'transient': 0.5, 'diverged_saturation_time': 0.002}},
+    {'run': {'transient': 0.5, 'diverged_x_max': [21.0, 4.0]}},
+])
+def test_a_plant_diverges_by_the_scenario_rule_as_its_single_run_does(overrides: dict[str, Any]) -> None:
+    """The rule of the scenario (u at its limit too long, |x2| beyond a bound), not only a blow-up:
+    the plants the Monte Carlo calls diverged, at the sample where ``simulate`` of each plant's
+    scenario and the recorded batch do."""
+    sc = load_scenario('paper').with_overrides(**overrides)
+    res = run_montecarlo(sc, 6, seed=5, duration=0.6, worst=6)
+    mt = res.metrics
+    assert 0 < mt.diverged.sum() < 6                       # some, not all: the others run on
+    rec = plant_metrics(simulate_batch(sc, res.params, duration=0.6), 0.5)
+    for name in (*METRIC_NAMES, 'diverged', 'diverged_at'):
+        assert np.array_equal(getattr(mt, name), getattr(rec, name), equal_nan=True), name
+    for j in range(6):
+        cfg, _ = case_config(sc, res.params, j, f'p{j}', 0.6)
+        single = simulate(load_scenario(cfg)).extra['diverged_at']
+        assert (single is None and np.isnan(mt.diverged_at[j])) or single == mt.diverged_at[j], (j, single)
+    assert res.summary()['diverged_reason'] == f'{int(mt.diverged.sum())} of 6 plants: {sc.divergence.describe()}'
+    assert [w.diverged for w in res.worst][:int(mt.diverged.sum())] == [True] * int(mt.diverged.sum())
+
+
+def test_a_duration_beyond_the_step_limit_is_refused(scenario: Scenario, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    msg = 'duration/period x substeps = 1e+09/0.001 x 4 = 4e+12 RK4 steps exceeds 1e+08 (limits.MAX_STEPS)'
+    with pytest.raises(ModelError, match=re.escape(msg)):
+        run_montecarlo(scenario, 2, 1, duration=1e9)
+    with pytest.raises(ModelError, match=re.escape(msg)):
+        stream_batch(scenario, draw_plants(scenario, 1, 0, 2), lambda *a: True, duration=1e9)
+    out = tmp_path / 'mc'
+    assert main(['montecarlo', '--quiet', '--n', '2', '--duration', '1e9', '--out', str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == [f'arc-servo: error: {msg}']
+    assert not out.exists()                                # refused before the store is made

@@ -32,7 +32,7 @@ def paper() -> object:
 
 @pytest.fixture(scope='module')
 def literal() -> object:
-    """(18) literally with the default actuator limit: bounded, saturated, envelope violated."""
+    """(18) literally with the default actuator limit: bounded, but saturated: diverged by the saturation rule."""
     return simulate(load_scenario('paper').with_overrides(controller={'robust': 'remark1'}), duration=2.5)
 
 
@@ -53,21 +53,26 @@ def test_clean_run_has_no_notes(paper: object) -> None:
 
 def test_literal_18_saturated_and_violated(literal: object) -> None:
     m = metrics_from_result(literal)  # type: ignore[arg-type]
-    assert m['diverged'] is False
+    # u beyond the limit from t = 0.481 s on for longer than 1/(2 (mb)_min k_s1) = 0.25 s
+    assert (m['diverged'], m['diverged_at']) == (True, 731 * 1e-3)
+    assert m['diverged_reason'] == ('u beyond safety.u_limit = 1000 for more than run.diverged_saturation_time '
+                                    '= 0.25 s')
+    assert len(literal.t) == 2500                     # type: ignore[attr-defined]  # recorded to the end
     assert m['envelope_violated'] is True and m['envelope_frac_inside'] < 0.5
     assert m['u_limited_fraction'] > 0.9
     assert m['theta_at_bound_fraction'] > 0.5
     assert m['theta_at_bound_fraction'] >= max(m['theta_at_bound_fractions'])
     notes = outcome_notes(m)
-    assert notes[0].startswith('u saturated ') and notes[1].startswith('ENVELOPE VIOLATED')
-    assert f"{100 * m['envelope_frac_inside']:.3g} %" in notes[1]
+    assert notes[0] == f"DIVERGED at t = 0.731 s: {m['diverged_reason']}"
+    assert notes[1].startswith('u saturated ') and notes[2].startswith('ENVELOPE VIOLATED')
+    assert f"{100 * m['envelope_frac_inside']:.3g} %" in notes[2]
 
 
 def test_diverged_run_metrics_and_its_bag(diverged: object, tmp_path: Path) -> None:
     m = metrics_from_result(diverged)  # type: ignore[arg-type]
     assert m['diverged'] is True and m['diverged_at'] == pytest.approx(0.001)
-    assert '1e+12' in m['diverged_reason']
-    assert outcome_notes(m)[0] == 'DIVERGED at t = 0.001 s'
+    assert m['diverged_reason'] == '|u| = 3.16e+20 non-finite or > 1e+12'
+    assert outcome_notes(m)[0] == 'DIVERGED at t = 0.001 s: |u| = 3.16e+20 non-finite or > 1e+12'
     path = write_result_bag(diverged, tmp_path / 'bag')  # type: ignore[arg-type]
     bag = read_bag(path)
     assert DIVERGENCE_KEY in bag.custom_data

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from arc_servo.analysis.figures import FIGURE_NAMES
-from arc_servo.bag import BagWriter, read_bag, read_with_mcap
+from arc_servo.bag import WALL_TIME_KEY, BagWriter, read_bag, read_with_mcap
 from arc_servo.cli import main
 from arc_servo.contract import TOPIC_TRUTH
 
@@ -20,16 +20,21 @@ def sim_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def _without_truth(src: Path, dst: Path) -> None:
-    """A copy of a bag as a hardware run would record it: no /servo/plant/truth."""
+def _copy_bag(src: Path, dst: Path, *, drop_topic: str = '', drop_key: str = '') -> None:
+    """A copy of a bag without one topic and one custom_data entry."""
     data = read_bag(src)
-    topics = {name: ts.fields for name, ts in data.topics.items() if name != TOPIC_TRUTH}
-    with BagWriter(dst, topics, custom_data=data.custom_data) as w:
-        for name, ts in data.topics.items():
-            if name == TOPIC_TRUTH:
-                continue
+    topics = {name: ts.fields for name, ts in data.topics.items() if name != drop_topic}
+    custom = {k: v for k, v in data.custom_data.items() if k != drop_key}
+    with BagWriter(dst, topics, custom_data=custom) as w:
+        for name in topics:
+            ts = data.topics[name]
             for stamp, row in zip(ts.log_time_ns, ts.data, strict=True):
                 w.write(name, int(stamp), row)
+
+
+def _without_truth(src: Path, dst: Path) -> None:
+    """A copy of a bag as a hardware run would record it: no /servo/plant/truth."""
+    _copy_bag(src, dst, drop_topic=TOPIC_TRUTH)
 
 
 def test_analyze_recomputes_reported_metrics(sim_dir: Path, tmp_path: Path) -> None:
@@ -37,7 +42,9 @@ def test_analyze_recomputes_reported_metrics(sim_dir: Path, tmp_path: Path) -> N
     out = tmp_path / 'a'
     assert main(['analyze', str(sim_dir / 'bag'), '--out', str(out)]) == 0
     again = json.loads((out / 'metrics.json').read_text())
-    assert again == reported             # same function, same numbers, from the bag alone
+    # same function, same numbers, from the bag alone; and what the record claims of itself
+    assert {k: v for k, v in again.items() if k not in ('status', 'degraded', 'degraded_reasons')} == reported
+    assert (again['status'], again['degraded'], again['degraded_reasons']) == ('complete', False, [])
     for name in FIGURE_NAMES:
         assert (out / name).is_file(), name
 
@@ -63,3 +70,40 @@ def test_analyze_bag_without_truth_and_comparison(sim_dir: Path, tmp_path: Path,
 def test_analyze_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(['analyze', str(tmp_path / 'missing')]) == 2
     assert 'missing' in capsys.readouterr().err
+
+
+def test_analyze_keeps_the_runs_own_fields(sim_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """analyze merges into the run's metrics.json: the fields only the run knows survive."""
+    bag = tmp_path / 'graph_like'
+    _copy_bag(sim_dir / 'bag', bag, drop_key=WALL_TIME_KEY)     # as a graph bag: the launcher timed the run
+    reported = json.loads((sim_dir / 'metrics.json').read_text())
+    own = {'wall_time': 12.5, 'real_time_factor': 0.24, 'mode': 'realtime', 'recorder_lost': 0,
+           'restarts': {'plant_sim': 1}, 'status': 'complete'}
+    (bag / 'metrics.json').write_text(json.dumps({**reported, 'e_max_abs': 99.0, **own}))
+    for _ in range(2):                                          # and again: nothing changes the second time
+        assert main(['analyze', str(bag), '--no-figures']) == 0
+        out = capsys.readouterr().out
+        assert ("-> merged into (kept the run's own mode, recorder_lost, restarts, wall_time, "
+                f"real_time_factor) {bag / 'metrics.json'}") in out     # (status: the bag's own, read again)
+        m = json.loads((bag / 'metrics.json').read_text())
+        assert {k: m[k] for k in own} == own
+        assert m['e_max_abs'] == reported['e_max_abs']          # recomputed from the bag
+        assert {k: m[k] for k in reported if k not in own} == {k: v for k, v in reported.items() if k not in own}
+    # a bag that records its wall time (offline) replaces the old value; a fresh folder gets a new file
+    (tmp_path / 'sim').mkdir()
+    (tmp_path / 'sim' / 'metrics.json').write_text(json.dumps({'wall_time': 12.5, 'mode': 'offline'}))
+    assert main(['analyze', str(sim_dir / 'bag'), '--out', str(tmp_path / 'sim'), '--no-figures']) == 0
+    assert "-> merged into (kept the run's own mode)" in capsys.readouterr().out
+    m = json.loads((tmp_path / 'sim' / 'metrics.json').read_text())
+    assert m['wall_time'] == reported['wall_time'] and m['mode'] == 'offline'
+
+
+def test_analyze_leaves_a_foreign_metrics_file_alone(sim_dir: Path, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / 'x').mkdir()
+    (tmp_path / 'x' / 'metrics.json').write_text('[1, 2]\n')
+    assert main(['analyze', str(sim_dir / 'bag'), '--out', str(tmp_path / 'x'), '--no-figures']) == 2
+    err = capsys.readouterr().err
+    assert 'Traceback' not in err and len(err.strip().splitlines()) == 1
+    assert 'is a JSON list, not an object; not overwriting it' in err
+    assert (tmp_path / 'x' / 'metrics.json').read_text() == '[1, 2]\n'

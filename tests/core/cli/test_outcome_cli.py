@@ -8,29 +8,32 @@ from pathlib import Path
 import pytest
 
 from arc_servo.cli import main
-from arc_servo.cli.common import EXIT_DIVERGED, EXIT_ENVELOPE_VIOLATED, summary_lines
+from arc_servo.cli.common import EXIT_DIVERGED, summary_lines
 
 
-def test_literal_18_with_the_actuator_limit_exits_4(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """Bounded by the limit, but |s| outside the envelope most of the time: flagged, exit 4, files written."""
+def test_literal_18_with_the_actuator_limit_exits_3(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Bounded by the limit, but at it for longer than the saturation time: diverged (before violated), exit 3."""
     out = tmp_path / 'lit'
     rc = main(['simulate', '--scenario', 'paper', '--robust', 'remark1', '--duration', '2.5', '--out', str(out),
                '--no-figures'])
     cap = capsys.readouterr()
-    assert rc == EXIT_ENVELOPE_VIOLATED == 4
-    assert 'ENVELOPE VIOLATED' in cap.err
+    assert rc == EXIT_DIVERGED == 3
+    assert cap.err == ('arc-servo simulate: the closed loop DIVERGED at t = 0.731 s (u beyond safety.u_limit = 1000 '
+                       'for more than run.diverged_saturation_time = 0.25 s); see docs/deviations.md, row 27\n')
     lines = cap.out.splitlines()
+    assert lines[-4].startswith('  WARNING: DIVERGED at t = 0.731 s: u beyond safety.u_limit')
     assert any(line.startswith('  |s| <= envelope:') and line.endswith('ENVELOPE VIOLATED') for line in lines)
     assert any(line.startswith('  WARNING: u saturated ') for line in lines)
     assert any(line.startswith('  WARNING: ENVELOPE VIOLATED: |s| <= envelope in only ') for line in lines)
     assert any(line.startswith('  theta_hat at a bound of Omega: ') for line in lines)
     m = json.loads((out / 'metrics.json').read_text())
-    assert m['envelope_violated'] is True and m['diverged'] is False and m['u_limited_fraction'] > 0.9
+    assert m['envelope_violated'] is True and m['u_limited_fraction'] > 0.9
+    assert (m['diverged'], m['diverged_at']) == (True, 0.731)
     assert m['theta_at_bound_fraction'] > 0.5
     # analyze of the bag flags the same, and (an inspection tool) exits 0
     assert main(['analyze', str(out / 'bag'), '--out', str(tmp_path / 'a'), '--no-figures']) == 0
     again = capsys.readouterr().out
-    assert 'ENVELOPE VIOLATED' in again and 'u saturated' in again
+    assert 'ENVELOPE VIOLATED' in again and 'u saturated' in again and 'DIVERGED at t = 0.731 s' in again
     m2 = json.loads((tmp_path / 'a' / 'metrics.json').read_text())
     assert {k: m2[k] for k in m} == m
 
@@ -41,8 +44,8 @@ def test_diverged_run_exits_3_and_says_so_everywhere(tmp_path: Path, capsys: pyt
                '--set', 'safety.u_limit=1e15', '--out', str(out)])
     cap = capsys.readouterr()
     assert rc == EXIT_DIVERGED == 3
-    assert '  WARNING: DIVERGED at t = 0.001 s' in cap.out.splitlines()
-    assert '(empty: the run diverged before it)' in cap.out
+    assert '  WARNING: DIVERGED at t = 0.001 s: |u| = 3.16e+20 non-finite or > 1e+12' in cap.out.splitlines()
+    assert '(empty: the record ends before run.transient)' in cap.out
     m = json.loads((out / 'metrics.json').read_text())
     assert m['diverged'] is True and m['diverged_at'] == 0.001
     assert (out / 'fig4_control.png').is_file()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import os
 import signal
 import subprocess
@@ -237,6 +238,29 @@ def test_cycles_by_hand_latch_watchdog_and_stale_commands(tmp_path: Path) -> Non
             assert s4.u_applied == pytest.approx(0.1) and not s4.has(protocol.FLAG_WATCHDOG)
             assert servo.stats.late_commands == 1
             assert servo.plant.t == pytest.approx(0.0225)
+        finally:
+            os.close(fd)
+
+
+def test_a_stalled_drive_trips_its_watchdog_inside_the_gap(tmp_path: Path) -> None:
+    """A 0.5 s gap between cycles: held input up to the watchdog time, safe_u after it, one trip."""
+    link = str(tmp_path / 'tty')
+    with VirtualServo(load_scenario('paper'), DeviceConfig(link=link, watchdog=0.02, safe_u=0.0)) as servo:
+        fd = os.open(link, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        try:
+            servo.cycle(0.0)
+            os.write(fd, protocol.encode_command(SPEC, 0, 0, 0.4))
+            servo.cycle(0.001)                      # latched: the watchdog is fed at 0.001
+            ref = copy.deepcopy(servo.plant)
+            servo.cycle(0.5)
+            ref.advance(0.021 - ref.t)              # the held 0.4 until the trip ...
+            ref.apply(0.0)
+            ref.advance(0.5 - 0.021)                # ... then safe_u
+            assert servo.plant.x == ref.x and servo.plant.t == ref.t
+            assert servo.stats.watchdog_trips == 1 and servo.guard.trips == 2   # (the first: before any command)
+            assert servo.held.watchdog and servo.held.u == 0.0
+            servo.cycle(0.501)                      # still tripped: not counted again
+            assert servo.stats.watchdog_trips == 1
         finally:
             os.close(fd)
 

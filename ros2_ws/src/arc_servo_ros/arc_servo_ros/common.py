@@ -324,10 +324,11 @@ def run_node(factory: Callable[[], Node] | Sequence[Callable[[], Node]], args: l
     factories = [factory] if callable(factory) else list(factory)
     ros_env_defaults(os.environ)        # also for a node started by hand, without env.sh
     rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-    stop = {'flag': False}
+    stop: dict[str, Any] = {'flag': False}
 
     def _handler(signum: int, frame: Any) -> None:
         stop['flag'] = True
+        stop.setdefault('signum', signum)       # the first: what stopped the node
 
     def _code() -> int:
         return next((c for c in (getattr(n, 'exit_code', 0) for n in nodes) if c), 0)
@@ -364,6 +365,8 @@ def run_node(factory: Callable[[], Node] | Sequence[Callable[[], Node]], args: l
         raise
     finally:
         for node in nodes:
+            if hasattr(node, 'stop_signal'):      # a node that reports what stopped it (the recorder)
+                node.stop_signal = stop.get('signum')
             close = getattr(node, 'close', None)
             if close is not None:
                 close()

@@ -30,12 +30,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
+from arc_servo.runstatus import DIVERGED, write_reason
 from arc_servo.scenario import Scenario
-from arc_servo.shm import CKPT_PREFIX
+from arc_servo.shm import CKPT_PREFIX, WORK_PREFIX
 
 from .monitor import expected_endpoints, start_monitor
-from .params_file import COMPOSED_PROCESS, PLANTS, node_parameters, plant_node, write_params_file
-from .supervisor import Proc, fresh_domain_id, graph_env, rt_levels, say, shut_down, start_node, watch
+from .params import RATE_RANGE
+from .params_file import COMPOSED_PROCESS, LIVE_VIEW, PLANTS, node_parameters, plant_node, write_params_file
+from .supervisor import Proc, RunLogs, fresh_domain_id, graph_env, rt_levels, say, shut_down, start_node, watch
 
 if TYPE_CHECKING:
     from .ros2_control_io import Ros2ControlSetup
@@ -55,6 +57,10 @@ class UsageError(LaunchError):
     """The arguments cannot make a run (nothing was started); the message says which."""
 
 
+class _Diverged(Exception):
+    """The plant side stopped the loop because it blew up (exit code 3): the run ends, its bag stands."""
+
+
 @dataclass
 class RunResult:
     """What a launch produced."""
@@ -64,6 +70,8 @@ class RunResult:
     wall_time: float = 0.0
     domain: int = 0
     restarts: dict[str, int] = field(default_factory=dict)
+    diverged: str = ''
+    """The plant-side node that stopped the loop because it diverged (exit code 3), or ''."""
 
 
 def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 'sim',
@@ -104,15 +112,16 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         compose: Run plant_sim, arc_controller and trajectory as nodes of one process on one
             executor (:mod:`arc_servo_ros.compose`, as a component container would), the
             recorder in its own.
-        live: ``[HOST:]PORT`` of a Foxglove live view (:mod:`arc_servo_ros.live`, a process
-            of its own, at normal scheduling; ``''``: its default address), or None.
+        live: ``[HOST:]PORT`` of a Foxglove live view (:mod:`arc_servo_ros.live`, hosted by
+            the recorder; ``''``: its default address), or None.
         live_rate: Its messages per second and channel (0: every sample; default its own).
         ros2_control: Joint and topics of ``plant='ros2_control'`` (ros2_control_bridge,
             realtime only); ``simulated``: plant_sim plays the robot, else the robot must be
             on ``domain``.
 
     Returns:
-        Where the bag is, with exit codes.
+        Where the bag is, with exit codes; ``diverged`` names the plant-side node if it
+        stopped the loop because it blew up (exit code 3: the run ends, the bag stands).
 
     Raises:
         UsageError: The arguments cannot make a run (before anything starts).
@@ -170,14 +179,21 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         params[name].setdefault('autostart', False)
     managed = [name for name in (pnode, 'arc_controller') if params[name]['autostart'] is False]
     bag.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix='arc_servo_run_'))
+    work = Path(tempfile.mkdtemp(prefix=f'{WORK_PREFIX}{os.getpid()}_'))
+    logs = RunLogs(bag)             # in the bag folder as soon as the recorder has made it
     params_file = work / 'params.yaml'
+    # why the run ends early, for the bag's status (arc_servo.runstatus); the recorder reads it as it closes
+    reason_file = work / 'stop_reason'
+    params['recorder']['stop_reason_file'] = str(reason_file)
     # A respawned controller resumes from its predecessor's checkpoint (this run's only),
     # kept in memory (tmpfs): on a disk, the rename that makes each write atomic can block
     # the controller for 100+ ms in ext4's writeback (seen here as watchdog trips).
     shm = Path('/dev/shm')
     ckpt = Path(tempfile.mkdtemp(prefix=f'{CKPT_PREFIX}{os.getpid()}_', dir=shm if shm.is_dir() else None))
     params['arc_controller'].setdefault('resume_file', str(ckpt / 'arc_controller_estimates.json'))
+    if view is not None:
+        # the recorder hosts the view (arc_servo_ros.live): one more reader on the 1 kHz topics costs the loop
+        params['recorder'].update({f'live.{k}': v for k, v in params.pop(LIVE_VIEW).items()})
     write_params_file(params, params_file)
     modules = {pnode: PLANTS[plant], 'arc_controller': 'arc_servo_ros.arc_controller',
                'trajectory': 'arc_servo_ros.trajectory', 'recorder': 'arc_servo_ros.recorder'}
@@ -187,16 +203,11 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         modules = {COMPOSED_PROCESS: 'arc_servo_ros.compose', 'recorder': 'arc_servo_ros.recorder'}
         names = (COMPOSED_PROCESS, 'recorder')
     endpoints = expected_endpoints(mode, plant, ros2_control)
-    if view is not None:        # stopped with the loop nodes, before the recorder
-        from .live import LIVE_NODE, watched  # noqa: PLC0415 - foxglove only for a live view
-
-        modules[LIVE_NODE] = 'arc_servo_ros.live'
-        names = (*names[:-1], LIVE_NODE, names[-1])
-        endpoints = watched(endpoints)
     procs: dict[str, Proc] = {}
     result = RunResult(bag, domain=domain)
     mon = None
     failed = ''
+    ending: list[str] = []          # why the run ended early (the first reason counts)
     try:
         levels = rt_levels(rt_priority, pnode)
         if compose and pnode in levels:
@@ -208,7 +219,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
             # a respawned managed node activates itself: the monitor brought up its predecessor
             extra = ['-p', 'autostart:=true'] if respawned and name in managed else []
             try:
-                procs[name] = start_node(name, modules[name], params_file=params_file, env=env, work=work,
+                procs[name] = start_node(name, modules[name], params_file=params_file, env=env, work=logs.path,
                                          level=levels.get(name), ros_args=extra)
             except subprocess.SubprocessError as exc:
                 raise LaunchError(f'cannot start {name} under SCHED_FIFO priority {levels.get(name)} '
@@ -223,6 +234,11 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
                               f'(restart {result.restarts[p.name]})')
                 start(p.name, respawned=True)
                 return
+            if rc == 3 and p.name in (pnode, COMPOSED_PROCESS):
+                ending.append(f'{DIVERGED}: {p.name} stopped the loop (exit code 3)')
+                result.diverged = p.name
+                raise _Diverged
+            ending.append(f'{p.name} died (exit code {rc}) before the run ended')
             raise LaunchError(f'node {p.name} died (exit code {rc}) before the run ended:\n'
                               f'{p.tail()}')
 
@@ -230,22 +246,38 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
             start(name)
         mon = start_monitor(env, mode=mode, duration=duration, timeout=timeout, progress=progress,
                             endpoints=endpoints, stall=stall_timeout, managed=managed)
-        watch(mon, procs, exited)
+        watch(mon, procs, exited, each=lambda: logs.adopt(procs))
         out = mon.stdout.read().decode() if mon.stdout else ''
         if mon.returncode != 0:       # reported with the nodes' logs once they are stopped
             failed = out.strip() or f'monitor exited with code {mon.returncode}'
+            ending.append(failed.splitlines()[-1])
         else:
             result.wall_time = float(json.loads(out.strip().splitlines()[-1])['wall_time'])
+    except _Diverged:
+        say(progress, f'\n[run] {result.diverged} stopped the loop: it diverged (exit code 3)')
+    except KeyboardInterrupt:
+        ending.append('stopped by SIGINT (Ctrl-C) to the launcher')
+        raise
+    except BaseException as exc:
+        ending.append(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        raise
     finally:
+        if ending:
+            try:
+                write_reason(reason_file, ending[0])
+            except OSError:
+                pass                  # the recorder then says what it saw itself
         # Loop nodes first, then the recorder, so it can drain what they sent last and
         # close the bag.
+        logs.adopt(procs)
         stopped = shut_down(procs, names, monitor=mon, waits={'recorder': 15.0}, bag=bag, remove=(work, ckpt))
+        logs.close(procs)
         result.exit_codes = stopped.exit_codes
         tails = stopped.tails
     if failed:
         detail = '\n'.join(f'--- {k}:\n{tails[k]}' for k in tails)
         raise LaunchError(f'{failed}\nlast log lines of the nodes:\n{detail}')
-    bad = {k: v for k, v in result.exit_codes.items() if v != 0}
+    bad = {k: v for k, v in result.exit_codes.items() if v != 0 and not (k == result.diverged and v == 3)}
     if bad:
         detail = '\n'.join(f'--- {k} (exit {v}):\n{tails[k]}' for k, v in bad.items())
         raise LaunchError(f'node(s) {", ".join(bad)} exited abnormally:\n{detail}')
@@ -278,7 +310,7 @@ def live_view(address: str | None, rate: float | None) -> dict[str, Any] | None:
         live.check_address(host, port)
     except ValueError as exc:
         raise UsageError(f'--live {address}: {exc}') from None
-    lo, hi = live.RATE_RANGE
+    lo, hi = RATE_RANGE
     if rate is not None and not lo <= rate <= hi:           # NaN too
         raise UsageError(f'--live-rate must be in {lo:g}-{hi:g} Hz (0: every sample), got {rate:g}')
     return {'host': host, 'port': port, **({'rate': float(rate)} if rate is not None else {})}

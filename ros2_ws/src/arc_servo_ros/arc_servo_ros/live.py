@@ -1,15 +1,23 @@
-"""live: the loop's signals on a Foxglove WebSocket server (``arc-servo run --live``).
+"""live: the loop's signals on a Foxglove WebSocket server (``arc-servo run --live``, ``replay --live``).
 
-A viewer beside the loop, not a part of it: a process of its own at normal scheduling
-(never under ``--rt-priority``), best-effort readers of the 1 kHz topics (their writers
-wait for no acknowledgement from it; state, command, diagnostics and truth keep only their
-newest sample here; only the reference reader is reliable), and no executor: like the
-recorder, it takes its messages raw in a poll loop at the output rate, one wake-up per
-output period instead of one callback per message. Each poll publishes, per channel, the
-newest sample that came (``rate`` > 0) or every sample (``rate`` 0). Fields are read by
-name from each message's layout label, so a layout with more fields (``eps_eff`` after
-``envelope``) or fewer works; a field a message lacks is left out of its channel (or null).
-Nothing is encoded for a channel nobody has subscribed to.
+A viewer beside the loop, not a part of it. :class:`LiveFeed` is the view without ROS: the
+Foxglove channels and server, fed once per output period with the samples that came; each
+feed publishes, per channel, the newest sample (``rate`` > 0) or every sample (``rate`` 0).
+Fields are read by name from each message's layout label, so a layout with more fields
+(``eps_eff`` after ``envelope``) or fewer works; a field a message lacks is left out of its
+channel (or null). Nothing is decoded or encoded for a channel nobody has subscribed to.
+
+Who feeds it:
+
+* ``arc-servo run --live``: the **recorder** (parameters ``live.*``), which takes every
+  message of the loop anyway. One more reader on the six 1 kHz topics would make every
+  publish of the loop dearer: measured on the 2-core VM (2026-12-15), a live view with readers
+  of its own cost the graph 0.16 core (0.10 in its own process), and on time fell 0.969 →
+  0.958. The Foxglove SDK is built for this, one context logging to a file and a live
+  server (docs/benchmarks.md, "Live view").
+* ``arc-servo replay --live``: :class:`LiveView`, a node of its own with best-effort readers
+  (the replay has no recorder), taking its messages raw in a poll loop at the output rate,
+  without an executor.
 
 Channels (JSON encoding, one object per sample; ``t`` is the source sample's experiment
 time, the log time its receive time here, as the recorder stamps a bag; non-finite values
@@ -42,7 +50,7 @@ import math
 import socket
 from collections import deque
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import foxglove
 import numpy as np
@@ -57,20 +65,13 @@ from arc_servo.contract import command_fields, desired_fields, diagnostics_field
 from arc_servo.errors import BagError, ContractError
 
 from .arc_controller import ReferenceBuffer
-from .common import QOS_LATEST, Param, ParameterError, declare, run_node
+from .common import QOS_LATEST, ParameterError, declare, run_node
 from .hotpath import Deadlines
-from .params import PAPER, limits
+from .params import DEFAULT_HOST, DEFAULT_PORT, PAPER, live_params
+from .params_file import LIVE_VIEW
 
-LIVE_NODE = 'live'
-"""Node name (and log name) of the live view."""
-DEFAULT_HOST = '127.0.0.1'
-"""Where the server listens unless told: loopback, nobody else on the network sees it."""
-DEFAULT_PORT = 8765
-"""Foxglove's usual WebSocket port."""
-DEFAULT_RATE = 50.0
-"""Messages per second and channel: what a screen shows; the loop runs at 1 kHz."""
-RATE_RANGE = (0.0, 1000.0)
-"""Allowed ``rate`` (Hz); 0 sends every sample."""
+LIVE_NODE = LIVE_VIEW
+"""Node name (and log name) of the live view of a replay."""
 FULL_RATE_POLL = 0.02
 """Seconds between polls at ``rate`` 0 (every sample that came meanwhile is sent)."""
 REFERENCE_WAIT = 0.1
@@ -168,28 +169,63 @@ def watched(endpoints: dict[str, tuple[int, int]]) -> dict[str, tuple[int, int]]
     return {t: (pubs, subs + (t in WATCHED)) for t, (pubs, subs) in endpoints.items()}
 
 
-class FieldReader:
+class FieldDecoder:
+    """Reads the fields of serialized Float64MultiArray messages by name.
+
+    A message of the layout seen last is unpacked with that layout's codec (the canonical
+    bytes of the project's writers); anything else is decoded in full, and its layout
+    becomes the one expected next.
+
+    Attributes:
+        invalid: Messages that did not decode (skipped).
+    """
+
+    def __init__(self) -> None:
+        self._codec: MultiArrayCodec | None = None
+        self.invalid = 0
+
+    def fields(self, raw: bytes) -> dict[str, float] | None:
+        """The fields of one serialized message by name, or None (counted in ``invalid``)."""
+        codec = self._codec
+        if codec is not None and len(raw) == codec.size and raw.startswith(codec.prefix):
+            return dict(zip(codec.labels, codec.packer.unpack_from(raw, len(codec.prefix)), strict=True))
+        try:
+            labels, data = decode_multiarray(raw)
+            if not labels or len(labels) != len(data):
+                raise ContractError(f'{len(labels)} labels for {len(data)} values')
+            self._codec = get_codec(labels)
+        except (BagError, ContractError):
+            self.invalid += 1
+            return None
+        return dict(zip(labels, data.tolist(), strict=True))
+
+    def decode(self, raws: Sequence[tuple[bytes, int]]) -> list[tuple[dict[str, float], int]]:
+        """(fields, receive time) of each (message, receive time) that decodes, in order."""
+        out = []
+        for raw, rx in raws:
+            fields = self.fields(raw)
+            if fields is not None:
+                out.append((fields, rx))
+        return out
+
+
+class FieldReader(FieldDecoder):
     """Takes one topic's serialized Float64MultiArray messages and reads their fields by name.
 
-    The subscription's callback is never called (no executor spins it). A message of the
-    layout seen last is unpacked with that layout's codec (the canonical bytes of the
-    project's writers); anything else is decoded in full, and its layout becomes the one
-    expected next.
+    The subscription's callback is never called (no executor spins it).
 
     Args:
         subscription: An rclpy subscription (``raw=True``) of ``Float64MultiArray``.
 
     Attributes:
         taken: Messages taken.
-        invalid: Messages that did not decode (skipped).
     """
 
     def __init__(self, subscription: Any) -> None:
+        super().__init__()
         self._handle = subscription.handle
         self._type = subscription.msg_type
-        self._codec: MultiArrayCodec | None = None
         self.taken = 0
-        self.invalid = 0
 
     def take(self, newest_only: bool = False) -> list[tuple[dict[str, float], int]]:
         """Drain the queue.
@@ -207,84 +243,71 @@ class FieldReader:
         self.taken += len(raws)
         if newest_only:
             raws = raws[-1:]
-        out = []
-        for raw, info in raws:
-            fields = self.fields(raw)
-            if fields is not None:
-                out.append((fields, info['received_timestamp']))
-        return out
-
-    def fields(self, raw: bytes) -> dict[str, float] | None:
-        """The fields of one serialized message by name, or None (counted in ``invalid``)."""
-        codec = self._codec
-        if codec is not None and len(raw) == codec.size and raw.startswith(codec.prefix):
-            return dict(zip(codec.labels, codec.packer.unpack_from(raw, len(codec.prefix)), strict=True))
-        try:
-            labels, data = decode_multiarray(raw)
-            if not labels or len(labels) != len(data):
-                raise ContractError(f'{len(labels)} labels for {len(data)} values')
-            self._codec = get_codec(labels)
-        except (BagError, ContractError):
-            self.invalid += 1
-            return None
-        return dict(zip(labels, data.tolist(), strict=True))
+        return self.decode([(raw, info['received_timestamp']) for raw, info in raws])
 
 
 def _finite(v: float | None) -> float | None:
     return v if v is not None and math.isfinite(v) else None
 
 
-class LiveView(Node):
-    """The live view node (see the module docstring).
+NEWEST = (contract.TOPIC_STATE, contract.TOPIC_COMMAND, contract.TOPIC_DIAGNOSTICS, contract.TOPIC_TRUTH)
+"""Topics of which a decimated view needs only the newest sample of each poll (the reference
+and the plant's timing are used whole: y_d is looked up, the timing summarised)."""
+CHANNEL_SOURCES: dict[str, tuple[str, ...]] = {
+    TOPIC_LIVE_TRACKING: (contract.TOPIC_STATE, contract.TOPIC_DESIRED),
+    TOPIC_LIVE_COMMAND: (contract.TOPIC_COMMAND,), TOPIC_LIVE_CONTROLLER: (contract.TOPIC_DIAGNOSTICS,),
+    TOPIC_LIVE_TRUTH: (contract.TOPIC_TRUTH,), TOPIC_LIVE_TIMING: (contract.TOPIC_PLANT_TIMING,)}
+"""The loop topics each live channel is made of."""
 
-    Keyword arguments go to rclpy's Node; a ParameterError at construction means
-    a parameter out of range, or the server cannot listen on host:port.
+
+class LiveFeed:
+    """The live channels and their Foxglove WebSocket server, fed with the loop's samples (no ROS).
+
+    Whoever holds the loop's messages feeds it once per output period (:meth:`feed`): the
+    recorder of ``arc-servo run --live``, which takes every message anyway, so the view adds no
+    reader to the 1 kHz topics; or the :class:`LiveView` node of ``arc-servo replay --live``.
+
+    Args:
+        host: Address the server listens on.
+        port: Its TCP port (0: any free one).
+        rate: Messages per second and channel (0: every sample).
+        period: The loop period T (s), to count missed cycles.
+        estimates: Parameter estimates in the controller channel's schema (p + 2).
+
+    Raises:
+        RuntimeError: The server cannot listen on host:port.
     """
 
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__(LIVE_NODE, **kwargs)
-        values = declare(self, [
-            Param('host', DEFAULT_HOST, 'address the Foxglove WebSocket server listens on (loopback: '
-                  'this machine only)'),
-            Param('port', DEFAULT_PORT, 'its TCP port', 1, 65535),
-            Param('rate', DEFAULT_RATE, 'messages per second and channel (0: every sample)', *RATE_RANGE),
-            Param('period', PAPER['controller']['period'], 'the loop period T (s), to count missed cycles',
-                  *limits('controller.period')),
-            Param('estimates', len(PAPER['plant']['regressors']) + 2,
-                  'parameter estimates theta1 ... in the channel schema (p + 2)', 0, 1000),
-        ])
-        self.rate = values['rate']
-        self.every = self.rate == 0
-        self.period = values['period']
-        self.tol = 1e-6 * self.period          # two reference times this close are one sample (as the controller)
+    def __init__(self, host: str, port: int, rate: float, period: float, estimates: int) -> None:
+        self.rate = rate
+        self.every = rate == 0
+        self.poll_period = FULL_RATE_POLL if self.every else 1.0 / rate
+        self.period = period
+        self.tol = 1e-6 * period           # two reference times this close are one sample (as the controller)
         self.refs: ReferenceBuffer | None = None
         self.pending: deque[tuple[dict[str, float], int]] = deque()     # states waiting for their reference
         self.missed = 0
-        newest = QOS_LIVE_QUEUE if self.every else QOS_LATEST
-        qos = {contract.TOPIC_DESIRED: QOS_LIVE_REFERENCE, contract.TOPIC_PLANT_TIMING: QOS_LIVE_QUEUE}
-        self.readers = {topic: FieldReader(self.create_subscription(Float64MultiArray, topic, self._unused,
-                                                                    qos.get(topic, newest), raw=True))
-                        for topic in WATCHED}
         self.fox = foxglove.Context()
         self.channels = {topic: foxglove.Channel(topic, context=self.fox, schema={
             'title': f'arc_servo.live.{topic.rsplit("/", 1)[1]}', 'type': 'object',
             'properties': {f: {'type': ['number', 'null']} for f in fields}})
-            for topic, fields in channel_fields(values['estimates']).items()}
+            for topic, fields in channel_fields(estimates).items()}
         self.sent = dict.fromkeys(self.channels, 0)
-        try:
-            self.server = foxglove.start_server(name='arc-servo', host=values['host'], port=values['port'],
-                                                context=self.fox)
-        except RuntimeError as exc:
-            raise ParameterError(f"parameters 'host', 'port': cannot listen on "
-                                 f"{values['host']}:{values['port']} ({exc})") from None
+        self.server = foxglove.start_server(name='arc-servo', host=host, port=port, context=self.fox)
         self.closed = False
-        self.get_logger().info(f'Foxglove WebSocket server on ws://{values["host"]}:{self.server.port}, '
-                               f'{"every sample" if self.every else f"{self.rate:g} Hz"} on '
-                               f'{", ".join(self.channels)}')
 
-    @staticmethod
-    def _unused(raw: bytes) -> None:
-        """Subscription callback; never called: the poll loop takes the messages."""
+    def describe(self, host: str) -> str:
+        """``Foxglove WebSocket server on ws://HOST:PORT, 50 Hz on /live/...`` for the log."""
+        return (f'Foxglove WebSocket server on ws://{host}:{self.server.port}, '
+                f'{"every sample" if self.every else f"{self.rate:g} Hz"} on {", ".join(self.channels)}')
+
+    def wanted(self) -> set[str]:
+        """The loop topics some subscribed channel needs now (nobody watches: nothing to decode)."""
+        return {src for topic, ch in self.channels.items() if ch.has_sinks() for src in CHANNEL_SOURCES[topic]}
+
+    def newest_only(self, topic: str) -> bool:
+        """Whether a poll needs only the newest sample of ``topic``."""
+        return not self.every and topic in NEWEST
 
     def _send(self, topic: str, log_time: int, payload: dict[str, float | None]) -> None:
         channel = self.channels[topic]
@@ -292,11 +315,17 @@ class LiveView(Node):
             channel.log(json.dumps({k: _finite(v) for k, v in payload.items()}).encode(), log_time=log_time)
             self.sent[topic] += 1
 
-    def poll(self) -> None:
-        """Take what came since the last poll and publish it on the channels."""
-        for fields, _ in self.readers[contract.TOPIC_DESIRED].take():
+    def feed(self, samples: Mapping[str, Sequence[tuple[dict[str, float], int]]]) -> None:
+        """Publish what came since the last feed on the channels.
+
+        Args:
+            samples: Loop topic -> (fields by name, receive time in ns) of its messages since
+                the last feed, oldest first (of a :meth:`newest_only` topic the newest
+                suffices); a topic may be missing.
+        """
+        for fields, _ in samples.get(contract.TOPIC_DESIRED, ()):
             self._add_reference(fields)
-        states = [s for s in self.readers[contract.TOPIC_STATE].take(newest_only=not self.every) if 't' in s[0]]
+        states = [s for s in samples.get(contract.TOPIC_STATE, ()) if 't' in s[0]]
         if self.every:
             self.pending.extend(states)
         elif states:    # the oldest state still waiting for its reference, and the newest
@@ -309,11 +338,12 @@ class LiveView(Node):
             self._send(*self._tracking(fields, rx))
         for topic, publish in ((contract.TOPIC_COMMAND, self._command), (contract.TOPIC_DIAGNOSTICS, self._controller),
                                (contract.TOPIC_TRUTH, self._truth)):
-            for fields, rx in self.readers[topic].take(newest_only=not self.every):
+            got = samples.get(topic, ())
+            for fields, rx in got if self.every else got[-1:]:
                 if 't' in fields:
                     self._send(*publish(fields, rx))
-        samples = self.readers[contract.TOPIC_PLANT_TIMING].take()
-        for window in ([[s] for s in samples] if self.every else [samples] if samples else []):
+        timing = samples.get(contract.TOPIC_PLANT_TIMING, ())
+        for window in ([[s] for s in timing] if self.every else [timing] if timing else []):
             self._send(TOPIC_LIVE_TIMING, window[-1][1], self._timing([f for f, _ in window]))
 
     def _reference_due(self, t: float) -> bool:
@@ -379,23 +409,67 @@ class LiveView(Node):
         out.update((k, last[k]) for k in TIMING_TOTALS if k in last)
         return out
 
+    def close(self) -> str:
+        """Stop the server (its clients see the connection close); what was sent, for the log."""
+        if not self.closed:
+            self.closed = True
+            self.server.stop()
+        return f'live view closed: sent {self.sent}'
+
+
+def start_feed(values: Mapping[str, Any]) -> LiveFeed:
+    """A :class:`LiveFeed` from the values of :func:`~arc_servo_ros.params.live_params`.
+
+    Raises:
+        ParameterError: The server cannot listen on host:port.
+    """
+    try:
+        return LiveFeed(values['host'], values['port'], values['rate'], values['period'], values['estimates'])
+    except RuntimeError as exc:
+        raise ParameterError(f"parameters 'host', 'port': cannot listen on "
+                             f"{values['host']}:{values['port']} ({exc})") from None
+
+
+class LiveView(Node):
+    """The live view as a node of its own, with its own readers (``arc-servo replay --live``).
+
+    Keyword arguments go to rclpy's Node; a ParameterError at construction means
+    a parameter out of range, or the server cannot listen on host:port.
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(LIVE_NODE, **kwargs)
+        values = declare(self, live_params())
+        self.feed = start_feed(values)
+        newest = QOS_LIVE_QUEUE if self.feed.every else QOS_LATEST
+        qos = {contract.TOPIC_DESIRED: QOS_LIVE_REFERENCE, contract.TOPIC_PLANT_TIMING: QOS_LIVE_QUEUE}
+        self.readers = {topic: FieldReader(self.create_subscription(Float64MultiArray, topic, self._unused,
+                                                                    qos.get(topic, newest), raw=True))
+                        for topic in WATCHED}
+        self.get_logger().info(self.feed.describe(values['host']))
+
+    @staticmethod
+    def _unused(raw: bytes) -> None:
+        """Subscription callback; never called: the poll loop takes the messages."""
+
+    def poll(self) -> None:
+        """Take what came since the last poll and publish it on the channels."""
+        self.feed.feed({topic: r.take(newest_only=self.feed.newest_only(topic)) for topic, r in self.readers.items()})
+
     def spin_polling(self, stop: Callable[[], bool]) -> None:
         """Process mode: poll at the output rate until ``stop()``."""
-        deadlines = Deadlines(FULL_RATE_POLL if self.every else 1.0 / self.rate)
+        deadlines = Deadlines(self.feed.poll_period)
         while not stop():
             deadlines.sleep()
             self.poll()
 
     def close(self) -> None:
         """Stop the server (its clients see the connection close)."""
-        if not self.closed:
-            self.closed = True
-            self.server.stop()
+        if not self.feed.closed:
+            sent = self.feed.close()
             invalid = {t: r.invalid for t, r in self.readers.items() if r.invalid}
-            self.get_logger().info(f'live view closed: took {({t: r.taken for t, r in self.readers.items()})}, '
-                                   f'sent {self.sent}'
+            self.get_logger().info(f'{sent}; took {({t: r.taken for t, r in self.readers.items()})}'
                                    + (f'; undecodable messages skipped: {invalid}' if invalid else ''))
-
 
 
 # --------------------------------------------------------------------------

@@ -107,6 +107,38 @@ def hardware_side_params() -> list[Param]:
             + diagnostics_params() + lifecycle_params())
 
 
+DEFAULT_HOST = '127.0.0.1'
+"""Where a live view's server listens unless told: loopback, nobody else on the network sees it."""
+DEFAULT_PORT = 8765
+"""Foxglove's usual WebSocket port."""
+DEFAULT_RATE = 50.0
+"""Live view messages per second and channel: what a screen shows; the loop runs at 1 kHz."""
+RATE_RANGE = (0.0, 1000.0)
+"""Allowed live view ``rate`` (Hz); 0 sends every sample."""
+
+
+def live_params(prefix: str = '', host: str = DEFAULT_HOST) -> list[Param]:
+    """Parameters of a live view (:mod:`arc_servo_ros.live`).
+
+    Args:
+        prefix: Before each name: ``live.`` in the recorder, which hosts the view of a run.
+        host: Default of ``host`` (the recorder's is ``''``: no view).
+
+    Returns:
+        Declarations.
+    """
+    return [
+        Param(prefix + 'host', host, 'address the Foxglove WebSocket server listens on (loopback: '
+              'this machine only' + ('; empty: no live view)' if not host else ')')),
+        Param(prefix + 'port', DEFAULT_PORT, 'its TCP port', 1, 65535),
+        Param(prefix + 'rate', DEFAULT_RATE, 'messages per second and channel (0: every sample)', *RATE_RANGE),
+        Param(prefix + 'period', PAPER['controller']['period'], 'the loop period T (s), to count missed cycles',
+              *limits('controller.period')),
+        Param(prefix + 'estimates', len(PAPER['plant']['regressors']) + 2,
+              'parameter estimates theta1 ... in the channel schema (p + 2)', 0, 1000),
+    ]
+
+
 def scenario_error(exc: ScenarioError) -> ParameterError:
     """Turn a library validation error into one naming the ROS parameter."""
     name = exc.field.split('[')[0] if exc.field else '?'

@@ -26,6 +26,8 @@ PLANTS = {'sim': 'arc_servo_ros.plant_sim', 'driver': 'arc_servo_ros.servo_drive
 COMPOSED_PROCESS = 'graph'
 """``--compose``: the name of the one process of plant_sim, arc_controller and trajectory
 (:mod:`arc_servo_ros.compose`) in the launcher's messages and logs (``graph.log``)."""
+LIVE_VIEW = 'live'
+"""Node name of the live view (:mod:`arc_servo_ros.live`), the key of its parameters."""
 
 
 def plant_node(plant: str) -> str:
@@ -69,8 +71,8 @@ def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source:
         'plant_sim': {**common, **flatten(d['plant'], 'plant'), **flatten(d['sensor'], 'sensor'),
                       **flatten(d['safety'], 'safety'),
                       # lockstep step 0 waits for the controller's reader too, not only for
-                      # the recorder's and a live view's
-                      'state_subscribers': 2 + (live is not None),
+                      # the recorder's (which hosts a live view of a run)
+                      'state_subscribers': 2,
                       'recorder_lag': 0.5 if mode == 'lockstep' else 0.0},
         'arc_controller': {**common, 'plant.order': d['plant']['order'],
                            'plant.regressors': d['plant']['regressors'],
@@ -108,7 +110,7 @@ def node_parameters(sc: Scenario, mode: str, duration: float, bag: Path, source:
             out['recorder']['progress_topics'] = [TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS]
         out = {'ros2_control_bridge': bridge, **out}
     if live is not None:
-        out['live'] = {'period': sc.period, 'estimates': len(d['plant']['regressors']) + 2, **live}
+        out[LIVE_VIEW] = {'period': sc.period, 'estimates': len(d['plant']['regressors']) + 2, **live}
     return out
 
 

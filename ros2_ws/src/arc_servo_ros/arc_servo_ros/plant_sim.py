@@ -1,9 +1,11 @@
 """plant_sim: the simulated plant, backlash (2) plus dynamics (1), behind the servo topics.
 
 Realtime mode: a wall-clock timer at 1/period. At each tick the plant integrates over
-the *real* elapsed time with the held w (a stalled process does not stop the physics),
-then latches the newest valid command (a drive that updates its output once per cycle:
-the command computed from state k acts from tick k+1, one period of loop delay), and
+the *real* elapsed time with the held w (a stalled process does not stop the physics; a
+gap longer than ``safety.watchdog`` switches to the safe command at the watchdog's time,
+as a drive's hardware watchdog would), then latches the newest valid command (a drive
+that updates its output once per cycle: the command computed from state k acts from
+tick k+1, one period of loop delay), and
 publishes /servo/state, /servo/plant/truth and /servo/plant/timing.
 
 As a process of its own (``main``) the realtime plant runs a deadline loop instead of the
@@ -54,6 +56,7 @@ from arc_servo.model.divergence import DIVERGENCE_ERRORS, beyond_limit, is_diver
 from arc_servo.model.plant import Plant
 from arc_servo.model.safety import ActuatorGuard, parse_safety
 from arc_servo.model.sensor import Sensor, parse_sensor
+from arc_servo.runstatus import DONE_DIVERGED
 from arc_servo.scenario import PLANT_KEYS, parse_plant_spec, parse_plant_truth
 
 from . import common
@@ -130,6 +133,7 @@ class PlantSim(ManagedLoopNode):
         self.k = 0
         self.finished_run = False
         self.pending: deque[tuple[float, float, float]] = deque(maxlen=1000)   # (u, t_state, t_arrival)
+        self.fed: list[float] = []          # arrivals of the commands latched at this tick (reused: no allocation)
         self.command_delay = values['inject.command_delay']
         self.stall_period = values['inject.stall_period']
         self.stall_duration = values['inject.stall_duration']
@@ -261,7 +265,8 @@ class PlantSim(ManagedLoopNode):
         if self.timer is not None:
             self.timer.cancel()
         self.pub_progress.publish(Float64(data=self.last_state_t))   # the final t, for the launcher
-        self.pub_done.publish(Int64(data=self.k))
+        # the step count; a diverged loop says so (arc_servo.runstatus: the bag is not complete)
+        self.pub_done.publish(Int64(data=DONE_DIVERGED if self.exit_code == 3 else self.k))
         overruns = (f'; {self.deadlines.overruns} overruns ({self.deadlines.missed} deadlines missed)'
                     if self.deadlines is not None else '')
         self.get_logger().info(f'done after {self.k} steps; {self.cmd_valid.invalid} invalid commands, '
@@ -286,6 +291,29 @@ class PlantSim(ManagedLoopNode):
             self.diverge(t, f'state {self.plant.x!r}, u={self.plant.u!r}')
             return False
         return True
+
+    def integrate_gap(self, t: float, fed: list[float]) -> bool:
+        """Integrate from the last tick to t; False (and the run stopped) if the state blew up.
+
+        A drive's watchdog is a hardware timer: when the gap (a stalled process) outlasts
+        it, the held command acts up to the trip and the safe command after it, and the
+        trip is counted (``ActuatorGuard.trip_within``), instead of the held command acting
+        over the whole gap.
+
+        Args:
+            t: Now.
+            fed: When the commands latched at t arrived: each fed the watchdog.
+        """
+        pl = self.plant
+        t_trip = self.guard.trip_within(pl.t, t, fed) if self.active else None
+        if t_trip is not None:
+            if not self.integrate(t_trip - pl.t, t_trip):
+                return False
+            u_safe = self.guard.trip()
+            pl.apply(u_safe)
+            self.safe = True
+            log_watchdog(self, True, t_trip, u_safe, self.guard, 'applying')
+        return self.integrate(t - pl.t, t)
 
     def on_command_raw(self, raw: bytes, received_ns: int | None = None) -> None:
         """Validate a serialized command; lockstep applies it, realtime keeps it for the next tick.
@@ -343,15 +371,19 @@ class PlantSim(ManagedLoopNode):
             return
         pl = self.plant
         dt = t - pl.t
-        if dt > 0 and not self.integrate(dt, t):     # with w held since the last tick
-            return
-        on_time = fresh = 0.0
-        # Latch the newest command that has arrived (and, with an injected delay, aged enough).
+        # The newest command that has arrived (and, with an injected delay, aged enough): it
+        # acts from this tick on, as a drive updates its output once per cycle.
         latched = None
         if not self.active:              # managed and not active: nothing is latched
             self.pending.clear()
+        fed = self.fed
+        fed.clear()
         while self.pending and self.pending[0][2] + self.command_delay <= t:
             latched = self.pending.popleft()
+            fed.append(latched[2] + self.command_delay)      # each arrival fed the drive's watchdog
+        if dt > 0 and not self.integrate_gap(t, fed):     # with w held since the last tick
+            return
+        on_time = fresh = 0.0
         if latched is not None:
             fresh = 1.0
             u, t_state, t_arr = latched

@@ -20,18 +20,25 @@ topic, not across topics). In lockstep mode plant_sim does not run more than
 cannot overflow its queues; at the end of every run the launcher waits until this
 progress reaches the plant's last step before it stops the writers. Inside a shared
 executor (tests), the subscriptions' callbacks write the messages instead.
+
+The bag's ``arc_servo.status`` is the recorder's own finding (:mod:`arc_servo.runstatus`):
+``complete`` only once the plant side announced the end of the run on /servo/done, else
+``interrupted`` or ``diverged`` with the t reached and why (the launcher's reason from
+``stop_reason_file``, or the signal that stopped the recorder: SIGTERM when the launcher
+was killed), so a bag says the truth when nobody is left to say it.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
-from std_msgs.msg import Float64, Float64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray, Int64
 
 from arc_servo.bag import CONFIG_KEY, SOURCE_KEY, BagWriter, decode_multiarray
 from arc_servo.contract import (
@@ -50,18 +57,23 @@ from arc_servo.contract import (
     contract,
 )
 from arc_servo.errors import BagError, ContractError
+from arc_servo.runstatus import read_reason, run_status
 
 from .common import (
     QOS_CONTROL,
+    QOS_LATCHED,
     QOS_RECORD,
     QOS_RECORD_LATCHED,
+    TOPIC_DONE,
     TOPIC_RECORDER_PROGRESS,
     Param,
     ParameterError,
     declare,
+    nest,
     run_node,
     wall_ns,
 )
+from .params import live_params
 
 GRAPH_KEY = 'arc_servo.graph'
 LOST_KEY = 'arc_servo.recorder_lost'
@@ -110,7 +122,9 @@ class Recorder(Node):
             # publishes (to the launcher's monitor and, in lockstep, plant_sim's flow control)
             # stays at <= 20 Hz (at 5 ms: up to 200 Hz, each a wake-up of the monitor)
             Param('poll_period', 0.05, 'seconds between takes of the queued messages (process mode)', 1e-4, 1.0),
-        ])
+            Param('stop_reason_file', '', 'file in which the launcher says why it ends the run early, read when '
+                  'the bag closes (arc_servo.runstatus; empty: none)'),
+        ] + live_params('live.', host=''))
         if not values['bag']:
             raise ParameterError("parameter 'bag': a bag folder is required")
         for key in ('config_json', 'graph_json'):
@@ -118,6 +132,14 @@ class Recorder(Node):
                 json.loads(values[key])
             except ValueError as exc:
                 raise ParameterError(f'parameter {key!r}: invalid JSON ({exc})') from None
+        run = json.loads(values['config_json']).get('run')
+        try:
+            self.duration = float(run['duration'])     # the run's end, for the status
+        except (KeyError, TypeError, ValueError):
+            self.duration = math.nan
+        self.stop_reason_file = values['stop_reason_file']
+        self.stop_signal: int | None = None             # set by run_node when a signal stops the node
+        self.done: int | None = None                    # /servo/done: the plant side reached the end
         try:
             self.writer = BagWriter(values['bag'], {}, custom_data={
                 CONFIG_KEY: values['config_json'], GRAPH_KEY: values['graph_json'],
@@ -144,28 +166,66 @@ class Recorder(Node):
         self.flush_period = values['flush_period']
         self.flush_max = 0.0
         self.poll_period = values['poll_period']
+        self.progress_period = 0.0   # least seconds between progress messages (> 0: a live view polls faster)
         self.subs = []
         for topic in values['topics']:
             cls = _OTHER_TYPES.get(topic, (Float64MultiArray, MSGTYPE))[0]
             qos = QOS_RECORD_LATCHED if topic == TOPIC_DESIRED else QOS_RECORD   # match the writer's
             self.subs.append((topic, self.create_subscription(cls, topic, self._writer_for(topic),
                                                               qos, raw=True)))
+        self.done_sub = self.create_subscription(Int64, TOPIC_DONE, self._on_done, QOS_LATCHED)
+        self.live: Any = None     # the live view of `arc-servo run --live` (arc_servo_ros.live.LiveFeed)
+        if values['live.host']:
+            self._start_live(nest(values, 'live'))
         self.create_timer(self.flush_period, self._flush)
         self.pub_progress = self.create_publisher(Float64, TOPIC_RECORDER_PROGRESS, QOS_CONTROL)
         self.state_t = -1.0     # the progress: every progress topic is held up to here
+        self._progress_due = False
+        self._progress_next = 0.0
         self.get_logger().info(f'recording {len(self.counts)} topics to {values["bag"]}')
+
+    def _start_live(self, values: dict[str, Any]) -> None:
+        """Host the live view: its server, fed from the messages this recorder takes anyway."""
+        from .live import WATCHED, FieldDecoder, start_feed  # noqa: PLC0415 - foxglove only for a live view
+
+        self.live = start_feed(values)
+        self.live_decoders = {t: FieldDecoder() for t in WATCHED if t in self.counts}
+        self.live_raw: dict[str, list[tuple[bytes, int]]] = {t: [] for t in self.live_decoders}
+        # the view's output rate sets the polls; the progress stays at the rate it had (_advance)
+        if self.live.poll_period < self.poll_period:
+            self.progress_period, self.poll_period = self.poll_period, self.live.poll_period
+        self.create_timer(self.live.poll_period, self._feed_live)     # in a shared executor
+        self._live_next = time.monotonic()
+        self.get_logger().info(self.live.describe(values['host']))
+
+    def _feed_live(self) -> None:
+        """Give the live view what came since the last feed (decoded only for watched channels)."""
+        wanted = self.live.wanted()
+        samples = {}
+        for topic, raws in self.live_raw.items():
+            if raws and topic in wanted:
+                samples[topic] = self.live_decoders[topic].decode(raws[-1:] if self.live.newest_only(topic) else raws)
+            raws.clear()
+        if samples:
+            self.live.feed(samples)
 
     def _writer_for(self, topic: str) -> Any:
         write = self.writer.write_raw
         counts = self.counts
 
         def on_msg(raw: bytes) -> None:
-            write(topic, wall_ns(self), raw)
+            now = wall_ns(self)
+            write(topic, now, raw)
             counts[topic] += 1
+            if self.live is not None and topic in self.live_raw:
+                self.live_raw[topic].append((raw, now))
             self.last_rx = time.monotonic()
             if topic in self.newest:   # (no message info here: loss is counted in poll() only)
                 self._advance(topic, raw)
         return on_msg
+
+    def _on_done(self, msg: Int64) -> None:
+        self.done = int(msg.data)
 
     def _advance(self, topic: str, raw: bytes) -> None:
         """The newest message of a progress topic arrived: publish the progress if it moved.
@@ -193,14 +253,24 @@ class Recorder(Node):
         t = min(self.newest.values())
         if t > self.state_t:
             self.state_t = t
-            self.pub_progress.publish(Float64(data=t))
+            self._progress_due = True
+            if time.monotonic() >= self._progress_next:
+                self._publish_progress()
+
+    def _publish_progress(self) -> None:
+        self._progress_due = False
+        self._progress_next = time.monotonic() + self.progress_period
+        self.pub_progress.publish(Float64(data=self.state_t))
 
     def poll(self) -> int:
         """Take and write every queued message; returns how many."""
         n = 0
         last = None
         write = self.writer.write_raw
+        live = self.live_raw if self.live is not None else {}
         for topic, sub in self.subs:
+            keep = live.get(topic)          # the live view's share: every message, or the newest
+            every = keep is not None and not self.live.newest_only(topic)
             with sub.handle:
                 while True:
                     got = sub.handle.take_message(sub.msg_type, True)
@@ -212,11 +282,26 @@ class Recorder(Node):
                     self._check_seq(topic, info)
                     n += 1
                     last = raw
-            if topic in self.newest and last is not None:
-                self._advance(topic, last)
+                    if every:
+                        keep.append((raw, info['received_timestamp']))
+            if last is not None:
+                if topic in self.newest:
+                    self._advance(topic, last)
+                if keep is not None and not every:
+                    keep[:] = [(last, info['received_timestamp'])]
             last = None
         if n:
             self.last_rx = time.monotonic()
+        if self._progress_due and time.monotonic() >= self._progress_next:
+            self._publish_progress()
+        if self.live is not None and time.monotonic() >= self._live_next:
+            self._live_next += self.live.poll_period          # the view's rate, whatever the polls'
+            self._feed_live()
+        if self.done is None:
+            with self.done_sub.handle:
+                got = self.done_sub.handle.take_message(self.done_sub.msg_type, False)
+            if got is not None:
+                self._on_done(got[0])
         return n
 
     def _check_seq(self, topic: str, info: dict[str, Any]) -> None:
@@ -267,12 +352,22 @@ class Recorder(Node):
         while time.monotonic() - self.last_rx < idle and time.monotonic() - start < limit:
             executor.spin_once(timeout_sec=0.02)
 
+    def status(self) -> str:
+        """The bag's ``arc_servo.status``: what this recorder saw of the run's end (arc_servo.runstatus)."""
+        reached = self.newest.get(TOPIC_STATE, max(self.newest.values(), default=-1.0))
+        return run_status(done=self.done, t_reached=reached, duration=self.duration,
+                          reason=read_reason(self.stop_reason_file), stop_signal=self.stop_signal)
+
     def close(self) -> None:
-        """Close the bag (writes the MCAP summary and metadata.yaml)."""
+        """Close the bag (writes the MCAP summary and metadata.yaml) with the run's status."""
         if not self.closed:
             self.closed = True
             self.writer.set_custom_data(LOST_KEY, str(sum(self.lost.values())))
-            self.writer.close()
+            if self.live is not None:
+                self.get_logger().info(self.live.close())
+            status = self.status()
+            self.writer.close(status=status)
+            self.get_logger().info(f'run status: {status}')
             total = sum(self.counts.values())
             self.get_logger().info(f'bag closed: {total} messages ({self.counts}); '
                                    f'lost (sequence gaps): {sum(self.lost.values())} {self.lost}; '

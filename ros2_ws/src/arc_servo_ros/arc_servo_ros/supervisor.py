@@ -71,6 +71,84 @@ class Proc:
             return ''
 
 
+class RunLogs:
+    """The nodes' logs of a run: beside the bag folder until the recorder creates it, then in ``bag/logs``.
+
+    The folder is renamed, not copied, as soon as the bag exists (:meth:`adopt`, called while
+    the run goes): the nodes keep writing through their open files, so the logs are in the
+    bag as the run goes and a killed launcher leaves them there. Its name carries the
+    launcher's pid, so that the next run can tell a dead launcher's (:meth:`clean_orphans`).
+
+    Args:
+        bag: The run's bag folder (not created yet).
+
+    Raises:
+        OSError: The folder beside the bag cannot be created.
+    """
+
+    PREFIX = '.arc_servo_logs.'
+
+    def __init__(self, bag: Path) -> None:
+        self.bag = bag
+        self.clean_orphans(bag.parent)
+        self.path = bag.parent / f'{self.PREFIX}{os.getpid()}.{bag.name}'
+        self.path.mkdir(parents=True)
+
+    @property
+    def adopted(self) -> bool:
+        """The logs are in the bag folder."""
+        return self.path.parent == self.bag
+
+    def adopt(self, procs: Mapping[str, Proc]) -> None:
+        """Move the logs into ``bag/logs`` once the bag folder exists (else nothing yet).
+
+        Args:
+            procs: The nodes started so far: their log paths follow the move.
+        """
+        if self.adopted or not self.bag.is_dir():
+            return
+        dest = self.bag / 'logs'
+        try:
+            self.path.rename(dest)
+        except OSError:
+            return                    # (the recorder is still creating the folder: next time)
+        self.path = dest
+        for p in procs.values():
+            p.log = dest / p.log.name
+
+    def close(self, procs: Mapping[str, Proc]) -> None:
+        """End of the run: the logs into the bag if it exists now, else removed with their folder."""
+        self.adopt(procs)
+        if not self.adopted:
+            shutil.rmtree(self.path, ignore_errors=True)
+
+    @classmethod
+    def clean_orphans(cls, parent: Path) -> int:
+        """Logs a killed launcher left beside its bag: into the bag (if it exists and has none), else removed.
+
+        Args:
+            parent: The folder of the bags.
+
+        Returns:
+            How many folders were moved or removed.
+        """
+        n = 0
+        for d in parent.glob(cls.PREFIX + '*') if parent.is_dir() else ():
+            pid, _, name = d.name[len(cls.PREFIX):].partition('.')
+            if not pid.isdigit() or Path(f'/proc/{pid}').exists() or not d.is_dir():
+                continue
+            bag = parent / name
+            try:
+                if name and bag.is_dir() and not (bag / 'logs').exists():
+                    d.rename(bag / 'logs')
+                else:
+                    shutil.rmtree(d)
+                n += 1
+            except OSError:
+                pass
+        return n
+
+
 def rt_levels(prio: int, plant: str = 'plant_sim') -> dict[str, int]:
     """SCHED_FIFO level of each node for ``--rt-priority prio`` (empty: normal scheduling).
 
@@ -152,7 +230,7 @@ def start_node(name: str, module: str, *, params_file: Path, env: Mapping[str, s
 
 
 def watch(monitor: subprocess.Popen[bytes], procs: Mapping[str, Proc],
-          exited: Callable[[Proc, int], None]) -> None:
+          exited: Callable[[Proc, int], None], each: Callable[[], None] | None = None) -> None:
     """Wait until the monitor process ends, checking the nodes every 50 ms.
 
     Args:
@@ -160,12 +238,15 @@ def watch(monitor: subprocess.Popen[bytes], procs: Mapping[str, Proc],
         procs: The nodes (re-read on every check: ``exited`` may replace one).
         exited: Called with a node that exited and its exit code; it raises to end the
             run, or restarts the node into ``procs``.
+        each: Called on every check (e.g. :meth:`RunLogs.adopt`).
     """
     while monitor.poll() is None:
         for p in list(procs.values()):
             rc = p.popen.poll()
             if rc is not None:
                 exited(p, rc)
+        if each is not None:
+            each()
         time.sleep(0.05)
 
 
@@ -238,7 +319,7 @@ def shut_down(procs: Mapping[str, Proc], order: Sequence[str], *, monitor: subpr
         logs = bag / 'logs'
         logs.mkdir(exist_ok=True)
         for p in procs.values():
-            if p.log.exists():
+            if p.log.exists() and p.log.parent != logs:
                 (logs / p.log.name).write_bytes(p.log.read_bytes())
     for folder in remove:
         shutil.rmtree(folder, ignore_errors=True)
