@@ -114,9 +114,9 @@ class RunSettings:
     The ``degraded_*`` thresholds mark a realtime run of the node graph ``degraded``
     (:func:`arc_servo.analysis.loopstats.degraded_reasons`): its loop did not hold its
     timing well enough for the result to stand for the method. The defaults are passed by
-    the paper run on the 2-core development VM under ``--rt-priority 50`` (2026-12-15: on
-    time 0.994-0.996, longest stall 4-11 ms, 0-1 watchdog trips: this VM stalls every process
-    now and then, SCHED_FIFO or not) and failed by the erratic normal-scheduling runs of
+    the paper run on the 2-core development VM under ``--rt-priority 50`` (2026-12-15, 6 of 7
+    runs: on time 0.985-0.996, longest stall 4-13 ms, 0-1 watchdog trips; the seventh met a
+    40 ms stall of the VM, 3 trips and 5x the max |e|) and failed by the erratic runs of
     issue 14 (watchdog trips with stalls of tens of ms).
 
     Attributes:

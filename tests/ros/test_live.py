@@ -29,7 +29,7 @@ from websockets.typing import Subprotocol
 from arc_servo.bag import read_bag
 from arc_servo.contract import MSGTYPE, PLANT_TIMING_FIELDS, contract
 from arc_servo.shm import clean_shm
-from arc_servo_ros.live import LAYOUT_FILE, channel_fields, layout_text, parse_address
+from arc_servo_ros.live import LAYOUT_FILE, LiveFeed, channel_fields, layout_text, parse_address
 from arc_servo_ros.params import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_RATE
 
 from .graph_procs import command_lines
@@ -273,3 +273,26 @@ def test_layout_file_is_current_and_names_real_fields() -> None:
     def leaves(node: Any) -> list[str]:
         return [node] if isinstance(node, str) else leaves(node['first']) + leaves(node['second'])
     assert sorted(leaves(layout['layout'])) == sorted(layout['configById'])
+
+
+def test_feed_picks_one_sample_per_output_period_of_receive_time() -> None:
+    """The recorder feeds the view what each 50 ms poll took: 50 Hz of it, by receive time."""
+    feed = LiveFeed('127.0.0.1', 0, 50.0, 0.001, ESTIMATES)
+    try:
+        ms = 1_000_000
+        first = feed.pick('/servo/state', [(i, i * ms) for i in range(50)])          # one poll
+        assert [i for i, _ in first] == [0, 20, 40]
+        again = feed.pick('/servo/state', [(i, i * ms) for i in range(50, 100)])    # the next poll goes on
+        assert [i for i, _ in again] == [60, 80]
+        late = feed.pick('/servo/state', [(100, 100 * ms + 3 * ms), (101, 101 * ms + 3 * ms)])
+        assert [i for i, _ in late] == [100]
+        whole = [(i, i * ms) for i in range(50)]
+        assert feed.pick('/servo/desired', whole) == whole                  # the reference: every sample
+        assert feed.pick('/servo/plant/timing', whole) == whole             # (summarised per period)
+    finally:
+        feed.close()
+    every = LiveFeed('127.0.0.1', 0, 0.0, 0.001, ESTIMATES)
+    try:
+        assert every.pick('/servo/state', whole) == whole                   # rate 0: every sample
+    finally:
+        every.close()

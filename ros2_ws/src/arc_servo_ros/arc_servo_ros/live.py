@@ -1,8 +1,9 @@
 """live: the loop's signals on a Foxglove WebSocket server (``arc-servo run --live``, ``replay --live``).
 
 A viewer beside the loop, not a part of it. :class:`LiveFeed` is the view without ROS: the
-Foxglove channels and server, fed once per output period with the samples that came; each
-feed publishes, per channel, the newest sample (``rate`` > 0) or every sample (``rate`` 0).
+Foxglove channels and server, fed with the samples that came; at ``rate`` > 0 it shows one
+sample per ``1/rate`` (the newest of a poll at that rate, or :meth:`LiveFeed.pick`'s choice
+by receive time), at ``rate`` 0 every sample.
 Fields are read by name from each message's layout label, so a layout with more fields
 (``eps_eff`` after ``envelope``) or fewer works; a field a message lacks is left out of its
 channel (or null). Nothing is decoded or encoded for a channel nobody has subscribed to.
@@ -10,10 +11,11 @@ channel (or null). Nothing is decoded or encoded for a channel nobody has subscr
 Who feeds it:
 
 * ``arc-servo run --live``: the **recorder** (parameters ``live.*``), which takes every
-  message of the loop anyway. One more reader on the six 1 kHz topics would make every
-  publish of the loop dearer: measured on the 2-core VM (2026-12-15), a live view with readers
-  of its own cost the graph 0.16 core (0.10 in its own process), and on time fell 0.969 →
-  0.958. The Foxglove SDK is built for this, one context logging to a file and a live
+  message of the loop anyway, and feeds the view at each of its 50 ms polls. One more
+  reader on the six 1 kHz topics would make every publish of the loop dearer: measured on
+  the 2-core VM (2026-12-15), a live view with readers of its own cost the graph 0.16 core
+  (0.10 in its own process), and on time fell 0.969 → 0.958; hosted by the recorder it
+  costs 0.03 core and no on-time fraction. The Foxglove SDK is built for this, one context logging to a file and a live
   server (docs/benchmarks.md, "Live view").
 * ``arc-servo replay --live``: :class:`LiveView`, a node of its own with best-effort readers
   (the replay has no recorder), taking its messages raw in a poll loop at the output rate,
@@ -263,9 +265,10 @@ CHANNEL_SOURCES: dict[str, tuple[str, ...]] = {
 class LiveFeed:
     """The live channels and their Foxglove WebSocket server, fed with the loop's samples (no ROS).
 
-    Whoever holds the loop's messages feeds it once per output period (:meth:`feed`): the
-    recorder of ``arc-servo run --live``, which takes every message anyway, so the view adds no
-    reader to the 1 kHz topics; or the :class:`LiveView` node of ``arc-servo replay --live``.
+    Whoever holds the loop's messages feeds it (:meth:`feed`): the recorder of ``arc-servo run
+    --live`` at each of its polls, with :meth:`pick`'s samples (it takes every message anyway,
+    so the view adds no reader to the 1 kHz topics); or the :class:`LiveView` node of
+    ``arc-servo replay --live``, polling at the output rate.
 
     Args:
         host: Address the server listens on.
@@ -282,6 +285,9 @@ class LiveFeed:
         self.rate = rate
         self.every = rate == 0
         self.poll_period = FULL_RATE_POLL if self.every else 1.0 / rate
+        self.step_ns = 0 if self.every else int(round(1e9 / rate))     # output period, in receive time
+        self._due: dict[str, int] = {}                                   # per topic: next receive time to pick
+        self._held: list[tuple[dict[str, float], int]] = []              # timing samples of the open period
         self.period = period
         self.tol = 1e-6 * period           # two reference times this close are one sample (as the controller)
         self.refs: ReferenceBuffer | None = None
@@ -306,8 +312,32 @@ class LiveFeed:
         return {src for topic, ch in self.channels.items() if ch.has_sinks() for src in CHANNEL_SOURCES[topic]}
 
     def newest_only(self, topic: str) -> bool:
-        """Whether a poll needs only the newest sample of ``topic``."""
+        """Whether a poll at the output rate needs only the newest sample of ``topic``."""
         return not self.every and topic in NEWEST
+
+    def pick(self, topic: str, items: Sequence[tuple[Any, int]]) -> Sequence[tuple[Any, int]]:
+        """Of the messages of a :meth:`newest_only` topic, one per output period of receive time.
+
+        For a feeder that takes messages less often than the output rate (the recorder:
+        every 50 ms) and still wants the view at its rate; other topics pass whole.
+
+        Args:
+            topic: The loop topic.
+            items: (message, receive time in ns), oldest first.
+
+        Returns:
+            The items to feed, at most one per ``1/rate`` of receive time.
+        """
+        if not self.newest_only(topic):
+            return items
+        out = []
+        due = self._due.get(topic, 0)
+        for item in items:
+            if item[1] >= due:
+                out.append(item)
+                due = item[1] + self.step_ns
+        self._due[topic] = due
+        return out
 
     def _send(self, topic: str, log_time: int, payload: dict[str, float | None]) -> None:
         channel = self.channels[topic]
@@ -320,16 +350,13 @@ class LiveFeed:
 
         Args:
             samples: Loop topic -> (fields by name, receive time in ns) of its messages since
-                the last feed, oldest first (of a :meth:`newest_only` topic the newest
-                suffices); a topic may be missing.
+                the last feed, oldest first (of a :meth:`newest_only` topic only those to
+                show: the newest of a poll at the output rate, or :meth:`pick`'s); a topic
+                may be missing.
         """
         for fields, _ in samples.get(contract.TOPIC_DESIRED, ()):
             self._add_reference(fields)
-        states = [s for s in samples.get(contract.TOPIC_STATE, ()) if 't' in s[0]]
-        if self.every:
-            self.pending.extend(states)
-        elif states:    # the oldest state still waiting for its reference, and the newest
-            self.pending = deque([*list(self.pending)[:1], states[-1]])
+        self.pending.extend(s for s in samples.get(contract.TOPIC_STATE, ()) if 't' in s[0])
         while self.pending:
             fields, rx = self.pending[0]
             if self._reference_due(fields['t']):
@@ -338,13 +365,29 @@ class LiveFeed:
             self._send(*self._tracking(fields, rx))
         for topic, publish in ((contract.TOPIC_COMMAND, self._command), (contract.TOPIC_DIAGNOSTICS, self._controller),
                                (contract.TOPIC_TRUTH, self._truth)):
-            got = samples.get(topic, ())
-            for fields, rx in got if self.every else got[-1:]:
+            for fields, rx in samples.get(topic, ()):
                 if 't' in fields:
                     self._send(*publish(fields, rx))
-        timing = samples.get(contract.TOPIC_PLANT_TIMING, ())
-        for window in ([[s] for s in timing] if self.every else [timing] if timing else []):
+        for window in self._windows(samples.get(contract.TOPIC_PLANT_TIMING, ())):
             self._send(TOPIC_LIVE_TIMING, window[-1][1], self._timing([f for f, _ in window]))
+
+    def _windows(self, timing: Sequence[tuple[dict[str, float], int]]) -> list[list[tuple[dict[str, float], int]]]:
+        """The plant's timing samples as complete output periods of receive time (each its own at rate 0).
+
+        The samples of the period still open are held until a later one arrives, so that a
+        period split between two feeds is still one message.
+        """
+        if self.every:
+            return [[s] for s in timing]
+        out: list[list[tuple[dict[str, float], int]]] = []
+        held = self._held
+        for s in timing:
+            if held and s[1] // self.step_ns != held[0][1] // self.step_ns:
+                out.append(held)
+                held = []
+            held.append(s)
+        self._held = held
+        return out
 
     def _reference_due(self, t: float) -> bool:
         """Whether a state at t should wait for its reference sample, which is still to come.

@@ -166,7 +166,6 @@ class Recorder(Node):
         self.flush_period = values['flush_period']
         self.flush_max = 0.0
         self.poll_period = values['poll_period']
-        self.progress_period = 0.0   # least seconds between progress messages (> 0: a live view polls faster)
         self.subs = []
         for topic in values['topics']:
             cls = _OTHER_TYPES.get(topic, (Float64MultiArray, MSGTYPE))[0]
@@ -180,8 +179,6 @@ class Recorder(Node):
         self.create_timer(self.flush_period, self._flush)
         self.pub_progress = self.create_publisher(Float64, TOPIC_RECORDER_PROGRESS, QOS_CONTROL)
         self.state_t = -1.0     # the progress: every progress topic is held up to here
-        self._progress_due = False
-        self._progress_next = 0.0
         self.get_logger().info(f'recording {len(self.counts)} topics to {values["bag"]}')
 
     def _start_live(self, values: dict[str, Any]) -> None:
@@ -191,11 +188,9 @@ class Recorder(Node):
         self.live = start_feed(values)
         self.live_decoders = {t: FieldDecoder() for t in WATCHED if t in self.counts}
         self.live_raw: dict[str, list[tuple[bytes, int]]] = {t: [] for t in self.live_decoders}
-        # the view's output rate sets the polls; the progress stays at the rate it had (_advance)
-        if self.live.poll_period < self.poll_period:
-            self.progress_period, self.poll_period = self.poll_period, self.live.poll_period
-        self.create_timer(self.live.poll_period, self._feed_live)     # in a shared executor
-        self._live_next = time.monotonic()
+        # fed at every poll with the samples picked by receive time at the view's rate: the
+        # recorder keeps its 50 ms polls (a screen gets 20 updates a second, of 50 Hz data)
+        self.create_timer(self.poll_period, self._feed_live)     # in a shared executor
         self.get_logger().info(self.live.describe(values['host']))
 
     def _feed_live(self) -> None:
@@ -204,7 +199,7 @@ class Recorder(Node):
         samples = {}
         for topic, raws in self.live_raw.items():
             if raws and topic in wanted:
-                samples[topic] = self.live_decoders[topic].decode(raws[-1:] if self.live.newest_only(topic) else raws)
+                samples[topic] = self.live_decoders[topic].decode(self.live.pick(topic, raws))
             raws.clear()
         if samples:
             self.live.feed(samples)
@@ -253,14 +248,7 @@ class Recorder(Node):
         t = min(self.newest.values())
         if t > self.state_t:
             self.state_t = t
-            self._progress_due = True
-            if time.monotonic() >= self._progress_next:
-                self._publish_progress()
-
-    def _publish_progress(self) -> None:
-        self._progress_due = False
-        self._progress_next = time.monotonic() + self.progress_period
-        self.pub_progress.publish(Float64(data=self.state_t))
+            self.pub_progress.publish(Float64(data=t))
 
     def poll(self) -> int:
         """Take and write every queued message; returns how many."""
@@ -269,8 +257,7 @@ class Recorder(Node):
         write = self.writer.write_raw
         live = self.live_raw if self.live is not None else {}
         for topic, sub in self.subs:
-            keep = live.get(topic)          # the live view's share: every message, or the newest
-            every = keep is not None and not self.live.newest_only(topic)
+            keep = live.get(topic)          # the live view's share (LiveFeed.pick decimates it)
             with sub.handle:
                 while True:
                     got = sub.handle.take_message(sub.msg_type, True)
@@ -282,20 +269,14 @@ class Recorder(Node):
                     self._check_seq(topic, info)
                     n += 1
                     last = raw
-                    if every:
+                    if keep is not None:
                         keep.append((raw, info['received_timestamp']))
-            if last is not None:
-                if topic in self.newest:
-                    self._advance(topic, last)
-                if keep is not None and not every:
-                    keep[:] = [(last, info['received_timestamp'])]
+            if topic in self.newest and last is not None:
+                self._advance(topic, last)
             last = None
         if n:
             self.last_rx = time.monotonic()
-        if self._progress_due and time.monotonic() >= self._progress_next:
-            self._publish_progress()
-        if self.live is not None and time.monotonic() >= self._live_next:
-            self._live_next += self.live.poll_period          # the view's rate, whatever the polls'
+        if self.live is not None:
             self._feed_live()
         if self.done is None:
             with self.done_sub.handle:
