@@ -132,7 +132,8 @@ class Recorder(Node):
                 json.loads(values[key])
             except ValueError as exc:
                 raise ParameterError(f'parameter {key!r}: invalid JSON ({exc})') from None
-        run = json.loads(values['config_json']).get('run')
+        config = json.loads(values['config_json'])
+        run = config.get('run') if isinstance(config, dict) else None
         try:
             self.duration = float(run['duration'])     # the run's end, for the status
         except (KeyError, TypeError, ValueError):
