@@ -30,7 +30,6 @@ import argparse
 import json
 import math
 import os
-import random
 import signal
 import socket
 import statistics
@@ -42,14 +41,14 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from arc_servo_ros.supervisor import fresh_domain_id, graph_env
+
 HERE = Path(__file__).resolve().parent
 
 
 def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    env['ROS_DOMAIN_ID'] = str(random.randint(1, 101))
-    return env
+    """A fresh domain with the graph's environment (loopback discovery, the project's Fast DDS profile)."""
+    return graph_env(fresh_domain_id())
 
 
 def _chrt(prio: int) -> list[str]:

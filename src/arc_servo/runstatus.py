@@ -24,8 +24,8 @@ import math
 import signal
 from pathlib import Path
 
-__all__ = ['COMPLETE', 'DIVERGED', 'DONE_DIVERGED', 'INTERRUPTED', 'KINDS', 'read_reason', 'run_status',
-           'status_kind', 'write_reason']
+__all__ = ['COMPLETE', 'DIVERGED', 'DONE_DIVERGED', 'EXIT_DIVERGED', 'INTERRUPTED', 'KINDS', 'read_reason',
+           'run_status', 'status_kind', 'write_reason']
 
 COMPLETE = 'complete'
 INTERRUPTED = 'interrupted'
@@ -33,6 +33,10 @@ DIVERGED = 'diverged'
 KINDS = (COMPLETE, INTERRUPTED, DIVERGED, 'aborted', 'repaired')
 """Status kinds, the word before the first colon (``aborted``: an exception inside an offline
 writer; ``repaired``: written by ``arc-servo bag repair``, which cannot know)."""
+
+EXIT_DIVERGED = 3
+"""Exit code of a run (``simulate``, ``run``, a plant-side node, the virtual drive) whose closed loop
+diverged; its record is written."""
 
 DONE_DIVERGED = -1
 """``/servo/done`` data of a plant side that stopped the loop because it diverged (exit code 3);

@@ -29,7 +29,7 @@ from .model.backlash import BacklashBounds, BacklashParams
 from .model.bounds import Interval, ParameterBounds, theta_true
 from .model.divergence import DIVERGED_FIELDS, DivergenceRule
 from .model.plant import PlantParams, PlantSpec
-from .model.safety import SafetyConfig, parse_safety
+from .model.safety import DEFAULT_WATCHDOG, SafetyConfig, parse_safety
 from .model.sensor import SensorConfig, parse_sensor
 from .model.trajectory import Trajectory, make_trajectory
 
@@ -134,7 +134,7 @@ class RunSettings:
     duration: float = DEFAULT_DURATION
     transient: float = DEFAULT_TRANSIENT
     degraded_on_time: float = 0.95
-    degraded_stall: float = 0.02
+    degraded_stall: float = DEFAULT_WATCHDOG
     degraded_trips: int = 2
     diverged_e_max: float | None = None
     diverged_x_max: tuple[float, ...] | None = None

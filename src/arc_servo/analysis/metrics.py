@@ -218,12 +218,8 @@ def divergence(run: RunSeries) -> tuple[float | None, str | None]:
         (t of the first diverged sample, reason), or (None, None).
     """
     x = run.x if run.x is not None else run.y[:, None]
-    k, why = DivergenceRule.from_config(run.config).first_diverged(run.t, run.y - run.yd, x, run.u)
-    found = (None, None) if k is None else (float(run.t[k]), why)
-    at = run.extra.get('diverged_at')
-    if at is not None and (found[0] is None or float(at) < found[0]):
-        return float(at), run.extra.get('diverged_reason')
-    return found
+    return DivergenceRule.from_config(run.config).verdict(
+        run.t, run.y - run.yd, x, run.u, (run.extra.get('diverged_at'), run.extra.get('diverged_reason')))
 
 
 def theta_at_bound(run: RunSeries) -> np.ndarray | None:

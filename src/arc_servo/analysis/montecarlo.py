@@ -255,7 +255,7 @@ class MetricsStream:
             e_rms = np.sqrt(self.e_sq / self.e_n)
             du_rms = np.sqrt(self.du_sq / self.du_n)
             frac = self.viol / self.comp
-            frac_w = self.viol_w / np.maximum(self.comp_w, 1)
+            frac_w = self.viol_w / self.comp_w          # NaN, as frac: no sample in the window is not "never violated"
         ratio = self.ratio_max
         if not self.any_envelope:
             frac = frac_w = ratio = np.full(self.size, np.nan)

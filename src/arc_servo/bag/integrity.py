@@ -72,6 +72,8 @@ CHUNK_HEAD = struct.Struct('<QQQI')
 """Start of a Chunk: message_start_time, message_end_time, uncompressed_size, uncompressed_crc."""
 FOOTER = struct.Struct('<BQQQI')
 """Footer record with its header: opcode, length 20, summary_start, summary_offset_start, summary_crc."""
+DATA_END = struct.Struct('<BQI')
+"""DataEnd record with its header: opcode, length 4, data_section_crc."""
 U16 = struct.Struct('<H')
 U32 = struct.Struct('<I')
 U64 = struct.Struct('<Q')

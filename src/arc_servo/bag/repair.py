@@ -53,6 +53,7 @@ from .integrity import (
     HEAD,
     MAGIC,
     OP_CHUNK,
+    REPAIR_HINT,
     U32,
     U64,
     FileCheck,
@@ -175,7 +176,7 @@ class BagInfo:
         if not self.ok:
             lost = sum(self.lost.values())
             out.append(f'recoverable: {total} messages; {lost} messages and {self.lost_bytes} bytes lost '
-                       f'(repair with `arc-servo bag repair {self.path}`)')
+                       f'({REPAIR_HINT.format(path=self.path)})')
         out.append(f'duration:   {self.duration:.3f} s (log time: the wall clock while recording)')
         if self.start_ns is not None and self.end_ns is not None:
             out.append(f'start/end:  {self.start_ns / 1e9:.6f} / {self.end_ns / 1e9:.6f} s')

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import operator
 import os
-import struct
 import zlib
 from dataclasses import dataclass
 from io import BytesIO
@@ -26,6 +25,7 @@ from rosbags.rosbag2.storage_mcap import (
 from ..contract import CLOCK_MSGTYPE, MSGTYPE, TOPIC_CLOCK
 from ..errors import BagError
 from .codec import MultiArrayCodec, encode_clock, get_codec, get_store
+from .integrity import DATA_END, FOOTER, MAGIC, OP_CHUNK, OP_DATA_END, OP_FOOTER, OP_MESSAGE_INDEX
 from .metadata import SIDECAR_FILE, STATUS_KEY, VERSION_KEY, package_version
 
 if TYPE_CHECKING:
@@ -42,9 +42,6 @@ __all__ = ['BagWriter', 'CrcMcapWriter']
 # --------------------------------------------------------------------------
 # MCAP storage with CRCs
 
-_FOOTER = struct.Struct('<BQQQI')       # opcode 0x02, length 20, summary_start, summary_offset_start, summary_crc
-_DATA_END = struct.Struct('<BQI')       # opcode 0x0F, length 4, data_section_crc
-_MAGIC_SIZE = 8
 
 
 class CrcMcapWriter(McapWriter):
@@ -108,7 +105,7 @@ class CrcMcapWriter(McapWriter):
         write_string(head, self.compression)
         write_uint64(head, len(compressed))
         chunk_start = self.bio.tell()
-        self._crc_write(b'\x06' + (head.tell() + len(compressed)).to_bytes(8, 'little') + head.getvalue())
+        self._crc_write(bytes([OP_CHUNK]) + (head.tell() + len(compressed)).to_bytes(8, 'little') + head.getvalue())
         self._crc_write(compressed)
         chunk_end = self.bio.tell()
 
@@ -122,7 +119,7 @@ class CrcMcapWriter(McapWriter):
             for ts, offset in msgs:
                 write_uint64(rec, ts)
                 write_uint64(rec, offset)
-            write_record(index, 0x07, rec)   # type: ignore[arg-type]
+            write_record(index, OP_MESSAGE_INDEX, rec)   # type: ignore[arg-type]
         self._crc_write(index.getbuffer())
 
         rec = BytesIO()
@@ -155,20 +152,20 @@ class CrcMcapWriter(McapWriter):
         super().close(version, metadata)
         with self.path.open('r+b') as stream:
             size = stream.seek(0, os.SEEK_END)
-            at = size - _MAGIC_SIZE - _FOOTER.size
+            at = size - len(MAGIC) - FOOTER.size
             stream.seek(at)
-            op, length, summary_start, _, _ = _FOOTER.unpack(stream.read(_FOOTER.size))
-            data_end = (summary_start or at) - _DATA_END.size
+            op, length, summary_start, _, _ = FOOTER.unpack(stream.read(FOOTER.size))
+            data_end = (summary_start or at) - DATA_END.size
             stream.seek(data_end)
-            if (op, length) != (0x02, 20) or _DATA_END.unpack(stream.read(_DATA_END.size))[:2] != (0x0F, 4):
+            if (op, length) != (OP_FOOTER, 20) or DATA_END.unpack(stream.read(DATA_END.size))[:2] != (OP_DATA_END, 4):
                 return                            # not the layout this class knows: leave the CRCs 0
             stream.seek(upto)
             crc = zlib.crc32(stream.read(data_end - upto), crc)     # the rosbag2 metadata record
-            stream.seek(data_end + _DATA_END.size - 4)
+            stream.seek(data_end + DATA_END.size - 4)
             stream.write(crc.to_bytes(4, 'little'))
             if summary_start:
                 stream.seek(summary_start)
-                summary = stream.read(at + _FOOTER.size - 4 - summary_start)
+                summary = stream.read(at + FOOTER.size - 4 - summary_start)
                 stream.write(zlib.crc32(summary).to_bytes(4, 'little'))
 
 

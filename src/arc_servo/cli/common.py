@@ -10,6 +10,7 @@ from typing import Any, Callable, Mapping, Sequence
 import yaml
 
 from ..errors import ScenarioError
+from ..runstatus import EXIT_DIVERGED  # (one place: the ROS nodes use it too)
 
 PROG = 'arc-servo'
 BAG_DIR = 'bag'
@@ -21,8 +22,6 @@ record disagrees with the data, a truncated or unclosed file, an unreadable meta
 
 Not 2: the input exists and is a bag, the command was used right; what failed is the data,
 as ``bag info`` has always said with 1. ``arc-servo bag repair`` makes such a bag readable."""
-EXIT_DIVERGED = 3
-"""Exit code of a run whose closed loop diverged (:mod:`arc_servo.model.divergence`; its record is written)."""
 EXIT_ENVELOPE_VIOLATED = 4
 """Exit code of ``simulate`` when the run completed but |s| left the controller's Theorem-1 envelope."""
 

@@ -6,7 +6,7 @@ import argparse
 import signal
 
 from ..hardware.device import DEFAULT_LINK, DeviceConfig, VirtualServo
-from .common import PROG, Subcommand, apply_overrides, parse_set
+from .common import EXIT_DIVERGED, PROG, Subcommand, apply_overrides, parse_set
 
 
 def _add_device(p: argparse.ArgumentParser) -> None:
@@ -62,7 +62,7 @@ def run_device(args: argparse.Namespace) -> int:
         for sig, handler in old.items():
             signal.signal(sig, handler)
     print(f'{PROG} device: {stats.summary()}', flush=True)
-    return 3 if stats.diverged else 0
+    return EXIT_DIVERGED if stats.diverged else 0
 
 
 COMMANDS: dict[str, Subcommand] = {

@@ -94,7 +94,6 @@ def run_simulate(args: argparse.Namespace) -> int:
         # Only now touch the output, so a failed run leaves an existing bag in place.
         if bag_path.exists():
             shutil.rmtree(bag_path)
-        out.mkdir(parents=True, exist_ok=True)
         write_result_bag(res, bag_path)
         (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + '\n')
         if not args.no_figures:

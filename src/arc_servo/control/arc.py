@@ -233,7 +233,6 @@ class ARCController:
         self.n = spec.order
         self.regressors = spec.compile(ops).regressors
         self.Lam = lambda_coefficients(self.n, config.lam)
-        self.mb = (bounds.mb.lo, bounds.mb.hi)
         self._envelope = Theorem1Envelope(config.k_s1, bounds.mb.lo, bounds.mb.hi, ops)
         self.robust = RobustTerm(config.robust, config.epsilon, self.lo, self.hi,
                                  bounds.delta_bar_max, config.k_s1, gain_cap(config, bounds.mb.hi))

@@ -219,6 +219,28 @@ class DivergenceRule:
         return k, (f'u beyond safety.u_limit = {self.u_limit:g} for more than run.diverged_saturation_time = '
                    f'{self.saturation_time:.4g} s')
 
+    def verdict(self, t: np.ndarray, e: np.ndarray, x: np.ndarray, u: np.ndarray,
+                stop: tuple[float | None, str | None] = (None, None)) -> tuple[float | None, str | None]:
+        """When and why one run diverged: the rule on its record, or where its producer stopped.
+
+        A simulator (or a node) also stops on a sample it could not compute, which leaves no
+        trace in the record; that stop counts when it comes before anything the rule finds.
+
+        Args:
+            t: Sample times (K,).
+            e: Tracking error (K,).
+            x: State (K, n) (or (K, 1): x1 only).
+            u: The controller's command (K,).
+            stop: (t, why) of the producer's own stop, or (None, None).
+
+        Returns:
+            (t of the first diverged sample, reason), or (None, None).
+        """
+        k, why = self.first_diverged(t, e, x, u)
+        if stop[0] is not None and (k is None or float(stop[0]) < float(t[k])):
+            return float(stop[0]), stop[1]
+        return (None, None) if k is None else (float(t[k]), why)
+
     def describe(self) -> str:
         """The rule in one line, for a batch's reason: ``|e| > 21, |x| > [21, 98], u at the limit > 0.25 s``."""
         return (f'|e| > {self.e_max:.4g}, |x| > [{", ".join(f"{v:.4g}" for v in self.x_max)}], '

@@ -31,12 +31,14 @@ from ..errors import ScenarioError
 from ..limits import value_error
 from .ops import SCALAR, Ops
 
-__all__ = ['DEFAULT_U_LIMIT', 'SAFETY_KEYS', 'ActuatorGuard', 'SafetyConfig', 'parse_safety']
+__all__ = ['DEFAULT_U_LIMIT', 'DEFAULT_WATCHDOG', 'SAFETY_KEYS', 'ActuatorGuard', 'SafetyConfig', 'parse_safety']
 
 SAFETY_KEYS = {'u_limit', 'watchdog', 'safe_u'}
 DEFAULT_U_LIMIT = 1000.0
 """Default |u| limit: 3× the paper scenario's largest command (327, at t = 0), so the
 paper's results are untouched while a runaway command is still cut off."""
+DEFAULT_WATCHDOG = 0.02
+"""Default watchdog time (s): twenty control periods of the paper's 1 kHz loop."""
 
 
 @dataclass(frozen=True)
@@ -50,7 +52,7 @@ class SafetyConfig:
     """
 
     u_limit: float = DEFAULT_U_LIMIT
-    watchdog: float = 0.02
+    watchdog: float = DEFAULT_WATCHDOG
     safe_u: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
@@ -137,6 +139,14 @@ class ActuatorGuard:
         self.last_valid = t
         self.u = u
         return u
+
+    def arm(self, t: float) -> None:
+        """t = 0 of a run, or an activation: the controller gets one watchdog time for its first command.
+
+        Args:
+            t: Now (before t = 0 counts as 0).
+        """
+        self.last_valid = max(t, 0.0)
 
     def trip_within(self, t0: float, t1: float, fed: Sequence[float] = ()) -> float | None:
         """When the watchdog trips inside the gap (t0, t1) of an emulated drive, if it does.

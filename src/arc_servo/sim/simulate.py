@@ -417,12 +417,10 @@ def simulate(scenario: Scenario, duration: float | None = None) -> SimResult:
     rec = run_loop(ctrl, plant, _reference(scenario), steps, T, SCALAR, (), sense,
                    limit=ActuatorGuard(scenario.safety).limit)
     wall = time.perf_counter() - t0
-    diverged_at, reason = rec.pop('diverged_at'), rec.pop('diverged_reason')
-    # the verdict on the record (what a bag of it shows); the loop's own stop counts where
-    # the sample that blew up could not be computed, and so is not in the record
-    k, why = scenario.divergence.first_diverged(rec['t'], rec['x'][:, 0] - rec['xd'][:, 0], rec['x'], rec['u'])
-    if k is not None:
-        diverged_at, reason = float(rec['t'][k]), why
+    stop = rec.pop('diverged_at'), rec.pop('diverged_reason')
+    # the verdict on the record (what a bag of it shows), or the loop's own stop
+    diverged_at, reason = scenario.divergence.verdict(rec['t'], rec['x'][:, 0] - rec['xd'][:, 0], rec['x'],
+                                                      rec['u'], stop)
     x_true = rec.pop('x_true')
     res = SimResult(scenario, wall_time=wall, **rec)
     res.extra['x_true'] = x_true

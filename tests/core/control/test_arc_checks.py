@@ -25,7 +25,7 @@ def test_controller_keeps_its_inputs():
     sc = load_scenario('paper')
     ctrl = ARCController(sc.spec, sc.bounds, sc.controller)
     assert ctrl.spec is sc.spec and ctrl.bounds is sc.bounds and ctrl.config is sc.controller
-    assert ctrl.mb == pytest.approx((0.25, 2.7))
+    assert (ctrl.bounds.mb.lo, ctrl.bounds.mb.hi) == pytest.approx((0.25, 2.7))
     assert ctrl.n == 2 and ctrl.Lam == (20.0, 1.0)
 
 

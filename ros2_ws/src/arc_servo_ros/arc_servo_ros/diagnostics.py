@@ -123,7 +123,6 @@ class DiagnosticsPublisher:
         self._hardware_id = hardware_id or node.get_name()
         self._pub = node.create_publisher(DiagnosticArray, TOPIC_ROS_DIAGNOSTICS, QOS_CONTROL)
         self._last = node.get_clock().now()
-        self.worst = 0
         self.timer = node.create_timer(DIAGNOSTICS_PERIOD, self.publish)
         node.add_on_set_parameters_callback(self._on_set)
 
@@ -141,7 +140,6 @@ class DiagnosticsPublisher:
         self._last = now
         window, extra = self._window(seconds)
         level, reasons = assess(window, self.thresholds)
-        self.worst = max(self.worst, level)
         figures = {'rate_hz': window.rate, 'on_time': window.on_time,
                    'latency_median_ms': window.latency_median * 1e3, 'missed_cycles': window.missed,
                    'watchdog_active': window.watchdog_active, 'watchdog_trips': window.watchdog_trips,

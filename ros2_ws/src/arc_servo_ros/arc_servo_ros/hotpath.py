@@ -29,11 +29,14 @@ from typing import Any, Callable, Sequence
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.serialization import deserialize_message
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray, Int64
 
 from arc_servo.bag.codec import get_codec
+from arc_servo.contract import PLANT_TIMING_FIELDS, TOPIC_COMMAND, TOPIC_PLANT_TIMING
 
-__all__ = ['SERVICE_PERIOD', 'Deadlines', 'RawReader', 'RawWriter', 'Waiter', 'serve_loop']
+from .common import QOS_CONTROL, QOS_LATCHED, QOS_LATEST, QOS_PUBLISH, TOPIC_DONE, TOPIC_PROGRESS
+
+__all__ = ['SERVICE_PERIOD', 'Deadlines', 'RawReader', 'RawWriter', 'Waiter', 'plant_side_topics', 'serve_loop']
 
 SERVICE_PERIOD = 0.05
 """Seconds between the executor passes of a node in its own loop (start stamp, parameter and
@@ -162,6 +165,29 @@ class RawReader:
             if data is not None:
                 newest = data
         return newest, n
+
+
+def plant_side_topics(node: Any, validator: Any, on_command: Callable[..., None],
+                      lockstep: bool = False) -> tuple[RawWriter, Any, Any, RawReader]:
+    """The contract's topics of a plant side besides its state (plant_sim, servo_driver, the bridge).
+
+    Args:
+        node: The plant-side node.
+        validator: Its validator of /servo/command.
+        on_command: The command subscription's callback (a shared executor; a node in its own
+            loop takes the messages through the reader).
+        lockstep: Commands reliable and queued (every step's command counts), not keep-last 1.
+
+    Returns:
+        ``(timing, done, progress, commands)``: /servo/plant/timing pre-serialized, the latched
+        /servo/done and the /servo/progress publishers, and the reader of /servo/command.
+    """
+    timing = RawWriter(node.create_publisher(Float64MultiArray, TOPIC_PLANT_TIMING, QOS_PUBLISH), PLANT_TIMING_FIELDS)
+    done = node.create_publisher(Int64, TOPIC_DONE, QOS_LATCHED)
+    progress = node.create_publisher(Float64, TOPIC_PROGRESS, QOS_CONTROL)
+    commands = RawReader(node.create_subscription(Float64MultiArray, TOPIC_COMMAND, on_command,
+                                                  QOS_CONTROL if lockstep else QOS_LATEST, raw=True), validator)
+    return timing, done, progress, commands
 
 
 class Waiter:

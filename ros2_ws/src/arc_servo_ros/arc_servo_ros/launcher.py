@@ -30,14 +30,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
-from arc_servo.runstatus import DIVERGED, write_reason
+from arc_servo.runstatus import DIVERGED, EXIT_DIVERGED, write_reason
 from arc_servo.scenario import Scenario
-from arc_servo.shm import CKPT_PREFIX, WORK_PREFIX
+from arc_servo.shm import CKPT_PREFIX
 
 from .monitor import expected_endpoints, start_monitor
 from .params import RATE_RANGE
 from .params_file import COMPOSED_PROCESS, LIVE_VIEW, PLANTS, node_parameters, plant_node, write_params_file
-from .supervisor import Proc, RunLogs, fresh_domain_id, graph_env, rt_levels, say, shut_down, start_node, watch
+from .supervisor import (
+    Proc,
+    RunLogs,
+    fresh_domain_id,
+    graph_env,
+    rt_levels,
+    say,
+    shut_down,
+    start_node,
+    watch,
+    work_dir,
+)
 
 if TYPE_CHECKING:
     from .ros2_control_io import Ros2ControlSetup
@@ -179,7 +190,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         params[name].setdefault('autostart', False)
     managed = [name for name in (pnode, 'arc_controller') if params[name]['autostart'] is False]
     bag.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f'{WORK_PREFIX}{os.getpid()}_'))
+    work = work_dir()
     logs = RunLogs(bag)             # in the bag folder as soon as the recorder has made it
     params_file = work / 'params.yaml'
     # why the run ends early, for the bag's status (arc_servo.runstatus); the recorder reads it as it closes
@@ -228,13 +239,13 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         def exited(p: Proc, rc: int) -> None:
             # a crash (signal, or an unexpected code) is respawned; a node that stopped
             # for a reason (2: bad parameters, 3: the loop diverged) is not
-            if p.name in respawn and rc not in (0, 2, 3) and result.restarts.get(p.name, 0) < MAX_RESTARTS:
+            if p.name in respawn and rc not in (0, 2, EXIT_DIVERGED) and result.restarts.get(p.name, 0) < MAX_RESTARTS:
                 result.restarts[p.name] = result.restarts.get(p.name, 0) + 1
                 say(progress, f'\n[run] {p.name} died (exit code {rc}); respawning '
                               f'(restart {result.restarts[p.name]})')
                 start(p.name, respawned=True)
                 return
-            if rc == 3 and p.name in (pnode, COMPOSED_PROCESS):
+            if rc == EXIT_DIVERGED and p.name in (pnode, COMPOSED_PROCESS):
                 ending.append(f'{DIVERGED}: {p.name} stopped the loop (exit code 3)')
                 result.diverged = p.name
                 raise _Diverged
@@ -277,7 +288,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     if failed:
         detail = '\n'.join(f'--- {k}:\n{tails[k]}' for k in tails)
         raise LaunchError(f'{failed}\nlast log lines of the nodes:\n{detail}')
-    bad = {k: v for k, v in result.exit_codes.items() if v != 0 and not (k == result.diverged and v == 3)}
+    bad = {k: v for k, v in result.exit_codes.items() if v != 0 and not (k == result.diverged and v == EXIT_DIVERGED)}
     if bad:
         detail = '\n'.join(f'--- {k} (exit {v}):\n{tails[k]}' for k, v in bad.items())
         raise LaunchError(f'node(s) {", ".join(bad)} exited abnormally:\n{detail}')

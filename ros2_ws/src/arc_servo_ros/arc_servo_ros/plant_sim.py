@@ -40,10 +40,8 @@ from std_msgs.msg import Float64, Float64MultiArray, Int64
 
 from arc_servo.bag.codec import encode_clock
 from arc_servo.contract import (
-    PLANT_TIMING_FIELDS,
     TOPIC_CLOCK,
     TOPIC_COMMAND,
-    TOPIC_PLANT_TIMING,
     TOPIC_STATE,
     TOPIC_TRUTH,
     command_fields,
@@ -56,7 +54,7 @@ from arc_servo.model.divergence import DIVERGENCE_ERRORS, beyond_limit, is_diver
 from arc_servo.model.plant import Plant
 from arc_servo.model.safety import ActuatorGuard, parse_safety
 from arc_servo.model.sensor import Sensor, parse_sensor
-from arc_servo.runstatus import DONE_DIVERGED
+from arc_servo.runstatus import DONE_DIVERGED, EXIT_DIVERGED
 from arc_servo.scenario import PLANT_KEYS, parse_plant_spec, parse_plant_truth
 
 from . import common
@@ -73,7 +71,7 @@ from .common import (
     spin_until,
 )
 from .diagnostics import DiagnosticsPublisher, LoopWindow, diagnostics_params
-from .hotpath import SERVICE_PERIOD, Deadlines, RawReader, RawWriter
+from .hotpath import SERVICE_PERIOD, Deadlines, RawWriter, plant_side_topics
 from .managed import ManagedLoopNode, lifecycle_params
 from .params import common_params, scenario_error, section_params
 from .ros2_control_io import (
@@ -166,13 +164,8 @@ class PlantSim(ManagedLoopNode):
                 Float64MultiArray, hw.command_topic, self.on_command_raw, common.QOS_LATEST, raw=True),
                 self.cmd_valid, lambda: self.last_state_t)
         else:
-            timing = self.create_publisher(Float64MultiArray, TOPIC_PLANT_TIMING, common.QOS_PUBLISH)
-            self.out_timing = RawWriter(timing, PLANT_TIMING_FIELDS)
-            self.pub_done = self.create_publisher(Int64, common.TOPIC_DONE, common.QOS_LATCHED)
-            self.pub_progress = self.create_publisher(Float64, common.TOPIC_PROGRESS, common.QOS_CONTROL)
-            self.commands = RawReader(self.create_subscription(
-                Float64MultiArray, TOPIC_COMMAND, self.on_command_raw,
-                common.QOS_LATEST if self.mode == 'realtime' else common.QOS_CONTROL, raw=True), self.cmd_valid)
+            self.out_timing, self.pub_done, self.pub_progress, self.commands = plant_side_topics(
+                self, self.cmd_valid, self.on_command_raw, lockstep=self.mode == 'lockstep')
         self.pub_clock = (self.create_publisher(Clock, TOPIC_CLOCK, common.QOS_PUBLISH)
                           if self.mode == 'lockstep' else None)
         if self.mode == 'lockstep' and self.recorder_lag > 0:
@@ -196,7 +189,7 @@ class PlantSim(ManagedLoopNode):
             # time base, instead of integrating the time it did not exist.
             self.plant.t = now
             self.get_logger().warning(f'joined the run at t = {now:.3f} s')
-        self.guard.last_valid = now        # the controller gets one watchdog time for its first command
+        self.guard.arm(now)
         if self.mode == 'lockstep':
             # Step 0 only once its readers are matched: the gate opened when the launcher
             # saw the graph, but this writer's own matching may lag, and a lost step 0
@@ -219,7 +212,7 @@ class PlantSim(ManagedLoopNode):
     def on_loop_activate(self) -> None:
         """Activate: the controller gets one watchdog time for its first command, as at t = 0."""
         if self.gate.started:
-            self.guard.last_valid = max(self.gate.now(), 0.0)
+            self.guard.arm(self.gate.now())
 
     def on_loop_deactivate(self) -> None:
         """Deactivate: the safe command acts from now (realtime; in lockstep the plant waits)."""
@@ -266,7 +259,7 @@ class PlantSim(ManagedLoopNode):
             self.timer.cancel()
         self.pub_progress.publish(Float64(data=self.last_state_t))   # the final t, for the launcher
         # the step count; a diverged loop says so (arc_servo.runstatus: the bag is not complete)
-        self.pub_done.publish(Int64(data=DONE_DIVERGED if self.exit_code == 3 else self.k))
+        self.pub_done.publish(Int64(data=DONE_DIVERGED if self.exit_code == EXIT_DIVERGED else self.k))
         overruns = (f'; {self.deadlines.overruns} overruns ({self.deadlines.missed} deadlines missed)'
                     if self.deadlines is not None else '')
         self.get_logger().info(f'done after {self.k} steps; {self.cmd_valid.invalid} invalid commands, '
@@ -275,7 +268,7 @@ class PlantSim(ManagedLoopNode):
     def diverge(self, t: float, why: str) -> None:
         """The simulated loop blew up: stop the run and exit with code 3 (no quiet garbage)."""
         self.get_logger().error(f'closed loop diverged at t={t:.4f} s ({why}); stopping')
-        self.exit_code = 3
+        self.exit_code = EXIT_DIVERGED
         self.finish()
 
     def integrate(self, dt: float, t: float) -> bool:

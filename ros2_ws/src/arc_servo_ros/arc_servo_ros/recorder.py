@@ -75,6 +75,8 @@ from .common import (
 )
 from .params import live_params
 
+SINCE_FIRST = frozenset({TOPIC_ROS_DIAGNOSTICS})
+"""Topics whose writers publish before the graph is matched: loss counted from the first sample received."""
 GRAPH_KEY = 'arc_servo.graph'
 LOST_KEY = 'arc_servo.recorder_lost'
 DEFAULT_TOPICS = [TOPIC_DESIRED, TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS, TOPIC_TRUTH,
@@ -256,7 +258,9 @@ class Recorder(Node):
         n = 0
         last = None
         write = self.writer.write_raw
-        live = self.live_raw if self.live is not None else {}
+        # the live view's share, only of the topics a subscribed channel needs (none: nothing kept)
+        wanted = self.live.wanted() if self.live is not None else ()
+        live = {t: raws for t, raws in self.live_raw.items() if t in wanted} if wanted else {}
         for topic, sub in self.subs:
             keep = live.get(topic)          # the live view's share (LiveFeed.pick decimates it)
             with sub.handle:
@@ -291,12 +295,17 @@ class Recorder(Node):
 
         A writer numbers its samples 1, 2, …; samples repaired late by the reliable
         protocol arrive out of order but are not lost, while samples the writer's history
-        no longer held (or sent before this reader matched) never arrive at all.
+        no longer held (or sent before this reader matched) never arrive at all. The loop's
+        topics start at t = 0, after every reader is matched, so a missing first sample is a
+        loss; /diagnostics is published from a node's start on, before anyone waits for the
+        recorder, so there the count starts at the first sample received.
         """
         seq = info.get('publication_sequence_number')
         if seq is None:
             return
         key = (topic, bytes(info['publisher_gid']['data']))
+        if key not in self._seq and topic in SINCE_FIRST:
+            self._seq[key] = (seq - 1, 0)          # the samples before this one were before the recording
         top, got = self._seq.get(key, (0, 0))
         new = (max(top, seq), got + 1)
         self._seq[key] = new

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,7 @@ from .launcher import LOCKSTEP_STALL, LaunchError, UsageError, live_view
 from .live import LIVE_NODE, watched
 from .monitor import start_monitor
 from .params_file import node_parameters, write_params_file
-from .supervisor import Proc, fresh_domain_id, graph_env, say, shut_down, start_node, watch
+from .supervisor import Proc, fresh_domain_id, graph_env, say, shut_down, start_node, watch, work_dir
 
 
 def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start_offset: float = 0.0,
@@ -73,7 +72,7 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
         raise UsageError('--live watches a realtime replay (the bag at its own timing), not --mode lockstep')
     domain = fresh_domain_id() if domain is None else domain
     env = graph_env(domain)
-    work = Path(tempfile.mkdtemp(prefix='arc_servo_replay_'))
+    work = work_dir()
     report = work / 'report.json'
     params = node_parameters(sc, mode, duration, work / 'unused_bag', 'replay', live=view)
     params = {'arc_controller': params['arc_controller'],

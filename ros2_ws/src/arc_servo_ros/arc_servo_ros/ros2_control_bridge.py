@@ -50,7 +50,7 @@ from arc_servo.model.safety import ActuatorGuard, parse_safety
 from . import common
 from .common import Param, ParameterError, StartGate, Validator, declare, log_watchdog, nest, run_node, wall_ns
 from .diagnostics import DiagnosticsPublisher, LoopWindow
-from .hotpath import RawReader, RawWriter, serve_loop
+from .hotpath import RawWriter, plant_side_topics, serve_loop
 from .managed import ManagedLoopNode
 from .params import hardware_side_params, scenario_error
 from .ros2_control_io import (
@@ -113,18 +113,13 @@ class Ros2ControlBridge(ManagedLoopNode):
         self.cmd_valid = Validator(self, contract.TOPIC_COMMAND, command_fields())
         self.out_state = RawWriter(self.create_publisher(Float64MultiArray, contract.TOPIC_STATE, common.QOS_PUBLISH),
                                    state_fields(self.n))
-        timing = self.create_publisher(Float64MultiArray, contract.TOPIC_PLANT_TIMING, common.QOS_PUBLISH)
-        self.out_timing = RawWriter(timing, contract.PLANT_TIMING_FIELDS)
         self.out_command = JointCommandWriter(self.create_publisher(Float64MultiArray, js.command_topic,
                                                                     QOS_HARDWARE),
                                               js.joints_in_command, js.joint_index)
-        self.pub_done = self.create_publisher(Int64, common.TOPIC_DONE, common.QOS_LATCHED)
-        self.pub_progress = self.create_publisher(Float64, common.TOPIC_PROGRESS, common.QOS_CONTROL)
+        self.out_timing, self.pub_done, self.pub_progress, self.commands = plant_side_topics(
+            self, self.cmd_valid, self.on_command_raw)
         # keep-last 1, best effort: a bridge that falls behind takes the newest state, as the controller does
         self.state_sub = self.create_subscription(JointState, js.state_topic, self.on_joint_state, common.QOS_LATEST)
-        commands = self.create_subscription(Float64MultiArray, contract.TOPIC_COMMAND, self.on_command_raw,
-                                            common.QOS_LATEST, raw=True)
-        self.commands = RawReader(commands, self.cmd_valid)
         self.gate = StartGate(self, self.on_start, values['start_immediately'])
         self.window = LoopWindow(self.period)
         self._silences = 0
@@ -166,7 +161,7 @@ class Ros2ControlBridge(ManagedLoopNode):
         self.k += 1
 
     # -- command ----------------------------------------------------------------
-    def on_command_raw(self, raw: bytes, received_ns: int | None = None) -> None:
+    def on_command_raw(self, raw: bytes) -> None:
         """Validate, limit and forward a serialized command to the joint's controller."""
         data = self.commands.decode(raw)
         if data is None or self.finished_run or not self.gate.started or not self.active:
@@ -215,7 +210,7 @@ class Ros2ControlBridge(ManagedLoopNode):
     def on_loop_activate(self) -> None:
         """Activate: the controller gets one watchdog time for its first command, as at t = 0."""
         if self.gate.started:
-            self.guard.last_valid = max(self.gate.now(), 0.0)
+            self.guard.arm(self.gate.now())
 
     # -- run --------------------------------------------------------------------
     def on_start(self) -> None:
@@ -224,7 +219,7 @@ class Ros2ControlBridge(ManagedLoopNode):
         self.get_logger().info(f'start: realtime, joint {js.joint!r} from {js.state_topic}, commands to '
                                f'{js.command_topic} (slot {js.joint_index} of {js.joints_in_command}), '
                                f'{self.duration} s')
-        self.guard.last_valid = max(self.gate.now(), 0.0)
+        self.guard.arm(self.gate.now())
         self.last_rx = time.monotonic()
         if not self.own_loop:
             self.watchdog_timer = self.create_timer(self.period, self.on_watchdog)
@@ -280,7 +275,7 @@ class Ros2ControlBridge(ManagedLoopNode):
             while (msg := self._take_state()) is not None:
                 self.on_joint_state(msg)
             while (got := self.commands.take()) is not None:
-                self.on_command_raw(*got)
+                self.on_command_raw(got[0])
 
         serve_loop(self, [self.state_sub, self.commands.subscription], stop, take, period=self.period,
                    on_period=self.on_watchdog)

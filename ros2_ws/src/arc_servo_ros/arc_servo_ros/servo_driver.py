@@ -63,7 +63,7 @@ from arc_servo.model.safety import ActuatorGuard, parse_safety
 from . import common
 from .common import Param, ParameterError, StartGate, Validator, declare, log_watchdog, nest, run_node
 from .diagnostics import DiagnosticsPublisher, LoopWindow
-from .hotpath import RawReader, RawWriter, serve_loop
+from .hotpath import RawWriter, plant_side_topics, serve_loop
 from .managed import ManagedLoopNode
 from .params import hardware_side_params, scenario_error
 
@@ -153,13 +153,8 @@ class ServoDriver(ManagedLoopNode):
         # pre-serialized (arc_servo_ros.hotpath): the reader thread publishes 2 messages per cycle
         self.out_state = RawWriter(self.create_publisher(Float64MultiArray, contract.TOPIC_STATE, common.QOS_PUBLISH),
                                    state_fields(self.n))
-        timing = self.create_publisher(Float64MultiArray, contract.TOPIC_PLANT_TIMING, common.QOS_PUBLISH)
-        self.out_timing = RawWriter(timing, contract.PLANT_TIMING_FIELDS)
-        self.pub_done = self.create_publisher(Int64, common.TOPIC_DONE, common.QOS_LATCHED)
-        self.pub_progress = self.create_publisher(Float64, common.TOPIC_PROGRESS, common.QOS_CONTROL)
-        commands = self.create_subscription(Float64MultiArray, contract.TOPIC_COMMAND, self.on_command_raw,
-                                            common.QOS_LATEST, raw=True)
-        self.commands = RawReader(commands, self.cmd_valid)
+        self.out_timing, self.pub_done, self.pub_progress, self.commands = plant_side_topics(
+            self, self.cmd_valid, self.on_command_raw)
         self.gate = StartGate(self, self.on_start, values['start_immediately'])
         self.window = LoopWindow(self.period)
         self._links_lost = 0
@@ -353,7 +348,7 @@ class ServoDriver(ManagedLoopNode):
         window = self.window.close(seconds, self.gate.started and not self.finished_run,
                                    {'cycles': self.k, 'late': self.late_total, 'invalid': self.cmd_valid.invalid,
                                     'trips': self.guard.trips},
-                                   latency_median=self.latency, watchdog_active=self.safe)
+                                   watchdog_active=self.safe)
         lost, self._links_lost = self.link_losses - self._links_lost, self.link_losses
         return window, {'link_losses': str(lost), 'connections': str(self.links), 'resets': str(self.resets),
                         'state_frames_lost': str(self.seqs.lost), 'crc_errors': str(self.parser.crc_errors)}
@@ -361,9 +356,14 @@ class ServoDriver(ManagedLoopNode):
     def on_start(self) -> None:
         """t = 0: arm the watchdog timer."""
         self.get_logger().info(f'start: realtime, drive on {self.port_name}, {self.duration} s')
-        self.guard.last_valid = max(self.gate.now(), 0.0)
+        self.guard.arm(self.gate.now())
         if not self.own_loop:
             self.watchdog_timer = self.create_timer(self.period, self.on_watchdog)
+
+    def on_loop_activate(self) -> None:
+        """Activate: the controller gets one watchdog time for its first command, as at t = 0."""
+        if self.gate.started:
+            self.guard.arm(self.gate.now())
 
     def on_command_raw(self, raw: bytes) -> None:
         """Validate, limit and forward a serialized command to the drive."""
@@ -377,6 +377,7 @@ class ServoDriver(ManagedLoopNode):
             if t_state > self.answered_t or self.answered_t != self.answered_t:
                 self.answered_t = t_state
                 self.latency = now - t_state
+                self.window.latency(self.latency)      # the window's median, not the newest value
 
     def on_loop_deactivate(self) -> None:
         """Deactivate: the drive gets the safe command now; commands are ignored until activate."""

@@ -13,10 +13,13 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
+
+from arc_servo.shm import WORK_PREFIX
 
 from .common import ros_env_defaults
 from .params_file import COMPOSED_PROCESS
@@ -32,6 +35,14 @@ def fresh_domain_id() -> int:
         d = random.SystemRandom().randint(1, 101)
         if str(d) != current:
             return d
+
+
+def work_dir() -> Path:
+    """A fresh work folder of this launcher (params file, reason file): ``arc_servo_run_<pid>_*``.
+
+    The pid in its name lets ``arc_servo.shm.clean_shm`` remove it when this process was killed.
+    """
+    return Path(tempfile.mkdtemp(prefix=f'{WORK_PREFIX}{os.getpid()}_'))
 
 
 def graph_env(domain: int) -> dict[str, str]:
