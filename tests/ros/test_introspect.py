@@ -60,8 +60,12 @@ def test_topic_node_param_on_a_running_graph(running) -> None:
             break
     assert '/servo/state [std_msgs/msg/Float64MultiArray]' in topics.stdout.splitlines()
     assert '/diagnostics [diagnostic_msgs/msg/DiagnosticArray]' in topics.stdout.splitlines()
-    nodes = _cli('node', 'list', '--domain-id', domain).stdout.split()
-    assert {'/plant_sim', '/arc_controller', '/trajectory', '/recorder'} <= set(nodes)
+    graph = {'/plant_sim', '/arc_controller', '/trajectory', '/recorder'}
+    for _ in range(3):          # each call is a new participant: it may discover part of the graph
+        nodes = _cli('node', 'list', '--domain-id', domain).stdout.split()
+        if graph <= set(nodes):
+            break
+    assert graph <= set(nodes)
     assert not any(n.startswith('/_') for n in nodes)                 # the tool's own node is hidden
     hz = _cli('topic', 'hz', '/servo/state', '--duration', '2.5', '--domain-id', domain)
     assert hz.returncode == 0, hz.stderr
