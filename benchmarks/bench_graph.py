@@ -11,17 +11,20 @@ Each repeat runs, one after the other (never two timing jobs at once):
 3. the same with ``--compose`` (plant_sim, arc_controller, trajectory in one process);
 4. ``arc-servo run --mode lockstep`` for ``duration`` s of simulated time, and composed;
 5. the driver path: ``arc-servo device`` on a pty and ``arc-servo run --plant driver``;
-6. with ``--live``: the realtime graph of (2) again with ``--live`` (the Foxglove view,
+6. the transport floor (benchmarks/floor_node.py): the same processes, topics, QoS and
+   loop shapes with no math, no checks, no /diagnostics and no bag, realtime and lockstep,
+   separate and composed: what rclpy and Fast DDS cost for this topology on the machine;
+7. with ``--live``: the realtime graph of (2) again with ``--live`` (the Foxglove view,
    hosted by the recorder) and a viewer subscribed to every channel all the time (a
    WebSocket client in a thread of this process, as Foxglove would be; its own CPU is not the
    graph's), for the graph's CPU and on-time fraction beside (2)'s.
 
 It prints the on-time fraction and the state→command latency median of (1) and (2) and
 their ratios measured in the same repeat, the plant's achieved state rate, the lockstep
-real-time factors, and the CPU of every process in cores (user + system from /proc over
-the steady part of each run: 1 s after the plant side logged its start, for
-``duration`` - 2 s), then the medians over the repeats with the machine and the date.
-Every process gets its own ROS_DOMAIN_ID and loopback-only discovery.
+real-time factors, the graph's figures over the floor's of the same repeat, and the CPU
+of every process in cores (user + system from /proc over the steady part of each run: 1 s
+after the plant side logged its start, for ``duration`` - 2 s), then the medians over the
+repeats with the machine and the date. Every process gets its own ROS_DOMAIN_ID and loopback-only discovery.
 """
 
 from __future__ import annotations
@@ -192,6 +195,61 @@ def graph(mode: str, duration: float, work: Path, prio: int, extra: Sequence[str
     return metrics
 
 
+def _proc_cpu(pid: int) -> float:
+    """User + system CPU seconds of one process (0 once it is gone)."""
+    try:
+        f = (Path('/proc') / str(pid) / 'stat').read_text().rsplit(')', 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(f[11]) + int(f[12])) / _TICK
+
+
+FLOOR_ROLES = {False: ('recorder', 'trajectory', 'controller', 'plant'), True: ('recorder', 'composed')}
+"""The floor's processes, started in this order (the plant side last: it waits for its readers)."""
+
+
+def floor(mode: str, duration: float, prio: int, composed: bool) -> dict[str, Any]:
+    """The graph's topology with nothing but its messages (floor_node.py): the plant side's figures and CPU.
+
+    CPU per process over the same window as :func:`graph`'s (1 s after the loop began, for
+    ``duration`` - 2 s), realtime only.
+    """
+    env = _env()
+    procs: dict[str, subprocess.Popen[str]] = {}
+    try:
+        for role in FLOOR_ROLES[composed]:
+            procs[role] = subprocess.Popen([*_chrt(prio), sys.executable, str(HERE / 'floor_node.py'), role, mode,
+                                            str(duration)], env=env, stdout=subprocess.PIPE,
+                                           stderr=subprocess.DEVNULL, text=True)
+        side = procs['composed' if composed else 'plant']
+        assert side.stdout is not None
+        if side.stdout.readline().strip() != 'start':
+            raise SystemExit(f'floor {mode}: the plant side did not start: {side.stdout.read()}')
+        cpu: dict[str, float] = {}
+        window = duration - 2.0
+        if mode == 'realtime' and window > 0:
+            time.sleep(1.0)
+            a = {r: _proc_cpu(p.pid) for r, p in procs.items()}
+            time.sleep(window)
+            cpu = {r: (_proc_cpu(p.pid) - a[r]) / window for r, p in procs.items()}
+            cpu['total'] = sum(cpu.values())
+        out = side.stdout.readline()
+        if side.wait(duration * 30 + 60) != 0 or not out:
+            raise SystemExit(f'floor {mode}: the plant side exited {side.returncode}: {out}')
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.terminate()
+        for p in procs.values():
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    res = json.loads(out)
+    res['cpu'] = cpu
+    return res
+
+
 def viewer(port: int, stop: threading.Event, seen: dict[str, Any]) -> None:
     """A Foxglove client: connect (retrying while the server comes up), subscribe to every channel, count."""
     from websockets.exceptions import ConnectionClosed, InvalidHandshake  # noqa: PLC0415 - only with --live
@@ -268,6 +326,8 @@ def main() -> int:
                     'composed': graph('realtime', args.duration, Path(tmp), prio, ['--compose']),
                     'lockstep': graph('lockstep', args.duration, Path(tmp), prio),
                     'lockstep_composed': graph('lockstep', args.duration, Path(tmp), prio, ['--compose'])}
+            fl = {(mode, comp): floor(mode, args.duration, prio, comp)
+                  for mode in ('realtime', 'lockstep') for comp in (False, True)}
             if not args.no_driver:
                 runs['driver'] = driver(args.duration, Path(tmp), prio)
             if args.live:
@@ -287,6 +347,15 @@ def main() -> int:
                 'composed_latency_ms': runs['composed']['loop']['latency']['median'] * 1e3,
                 'composed_cpu': runs['composed']['cpu'].get('total', math.nan),
                 'lockstep_composed_rtf': runs['lockstep_composed']['real_time_factor'],
+                'floor_on_time': fl['realtime', False]['on_time_fraction'],
+                'floor_state_rate': fl['realtime', False]['state_rate'],
+                'floor_stalls': fl['realtime', False]['stalls'],
+                'floor_latency_ms': fl['realtime', False]['latency_median'] * 1e3,
+                'floor_cpu': fl['realtime', False]['cpu'].get('total', math.nan),
+                'floor_composed_on_time': fl['realtime', True]['on_time_fraction'],
+                'floor_composed_cpu': fl['realtime', True]['cpu'].get('total', math.nan),
+                'floor_lockstep_rtf': fl['lockstep', False]['real_time_factor'],
+                'floor_lockstep_composed_rtf': fl['lockstep', True]['real_time_factor'],
             }
             if 'driver' in runs:
                 dl = runs['driver']['loop']
@@ -302,12 +371,20 @@ def main() -> int:
             row['on_time_ratio'] = row['graph_on_time'] / row['echo_on_time']
             row['latency_ratio'] = row['graph_latency_ms'] / row['echo_latency_ms']
             row['composed_on_time_ratio'] = row['composed_on_time'] / row['echo_on_time']
+            row['floor_on_time_ratio'] = row['floor_on_time'] / row['echo_on_time']
+            row['cpu_over_floor'] = row['graph_cpu'] / row['floor_cpu']
+            row['on_time_over_floor'] = row['graph_on_time'] / row['floor_on_time']
+            row['lockstep_over_floor'] = row['lockstep_rtf'] / row['floor_lockstep_rtf']
+            row['composed_cpu_over_floor'] = row['composed_cpu'] / row['floor_composed_cpu']
+            row['lockstep_composed_over_floor'] = row['lockstep_composed_rtf'] / row['floor_lockstep_composed_rtf']
             rows.append(row)
             cpus.setdefault('echo', []).append({'ping': e['cpu_ping'], 'pong': e['cpu_pong'],
                                                 'total': e['cpu_ping'] + e['cpu_pong']})
             for name in ('realtime', 'composed', 'driver', 'live'):
                 if name in runs:
                     cpus.setdefault(name, []).append(runs[name]['cpu'])
+            cpus.setdefault('floor', []).append(fl['realtime', False]['cpu'])
+            cpus.setdefault('floor composed', []).append(fl['realtime', True]['cpu'])
             print(f'repeat {r + 1}: ' + ', '.join(f'{k}={v:.4g}' for k, v in row.items()), flush=True)
     med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
     print(f'\n{os.uname().nodename}, {os.cpu_count()} cores, {time.strftime("%Y-%m-%d")}: medians over', len(rows),
@@ -326,6 +403,16 @@ def main() -> int:
               f'state rate {med["driver_state_rate"]:.1f} Hz')
     print(f'  composed graph : on time {med["composed_on_time"]:.4f} (ratio {med["composed_on_time_ratio"]:.3f}), '
           f'latency median {med["composed_latency_ms"]:.3f} ms, state rate {med["composed_state_rate"]:.1f} Hz')
+    print(f'  transport floor: on time {med["floor_on_time"]:.4f} (ratio {med["floor_on_time_ratio"]:.3f}), '
+          f'latency median {med["floor_latency_ms"]:.3f} ms, '
+          f'state rate {med["floor_state_rate"]:.1f} Hz, stalls {med["floor_stalls"]:.0f}, '
+          f'{med["floor_cpu"]:.3f} cores; '
+          f'composed on time '
+          f'{med["floor_composed_on_time"]:.4f}, {med["floor_composed_cpu"]:.3f} cores; lockstep '
+          f'{med["floor_lockstep_rtf"]:.2f}x, composed {med["floor_lockstep_composed_rtf"]:.2f}x')
+    print(f'  graph / floor (same repeat): CPU {med["cpu_over_floor"]:.2f}, on time {med["on_time_over_floor"]:.3f}, '
+          f'lockstep {med["lockstep_over_floor"]:.2f}; composed: CPU {med["composed_cpu_over_floor"]:.2f}, '
+          f'lockstep {med["lockstep_composed_over_floor"]:.2f}')
     if 'live_on_time' in med:
         print(f'  with --live    : on time {med["live_on_time"]:.4f} (without: {med["graph_on_time"]:.4f}), '
               f'recorder {med["live_recorder_cpu"]:+.3f} cores, whole graph {med["live_extra_cpu"]:+.3f} cores '

@@ -1,6 +1,9 @@
 """The nodes' 1 kHz path (arc_servo_ros.hotpath) and the processes that use it.
 
 - Deadlines: absolute deadlines, overruns counted and skipped (a fake clock: exact counts).
+- LogThrottle: the nodes' own log throttle (rclpy's costs 163 µs per suppressed call).
+- ExecutorGate: an executor pass only for a due timer, a request, or a non-hot message.
+- FileWriter: the checkpoint written by a thread, the newest text last, errors kept.
 - RawReader: the fast path (our own canonical bytes) and the long way (another writer's
   bytes, rclpy's deserializer and the Validator) give the same values and the same verdicts.
 - The separate-process graph (deadline loop, wait-set controller, raw messages) and the
@@ -14,12 +17,14 @@ import math
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 import pytest
 import rclpy
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
@@ -28,8 +33,8 @@ from arc_servo.contract import state_fields
 from arc_servo.scenario import load_scenario
 from arc_servo.sim.simulate import simulate
 from arc_servo_ros import hotpath
-from arc_servo_ros.common import QOS_LATEST, Validator
-from arc_servo_ros.hotpath import Deadlines, RawReader, RawWriter
+from arc_servo_ros.common import QOS_LATEST, LogThrottle, Validator
+from arc_servo_ros.hotpath import Deadlines, ExecutorGate, FileWriter, RawReader, RawWriter
 
 
 class FakeClock:
@@ -83,6 +88,87 @@ def _message(values: list[float], label: str, stride: int) -> Float64MultiArray:
     m.layout.dim = [MultiArrayDimension(label=label, size=len(values), stride=stride)]
     m.data = values
     return m
+
+
+def test_log_throttle_lets_one_message_per_key_and_period_through() -> None:
+    now = [10.0]
+    every = LogThrottle(clock=lambda: now[0])
+    assert every('stale') and not every('stale')          # the first one, then suppressed
+    assert every('no reference')                          # keys throttle independently
+    now[0] = 10.999
+    assert not every('stale')
+    now[0] = 11.0
+    assert every('stale') and not every('stale')          # one period after the last one let through
+    assert every('link', 5.0)
+    now[0] = 15.9
+    assert not every('link', 5.0) and every('stale')
+    now[0] = 16.0
+    assert every('link', 5.0)
+
+
+def test_file_writer_keeps_the_newest_text_and_reports_a_failed_write(tmp_path: Path) -> None:
+    target = tmp_path / 'estimates.json'
+    w = FileWriter(target)
+    for i in range(200):
+        w.submit(f'{{"k": {i}}}')
+    w.close()
+    assert json.loads(target.read_text()) == {'k': 199} and w.error is None
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['estimates.json']     # renamed, no .tmp left
+    w = FileWriter(target)
+    w.submit('{"k": 200}')
+    end = time.monotonic() + 5
+    while json.loads(target.read_text()) != {'k': 200} and time.monotonic() < end:
+        time.sleep(0.01)                                   # written without close: by the thread
+    assert json.loads(target.read_text()) == {'k': 200}
+    w.close()
+    bad = FileWriter(tmp_path / 'missing' / 'estimates.json')
+    bad.submit('{}')
+    bad.close()
+    assert isinstance(bad.error, FileNotFoundError)
+
+
+def _ready_within(gate: ExecutorGate, seconds: float) -> bool:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if gate.ready():
+            return True
+        time.sleep(0.005)
+    return False
+
+
+def test_executor_gate_wakes_for_timers_requests_and_other_topics_not_for_hot_ones(node: rclpy.node.Node) -> None:
+    from rcl_interfaces.srv import GetParameters  # noqa: PLC0415 - this test only
+
+    hot = node.create_subscription(Float64MultiArray, '/gate_hot', lambda _: None, QOS_LATEST, raw=True)
+    gate = ExecutorGate(node, [hot])
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    pub = node.create_publisher(Float64MultiArray, '/gate_hot', QOS_LATEST)
+    for _ in range(50):                                    # matched and delivered (the same participant)
+        pub.publish(_message([0.0], 't', 1))
+        time.sleep(0.01)
+        if hot.handle.take_message(hot.msg_type, True) is not None:
+            break
+    pub.publish(_message([0.0], 't', 1))
+    assert not _ready_within(gate, 0.3)                    # a hot message and a node at rest: no pass
+    other = node.create_subscription(Float64MultiArray, '/gate_other', lambda _: None, 10)
+    node.create_publisher(Float64MultiArray, '/gate_other', 10).publish(_message([0.0], 't', 1))
+    assert _ready_within(gate, 2.0)                        # a new entity is seen, and its message
+    for _ in range(3):                                     # one callback per pass: the hot one may come first
+        executor.spin_once(timeout_sec=0.0)
+    assert not gate.ready()                                # the passes took it
+    node.destroy_subscription(other)
+    fired: list[int] = []
+    timer = node.create_timer(0.2, lambda: fired.append(1))
+    assert not gate.ready() and _ready_within(gate, 1.0)   # a timer once it is due
+    executor.spin_once(timeout_sec=0.0)
+    assert fired == [1] and not gate.ready()               # and not again before its next period
+    node.destroy_timer(timer)
+    client = node.create_client(GetParameters, f'{node.get_fully_qualified_name()}/get_parameters')
+    assert client.wait_for_service(5.0)
+    client.call_async(GetParameters.Request(names=['use_sim_time']))
+    assert _ready_within(gate, 2.0)                        # a parameter request
+    executor.remove_node(node)
 
 
 def test_raw_reader_fast_path_equals_the_long_way(node: rclpy.node.Node) -> None:

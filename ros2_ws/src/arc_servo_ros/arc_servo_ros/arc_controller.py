@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from bisect import bisect_left
 from collections import deque
 from pathlib import Path
@@ -88,6 +87,7 @@ from .common import (
     QOS_PUBLISH,
     QOS_REFERENCE,
     QOS_REFERENCE_LIVE,
+    LogThrottle,
     Param,
     StartGate,
     Validator,
@@ -98,7 +98,7 @@ from .common import (
     spin_until,
 )
 from .diagnostics import DiagnosticsPublisher, LoopWindow, diagnostics_params
-from .hotpath import RawReader, RawWriter, serve_loop
+from .hotpath import FileWriter, RawReader, RawWriter, serve_loop
 from .managed import ManagedLoopNode, lifecycle_params
 from .params import common_params, scenario_error, section_params
 
@@ -175,6 +175,7 @@ class ArcControllerNode(ManagedLoopNode):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('arc_controller', **kwargs)
+        self.log_every = LogThrottle()
         values = declare(self, common_params() + [
             Param('trigger', 'state', 'state: compute on each state arrival; timer: on a timer',
                   choices=('state', 'timer')),
@@ -199,6 +200,7 @@ class ArcControllerNode(ManagedLoopNode):
         self.resume_file = Path(values['resume_file']) if values['resume_file'] else None
         self.resumed_from: float | None = None
         self.last_est_t = -math.inf
+        self.checkpoints: FileWriter | None = None     # the resume file's writer, from the first checkpoint
         self.stale_state = 0
         self.stale_desired = 0
         try:
@@ -289,14 +291,21 @@ class ArcControllerNode(ManagedLoopNode):
                                   f't = {self.resumed_from:.3f} s: {[round(v, 4) for v in theta]}')
 
     def _checkpoint(self, t: float) -> None:
-        """Write ϑ̂ to the resume file (atomically, so a crash mid-write leaves the old one)."""
-        tmp = self.resume_file.with_suffix('.tmp')
-        try:
-            tmp.write_text(json.dumps({'t': t, 'law': self.controller_type, 'theta': list(self.ctrl.theta)}))
-            os.replace(tmp, self.resume_file)
-        except OSError as exc:
+        """Hand ϑ̂ to the resume file's writer (a thread: no I/O in the 1 kHz path)."""
+        if self.checkpoints is None:
+            self.checkpoints = FileWriter(self.resume_file)
+        elif self.checkpoints.error is not None:
+            self.get_logger().error(f'cannot write the estimates checkpoint ({self.checkpoints.error}); '
+                                    'checkpoints off')
             self.resume_file = None
-            self.get_logger().error(f'cannot write the estimates checkpoint ({exc}); checkpoints off')
+            return
+        self.checkpoints.submit(json.dumps({'t': t, 'law': self.controller_type, 'theta': list(self.ctrl.theta)}))
+
+    def destroy_node(self) -> None:
+        """Write the last checkpoint handed over, then destroy the node."""
+        if self.checkpoints is not None:
+            self.checkpoints.close()
+        super().destroy_node()
 
     def on_desired_raw(self, raw: bytes) -> None:
         """Buffer a serialized reference sample; in lockstep it may release a waiting state."""
@@ -348,8 +357,8 @@ class ArcControllerNode(ManagedLoopNode):
             # wall time and judge every state's age wrong. (Lockstep never reads the clock
             # here, and its step 0 may arrive before the stamp: dropping it stalled the run.)
             self.before_start += 1
-            self.get_logger().warning(f'state before the start stamp: no command ({self.before_start} so far)',
-                                      throttle_duration_sec=1.0)
+            if self.log_every('before start'):
+                self.get_logger().warning(f'state before the start stamp: no command ({self.before_start} so far)')
             return
         t_s = state[0]
         xd, extrapolated = self.refs.at(t_s, self.tol)
@@ -367,8 +376,9 @@ class ArcControllerNode(ManagedLoopNode):
                 # A Taylor step this long makes y_d up (seen: a starved controller 0.3 s
                 # behind its reference queue drove the loop into oscillation): send nothing.
                 self.reference_lost += 1
-                self.get_logger().error(f'no reference within {ahead:.3f} s of t={t_s:.4f}: no command '
-                                        f'({self.reference_lost} so far)', throttle_duration_sec=1.0)
+                if self.log_every('no reference'):
+                    self.get_logger().error(f'no reference within {ahead:.3f} s of t={t_s:.4f}: no command '
+                                            f'({self.reference_lost} so far)')
                 return
             if self.mode == 'realtime' and ahead > self.stale_timeout:
                 stale |= STALE_DESIRED
@@ -378,22 +388,21 @@ class ArcControllerNode(ManagedLoopNode):
             if age > self.stale_timeout:
                 stale |= STALE_STATE
                 self.stale_state += 1
-        if stale:
+        if stale and self.log_every('stale'):
             what = ' and '.join(w for bit, w in ((STALE_STATE, 'state'), (STALE_DESIRED, 'reference'))
                                 if stale & bit)
             self.get_logger().warning(
                 f'stale {what} at t={t_s:.4f}: no adaptation on it '
-                f'({self.stale_state} stale states, {self.stale_desired} stale references so far)',
-                throttle_duration_sec=1.0)
+                f'({self.stale_state} stale states, {self.stale_desired} stale references so far)')
         try:
             out = self.ctrl.step(t_s, state[1:], xd, adapt=not stale)
         except (OverflowError, FloatingPointError, ZeroDivisionError, ValueError) as exc:
             # A finite but extreme state (e.g. exp(-x1) overflowing in a regressor): no
             # command rather than a crash; the plant side holds or goes safe.
             self.failed += 1
-            self.get_logger().error(f'control law failed at t={t_s} for state {state[1:]!r}: '
-                                    f'{type(exc).__name__}: {exc} ({self.failed} so far)',
-                                    throttle_duration_sec=1.0)
+            if self.log_every('law failed'):
+                self.get_logger().error(f'control law failed at t={t_s} for state {state[1:]!r}: '
+                                        f'{type(exc).__name__}: {exc} ({self.failed} so far)')
             return
         t_cmd = t_s if self.mode == 'lockstep' else self.gate.now()
         self.out_cmd.publish((t_cmd, out.u, t_s))

@@ -379,6 +379,40 @@ def run_node(factory: Callable[[], Node] | Sequence[Callable[[], Node]], args: l
     return code
 
 
+class LogThrottle:
+    """At most one message per key every ``period`` seconds, decided before rclpy is called.
+
+    rclpy's ``throttle_duration_sec`` finds the caller (``inspect``, a ``stat`` of its source
+    file) on every call, the suppressed ones too: 163 µs each on the project's VM
+    (2026-12-15), a sixth of a 1 kHz cycle paid on every cycle of exactly the runs that are
+    already behind (stale states, late or foreign commands). This check costs well under a µs,
+    and the message is not even formatted while it is suppressed.
+
+    Args:
+        clock: Monotonic seconds (injectable for tests).
+    """
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self._clock = clock
+        self._next: dict[str, float] = {}
+
+    def __call__(self, key: str, period: float = 1.0) -> bool:
+        """Whether a message of ``key`` may be logged now (then the next one after ``period`` s).
+
+        Args:
+            key: What the message is about (one throttle per key).
+            period: Seconds to suppress further messages of ``key`` after this one.
+
+        Returns:
+            True at most once per ``period`` for each key.
+        """
+        now = self._clock()
+        if now < self._next.get(key, -math.inf):
+            return False
+        self._next[key] = now + period
+        return True
+
+
 def log_watchdog(node: Node, safe: bool, t: float, u: float, guard: Any, verb: str = 'sending') -> None:
     """Log a change of the watchdog's state (the safety layer's ``ActuatorGuard``).
 

@@ -27,7 +27,7 @@ from rclpy.executors import SingleThreadedExecutor
 
 from .arc_controller import ArcControllerNode
 from .common import run_node, spin_until
-from .hotpath import SERVICE_PERIOD, Deadlines
+from .hotpath import SERVICE_PERIOD, Deadlines, ExecutorGate
 from .plant_sim import PlantSim
 from .trajectory import TrajectoryNode
 
@@ -51,6 +51,8 @@ def _realtime(plant: PlantSim, ctrl: ArcControllerNode, traj: TrajectoryNode, ex
               stop: Callable[[], bool]) -> None:
     plant.deadlines = Deadlines(plant.period, time.monotonic() + max(-plant.gate.now(), 0.0))
     serve = next_traj = time.monotonic()
+    gates = [ExecutorGate(plant, [plant.commands.subscription]),
+             ExecutorGate(ctrl, [ctrl.states.subscription, ctrl.desired.subscription]), ExecutorGate(traj, [])]
     while not (stop() or plant.finished_run or plant.shut_down):
         plant.deadlines.sleep()
         while (got := plant.commands.take()) is not None:
@@ -63,7 +65,8 @@ def _realtime(plant: PlantSim, ctrl: ArcControllerNode, traj: TrajectoryNode, ex
         _controller_pass(ctrl)
         if now >= serve:
             serve = now + SERVICE_PERIOD
-            executor.spin_once(timeout_sec=0.0)
+            if any(g.ready() for g in gates):
+                executor.spin_once(timeout_sec=0.0)
 
 
 def _lockstep(plant: PlantSim, ctrl: ArcControllerNode, executor: Any, stop: Callable[[], bool]) -> None:

@@ -22,7 +22,7 @@ from rclpy.node import Node
 from arc_servo.contract import TOPIC_ROS_DIAGNOSTICS
 from arc_servo.health import THRESHOLD_FIELDS, Thresholds, Window, assess, level_name
 
-from .common import QOS_CONTROL, Param
+from .common import QOS_CONTROL, LogThrottle, Param
 
 __all__ = ['DIAGNOSTICS_PERIOD', 'DiagnosticsPublisher', 'LoopWindow', 'diagnostics_params']
 
@@ -120,6 +120,7 @@ class DiagnosticsPublisher:
         self.thresholds = Thresholds.from_mapping({k.split('.', 1)[1]: v for k, v in values.items()
                                                    if k.startswith('diagnostics.')})
         self._window = window
+        self._log_every = LogThrottle()
         self._hardware_id = hardware_id or node.get_name()
         self._pub = node.create_publisher(DiagnosticArray, TOPIC_ROS_DIAGNOSTICS, QOS_CONTROL)
         self._last = node.get_clock().now()
@@ -152,9 +153,8 @@ class DiagnosticsPublisher:
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = now.to_msg()
         self._pub.publish(msg)
-        if level:
-            self.node.get_logger().warning(f'diagnostics {level_name(level)}: {status.message}',
-                                           throttle_duration_sec=5.0)
+        if level and self._log_every('level', 5.0):
+            self.node.get_logger().warning(f'diagnostics {level_name(level)}: {status.message}')
 
 
 def _text(v: object) -> str:

@@ -16,14 +16,20 @@ controller_manager:
   ``tests`` check it), about 2.4 us instead of 5.6 us per publish, and no message object.
 - :class:`Waiter`: blocks on a few subscriptions with one rcl wait set, so a controller is
   woken by a state and nothing else.
+- :class:`ExecutorGate`: the 20 Hz executor pass only when it has something to do.
+- :class:`FileWriter`: a file the loop keeps up to date (a checkpoint), written by a thread.
 
 No allocation-heavy work and no I/O happen here; the callers keep the logging throttled.
 """
 
 from __future__ import annotations
 
+import os
 import struct
+import threading
 import time
+from itertools import chain
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from rclpy.executors import SingleThreadedExecutor
@@ -36,7 +42,8 @@ from arc_servo.contract import PLANT_TIMING_FIELDS, TOPIC_COMMAND, TOPIC_PLANT_T
 
 from .common import QOS_CONTROL, QOS_LATCHED, QOS_LATEST, QOS_PUBLISH, TOPIC_DONE, TOPIC_PROGRESS
 
-__all__ = ['SERVICE_PERIOD', 'Deadlines', 'RawReader', 'RawWriter', 'Waiter', 'plant_side_topics', 'serve_loop']
+__all__ = ['SERVICE_PERIOD', 'Deadlines', 'ExecutorGate', 'FileWriter', 'RawReader', 'RawWriter', 'Waiter',
+           'deadline_loop', 'plant_side_topics', 'serve_loop', 'take_message']
 
 SERVICE_PERIOD = 0.05
 """Seconds between the executor passes of a node in its own loop (start stamp, parameter and
@@ -167,6 +174,20 @@ class RawReader:
         return newest, n
 
 
+def take_message(subscription: Any) -> Any:
+    """The oldest queued message of any subscription (bytes if it is raw), or None; no executor.
+
+    Args:
+        subscription: An rclpy subscription whose callback the caller's loop stands in for.
+
+    Returns:
+        The message, or None when nothing is queued.
+    """
+    with subscription.handle:
+        got = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+    return None if got is None else got[0]
+
+
 def plant_side_topics(node: Any, validator: Any, on_command: Callable[..., None],
                       lockstep: bool = False) -> tuple[RawWriter, Any, Any, RawReader]:
     """The contract's topics of a plant side besides its state (plant_sim, servo_driver, the bridge).
@@ -212,6 +233,149 @@ class Waiter:
         return bool(ws.get_ready_entities('subscription'))
 
 
+class ExecutorGate:
+    """Whether a node has work for its executor besides the hot subscriptions its loop takes itself.
+
+    An executor pass (``spin_once(timeout_sec=0)``) over a managed node's entities (parameter
+    and lifecycle services, timers, QoS event handlers) took 430-460 µs here (median; p90
+    0.9 ms, 8 % of passes over 1 ms, up to 14 ms), 20 times a second: in a 12 s realtime run
+    those passes covered 67 of plant_sim's cycles and 117 of arc_controller's (2026-12-15). One
+    rcl wait set over the node's timers, services, clients and other subscriptions, waited on
+    with a zero timeout, says whether a pass would find anything. The 1 Hz /diagnostics timer
+    still brings one pass a second, which also serves what is not in the set (QoS events,
+    guard conditions).
+
+    Args:
+        node: The node.
+        hot: The subscriptions the loop takes from itself (never a reason for a pass).
+    """
+
+    def __init__(self, node: Any, hot: Sequence[Any]) -> None:
+        self._node = node
+        self._hot = {id(s) for s in hot}
+        self._key: tuple[int, ...] = ()
+        self._entities: list[tuple[Callable[[Any], None], Any]] = []
+        self._ws: Any = None
+
+    def _build(self) -> None:
+        node = self._node
+        subs = [s.handle for s in node.subscriptions if id(s) not in self._hot]
+        timers = [t.handle for t in node.timers]
+        clients = [c.handle for c in node.clients]
+        services = [s.handle for s in node.services]
+        self._ws = _rclpy.WaitSet(len(subs), 0, len(timers), len(clients), len(services), 0, node.context.handle)
+        ws = self._ws
+        self._entities = ([(ws.add_subscription, h) for h in subs] + [(ws.add_timer, h) for h in timers]
+                          + [(ws.add_client, h) for h in clients] + [(ws.add_service, h) for h in services])
+
+    def ready(self) -> bool:
+        """True if a timer is due, a request or a reply is waiting, or a non-hot subscription has data."""
+        node = self._node
+        # entities come and go (the start gate's one-shot timer, a respawn's autostart)
+        key = tuple(map(id, chain(node.subscriptions, node.timers, node.clients, node.services)))
+        if key != self._key:
+            self._key = key
+            self._build()
+        ws = self._ws
+        ws.clear_entities()
+        for add, handle in self._entities:
+            add(handle)
+        ws.wait(0)
+        return any(ws.get_ready_entities(kind) for kind in ('subscription', 'timer', 'client', 'service'))
+
+
+class FileWriter:
+    """Keeps a file at the newest text handed to it, written atomically by a thread of its own.
+
+    arc_controller's estimates checkpoint (10 Hz) used to be written in the 1 kHz path: write
+    and rename took 472 µs (median) and 5.1 ms at p99 on this VM's disk (2026-12-15), each one
+    a late command or more. The loop now only hands the text over (no I/O); the thread writes
+    the newest text it finds and skips any it missed. The write releases the GIL.
+
+    Args:
+        path: The file (written as ``path.tmp``, then renamed over it, so a crash mid-write
+            leaves the previous version).
+
+    Attributes:
+        error: The first ``OSError`` of a write (then the writer stops), or None.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.error: OSError | None = None
+        self._text: str | None = None
+        self._closed = False
+        self._wake = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f'write {path.name}', daemon=True)
+        self._thread.start()
+
+    def submit(self, text: str) -> None:
+        """Hand over the file's next content (cheap: no I/O in the caller)."""
+        self._text = text
+        self._wake.set()
+
+    def close(self, timeout: float = 2.0) -> None:
+        """Write what was handed over last, then stop the thread (waits up to ``timeout`` s)."""
+        self._closed = True
+        self._wake.set()
+        self._thread.join(timeout)
+
+    def _run(self) -> None:
+        tmp = self.path.with_suffix('.tmp')
+        while self.error is None:
+            self._wake.wait()
+            self._wake.clear()
+            text, self._text = self._text, None
+            if text is not None:
+                try:
+                    tmp.write_text(text)
+                    os.replace(tmp, self.path)
+                except OSError as exc:
+                    self.error = exc
+            if self._closed:
+                return
+
+
+def deadline_loop(node: Any, stop: Callable[[], bool], cycle: Callable[[], None], deadlines: Callable[[], Deadlines], *,
+                  hot: Sequence[Any] = (), until: Callable[[], bool] = lambda: False,
+                  linger: Callable[[], bool] = lambda: True) -> None:
+    """A node's own loop on absolute deadlines (plant_sim, the trajectory in realtime).
+
+    Until t = 0 the executor serves the node (the start stamp); then each cycle sleeps to its
+    deadline and calls ``cycle``, and the executor gets a pass at 20 Hz when the node's
+    :class:`ExecutorGate` finds work. Once ``until()``, the executor serves the node while
+    ``linger()`` (the writers outlive the delivery of their last samples).
+
+    Args:
+        node: The node (with ``gate``; ``own_loop`` is set, so it starts no timer of its own).
+        stop: True once SIGINT/SIGTERM arrived.
+        cycle: One cycle's work.
+        deadlines: Called at t = 0: the cycle clock.
+        hot: The subscriptions ``cycle`` takes from itself.
+        until: True when the loop is done.
+        linger: Whether to go on serving the node after the loop, until ``stop()``.
+    """
+    # Not the EventsExecutor: it queues one event per message the loop takes itself.
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    node.own_loop = True
+    while not (stop() or node.gate.started):
+        executor.spin_once(timeout_sec=0.05)
+    clock = deadlines()
+    gate = ExecutorGate(node, hot)
+    serve = time.monotonic()
+    while not (stop() or until()):
+        clock.sleep()
+        cycle()
+        if time.monotonic() >= serve:           # parameter and lifecycle services, timers: 20 Hz
+            serve = time.monotonic() + SERVICE_PERIOD
+            if gate.ready():
+                executor.spin_once(timeout_sec=0.0)
+    while not stop() and linger():
+        executor.spin_once(timeout_sec=SERVICE_PERIOD)
+    executor.remove_node(node)
+
+
 def serve_loop(node: Any, subscriptions: Sequence[Any], stop: Callable[[], bool], on_wake: Callable[[], None], *,
                period: float | None = None, on_period: Callable[[], None] | None = None) -> None:
     """A node's own loop: woken by its hot subscriptions, the executor served at 20 Hz.
@@ -234,6 +398,7 @@ def serve_loop(node: Any, subscriptions: Sequence[Any], stop: Callable[[], bool]
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     waiter = Waiter(node, subscriptions)
+    gate = ExecutorGate(node, subscriptions)
     wait = SERVICE_PERIOD if period is None else period
     serve = next_period = 0.0
     while not (stop() or node.shut_down):
@@ -245,5 +410,6 @@ def serve_loop(node: Any, subscriptions: Sequence[Any], stop: Callable[[], bool]
             on_period()
         if now >= serve or not node.gate.started:
             serve = now + SERVICE_PERIOD
-            executor.spin_once(timeout_sec=0.0)
+            if not node.gate.started or gate.ready():
+                executor.spin_once(timeout_sec=0.0)
     executor.remove_node(node)

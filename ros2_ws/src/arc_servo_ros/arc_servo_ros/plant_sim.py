@@ -32,7 +32,6 @@ import time
 from collections import deque
 from typing import Any, Callable
 
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -58,20 +57,9 @@ from arc_servo.runstatus import DONE_DIVERGED, EXIT_DIVERGED
 from arc_servo.scenario import PLANT_KEYS, parse_plant_spec, parse_plant_truth
 
 from . import common
-from .common import (
-    Param,
-    ParameterError,
-    StartGate,
-    Validator,
-    declare,
-    log_watchdog,
-    make_executor,
-    nest,
-    run_node,
-    spin_until,
-)
+from .common import Param, ParameterError, StartGate, Validator, declare, log_watchdog, nest, run_node
 from .diagnostics import DiagnosticsPublisher, LoopWindow, diagnostics_params
-from .hotpath import SERVICE_PERIOD, Deadlines, RawWriter, plant_side_topics
+from .hotpath import Deadlines, RawWriter, deadline_loop, plant_side_topics, serve_loop, take_message
 from .managed import ManagedLoopNode, lifecycle_params
 from .params import common_params, scenario_error, section_params
 from .ros2_control_io import (
@@ -168,8 +156,9 @@ class PlantSim(ManagedLoopNode):
                 self, self.cmd_valid, self.on_command_raw, lockstep=self.mode == 'lockstep')
         self.pub_clock = (self.create_publisher(Clock, TOPIC_CLOCK, common.QOS_PUBLISH)
                           if self.mode == 'lockstep' else None)
-        if self.mode == 'lockstep' and self.recorder_lag > 0:
+        self.recorder_progress = (
             self.create_subscription(Float64, common.TOPIC_RECORDER_PROGRESS, self.on_recorder, common.QOS_CONTROL)
+            if self.mode == 'lockstep' and self.recorder_lag > 0 else None)
         self.timer = None
         self.deadlines: Deadlines | None = None
         self.own_loop = False       # set by spin_polling: the deadline loop, not the timer, ticks
@@ -413,40 +402,44 @@ class PlantSim(ManagedLoopNode):
 
 
     def spin_polling(self, stop: Callable[[], bool]) -> None:
-        """Process mode: the realtime deadline loop, or the executor in lockstep, until ``stop()``.
+        """Process mode: the realtime deadline loop, or the lockstep wait-set loop, until ``stop()``.
 
         Args:
             stop: True once SIGINT/SIGTERM arrived.
         """
-        if self.mode == 'lockstep':      # event-driven: each step waits for its command
-            executor = make_executor()
-            executor.add_node(self)
-            spin_until(executor, lambda: stop() or self.exit_code != 0 or self.shut_down)
-            executor.remove_node(self)
+        if self.mode == 'lockstep':
+            # Event-driven: each step waits for its command, taken from the reader like the
+            # controller's states (the same speed as an executor dispatch per command here,
+            # docs/benchmarks.md; one loop shape for every plant side).
+            hot = [self.commands.subscription]
+            if self.recorder_progress is not None:
+                hot.append(self.recorder_progress)
+
+            def take() -> None:
+                if self.recorder_progress is not None:
+                    while (msg := take_message(self.recorder_progress)) is not None:
+                        self.on_recorder(msg)
+                while (got := self.commands.take()) is not None:
+                    self.on_command_raw(got[0])
+
+            serve_loop(self, hot, lambda: stop() or self.exit_code != 0, take)
             return
-        # Not the EventsExecutor: it queues one event per arriving command, which the loop
-        # takes itself; a wait-set executor only looks at what is ready when it is spun.
-        executor = SingleThreadedExecutor()
-        executor.add_node(self)
-        self.own_loop = True
-        while not (stop() or self.gate.started):
-            executor.spin_once(timeout_sec=0.05)
-        # first deadline at t = 0 (the stamp lies ahead of the graph's start)
-        self.deadlines = Deadlines(self.period, time.monotonic() + max(-self.gate.now(), 0.0))
-        serve = time.monotonic()
-        while not (stop() or self.finished_run or self.shut_down):
-            self.deadlines.sleep()
+
+        def clock() -> Deadlines:
+            # first deadline at t = 0 (the stamp lies ahead of the graph's start)
+            self.deadlines = Deadlines(self.period, time.monotonic() + max(-self.gate.now(), 0.0))
+            return self.deadlines
+
+        def cycle() -> None:
             while (got := self.commands.take()) is not None:
                 self.on_command_raw(*got)
             self.on_tick()
-            if time.monotonic() >= serve:           # start stamp, parameter services: 20 Hz
-                serve = time.monotonic() + SERVICE_PERIOD
-                executor.spin_once(timeout_sec=0.0)
+
         # done (or diverged): stay until SIGINT, as under the executor, so the reliable
         # writers outlive the delivery of the last samples to the recorder
-        while not (stop() or self.exit_code != 0 or self.shut_down):
-            executor.spin_once(timeout_sec=SERVICE_PERIOD)
-        executor.remove_node(self)
+        deadline_loop(self, stop, cycle, clock, hot=[self.commands.subscription],
+                      until=lambda: self.finished_run or self.shut_down,
+                      linger=lambda: self.exit_code == 0 and not self.shut_down)
 
 
 def main(args: list[str] | None = None) -> int:

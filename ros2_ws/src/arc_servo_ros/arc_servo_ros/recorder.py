@@ -66,6 +66,7 @@ from .common import (
     QOS_RECORD_LATCHED,
     TOPIC_DONE,
     TOPIC_RECORDER_PROGRESS,
+    LogThrottle,
     Param,
     ParameterError,
     declare,
@@ -110,6 +111,7 @@ class Recorder(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('recorder', **kwargs)
+        self.log_every = LogThrottle()
         values = declare(self, [
             Param('bag', '', 'bag folder to create (must not exist)'),
             Param('topics', DEFAULT_TOPICS, 'topics to record'),
@@ -243,9 +245,10 @@ class Recorder(Node):
         if expected != labels:                  # not the layout this topic has
             self.foreign[topic] += 1
             # said aloud: in lockstep a topic whose every message is refused stalls the run
-            self.get_logger().warning(
-                f'{topic}: layout {",".join(labels)} is not {",".join(expected)}: recorded, but it does '
-                f'not count as progress ({self.foreign[topic]} such messages)', throttle_duration_sec=1.0)
+            if self.log_every(topic):
+                self.get_logger().warning(
+                    f'{topic}: layout {",".join(labels)} is not {",".join(expected)}: recorded, but it does '
+                    f'not count as progress ({self.foreign[topic]} such messages)')
             return
         self.newest[topic] = max(self.newest[topic], float(data[0]))
         t = min(self.newest.values())

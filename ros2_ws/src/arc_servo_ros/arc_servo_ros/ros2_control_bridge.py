@@ -48,7 +48,18 @@ from arc_servo.health import Window
 from arc_servo.model.safety import ActuatorGuard, parse_safety
 
 from . import common
-from .common import Param, ParameterError, StartGate, Validator, declare, log_watchdog, nest, run_node, wall_ns
+from .common import (
+    LogThrottle,
+    Param,
+    ParameterError,
+    StartGate,
+    Validator,
+    declare,
+    log_watchdog,
+    nest,
+    run_node,
+    wall_ns,
+)
 from .diagnostics import DiagnosticsPublisher, LoopWindow
 from .hotpath import RawWriter, plant_side_topics, serve_loop
 from .managed import ManagedLoopNode
@@ -76,6 +87,7 @@ class Ros2ControlBridge(ManagedLoopNode):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('ros2_control_bridge', **kwargs)
+        self.log_every = LogThrottle()
         values = declare(self, hardware_side_params() + ros2_control_params() + [
             Param('stamp_tolerance', 0.5, 'largest |JointState stamp - this machine\'s clock| accepted (s)',
                   1e-3, 3600.0),
@@ -169,8 +181,9 @@ class Ros2ControlBridge(ManagedLoopNode):
         _, u, t_state = data
         if t_state not in self._recent:
             self.unknown_state += 1
-            self.get_logger().warning(f'command for a state not published by this bridge (t_state = {t_state}); '
-                                      f'not forwarded ({self.unknown_state} so far)', throttle_duration_sec=1.0)
+            if self.log_every('unknown state'):
+                self.get_logger().warning(f'command for a state not published by this bridge (t_state = {t_state}); '
+                                          f'not forwarded ({self.unknown_state} so far)')
             return
         now = self.gate.now()
         self.out_command.publish(self.guard.command(u, now))

@@ -61,7 +61,7 @@ from arc_servo.health import Window
 from arc_servo.model.safety import ActuatorGuard, parse_safety
 
 from . import common
-from .common import Param, ParameterError, StartGate, Validator, declare, log_watchdog, nest, run_node
+from .common import LogThrottle, Param, ParameterError, StartGate, Validator, declare, log_watchdog, nest, run_node
 from .diagnostics import DiagnosticsPublisher, LoopWindow
 from .hotpath import RawWriter, plant_side_topics, serve_loop
 from .managed import ManagedLoopNode
@@ -83,6 +83,7 @@ class ServoDriver(ManagedLoopNode):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('servo_driver', **kwargs)
+        self.log_every = LogThrottle()
         values = declare(self, hardware_side_params() + [
             Param('port', '/tmp/arc_servo_tty', 'serial device of the drive (or the virtual drive\'s link)'),
             Param('baud', LINK_DEFAULTS['baud'], 'baud rate (ignored by pseudo-terminals and USB CDC)',
@@ -180,8 +181,9 @@ class ServoDriver(ManagedLoopNode):
             t_us = self.last_t_us if t_state is None else self.sent_states.get(t_state)
             if t_us is None:
                 self.unknown_state += 1
-                self.get_logger().warning(f'command for a state not sent by this drive (t_state = {t_state}); '
-                                          f'not forwarded ({self.unknown_state} so far)', throttle_duration_sec=1.0)
+                if self.log_every('unknown state'):
+                    self.get_logger().warning(f'command for a state not sent by this drive (t_state = {t_state}); '
+                                              f'not forwarded ({self.unknown_state} so far)')
                 return False
             frame = encode_command(self.spec, self.tx_seq, max(t_us, 0), u)
             self.tx_seq = next_seq(self.tx_seq)
@@ -201,8 +203,9 @@ class ServoDriver(ManagedLoopNode):
         try:
             ser = serial.Serial(self.port_name, self.baud, timeout=0.02, write_timeout=0.05)
         except (serial.SerialException, OSError, ValueError) as exc:
-            self.get_logger().warning(f'cannot open {self.port_name}: {exc}; retrying every '
-                                      f'{self.reconnect_period} s', throttle_duration_sec=5.0)
+            if self.log_every('cannot open', 5.0):
+                self.get_logger().warning(f'cannot open {self.port_name}: {exc}; retrying every '
+                                          f'{self.reconnect_period} s')
             return False
         parser = FrameParser()
         deadline = time.monotonic() + self.hello_timeout
@@ -223,10 +226,11 @@ class ServoDriver(ManagedLoopNode):
         except ArcServoError as exc:
             self.get_logger().error(f'drive on {self.port_name} does not match this node: {exc}')
         except (serial.SerialException, OSError) as exc:
-            self.get_logger().warning(f'{self.port_name}: {exc}', throttle_duration_sec=5.0)
+            if self.log_every('link error', 5.0):
+                self.get_logger().warning(f'{self.port_name}: {exc}')
         else:
-            self.get_logger().warning(f'no HELLO from {self.port_name} within {self.hello_timeout} s',
-                                      throttle_duration_sec=1.0)
+            if self.log_every('no hello'):
+                self.get_logger().warning(f'no HELLO from {self.port_name} within {self.hello_timeout} s')
         ser.close()
         return False
 
@@ -284,7 +288,8 @@ class ServoDriver(ManagedLoopNode):
         try:
             st = decode_state(self.spec, frame)
         except ArcServoError as exc:
-            self.get_logger().error(f'bad STATE frame: {exc}', throttle_duration_sec=1.0)
+            if self.log_every('bad frame'):
+                self.get_logger().error(f'bad STATE frame: {exc}')
             return
         if 0 <= st.t_us < self.last_t_us and (st.has(FLAG_RESET) or self.last_t_us - st.t_us > 100_000):
             self._drive_reset('its clock went back')
@@ -294,8 +299,8 @@ class ServoDriver(ManagedLoopNode):
         t_dev = st.t_us * 1e-6
         if st.has(FLAG_RANGE):
             self.range_flags += 1
-            self.get_logger().error(f'drive reports a value beyond the i32 range ({self.range_flags} frames)',
-                                    throttle_duration_sec=1.0)
+            if self.log_every('range'):
+                self.get_logger().error(f'drive reports a value beyond the i32 range ({self.range_flags} frames)')
         if not self.gate.started or self.finished_run:
             self.last_t_us = st.t_us
             return

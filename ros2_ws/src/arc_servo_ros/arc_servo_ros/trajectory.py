@@ -4,14 +4,16 @@ Samples lie on the grid t_j = j·period. The node publishes each sample ``previe
 seconds ahead of its time, so the controller always holds the sample (or the two around
 it) that belongs to a state's time stamp instead of the one that arrived last; a
 reference one period stale would cost |ẏ_d|·T ≈ 4e-3 of tracking error here. In realtime
-mode a wall-clock timer paces it, in bursts every ``publish_period``; in lockstep mode the
-plant's progress messages (every 100 steps) do, with at least 0.25 s of preview, which keeps the trajectory off the
-plant→controller→plant critical path of a lockstep step.
+mode it publishes in bursts every ``publish_period``: as a process on absolute deadlines of its
+own loop (no executor timer, docs/node_graph.md "The 1 kHz path"), in a shared executor on a
+timer. In lockstep mode the plant's progress messages (every 100 steps) pace it, with at
+least 0.25 s of preview, which keeps the trajectory off the plant→controller→plant critical
+path of a lockstep step.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray
@@ -20,8 +22,19 @@ from arc_servo.contract import TOPIC_DESIRED, desired_fields
 from arc_servo.errors import ScenarioError
 from arc_servo.model.trajectory import TRAJECTORY_KEYS, TRAJECTORY_TYPES, make_trajectory, trajectory_defaults
 
-from .common import QOS_CONTROL, QOS_REFERENCE, TOPIC_PROGRESS, Param, ParameterError, StartGate, declare, run_node
-from .hotpath import RawWriter
+from .common import (
+    QOS_CONTROL,
+    QOS_REFERENCE,
+    TOPIC_PROGRESS,
+    Param,
+    ParameterError,
+    StartGate,
+    declare,
+    make_executor,
+    run_node,
+    spin_until,
+)
+from .hotpath import Deadlines, RawWriter, deadline_loop
 from .params import PAPER, common_params, limits, scenario_error, scenario_param
 
 # what each trajectory key means (the keys per type and their defaults are the library's)
@@ -131,10 +144,25 @@ class TrajectoryNode(Node):
             self.publish(self.j)
             self.j += 1
 
+    def spin_polling(self, stop: Callable[[], bool]) -> None:
+        """Process mode: realtime bursts on deadlines of its own; lockstep under the executor; until ``stop()``.
+
+        Args:
+            stop: True once SIGINT/SIGTERM arrived.
+        """
+        if self.mode == 'lockstep':          # paced by the plant's progress messages
+            executor = make_executor()
+            executor.add_node(self)
+            spin_until(executor, stop)
+            executor.remove_node(self)
+            return
+        deadline_loop(self, stop, self.on_tick, lambda: Deadlines(self.publish_period),
+                      until=lambda: self.j > self.last)       # every sample out: stay until SIGINT
+
 
 def main(args: list[str] | None = None) -> int:
     """Console script ``trajectory``."""
-    return run_node(TrajectoryNode, args)
+    return run_node(TrajectoryNode, args, polling=True)
 
 
 if __name__ == '__main__':
