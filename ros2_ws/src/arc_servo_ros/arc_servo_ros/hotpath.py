@@ -305,13 +305,15 @@ class FileWriter:
         self.error: OSError | None = None
         self._text: str | None = None
         self._closed = False
+        self._lock = threading.Lock()        # the hand-over of a text (a submit during the swap)
         self._wake = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f'write {path.name}', daemon=True)
         self._thread.start()
 
     def submit(self, text: str) -> None:
         """Hand over the file's next content (cheap: no I/O in the caller)."""
-        self._text = text
+        with self._lock:
+            self._text = text
         self._wake.set()
 
     def close(self, timeout: float = 2.0) -> None:
@@ -325,14 +327,15 @@ class FileWriter:
         while self.error is None:
             self._wake.wait()
             self._wake.clear()
-            text, self._text = self._text, None
+            with self._lock:
+                text, self._text = self._text, None
             if text is not None:
                 try:
                     tmp.write_text(text)
                     os.replace(tmp, self.path)
                 except OSError as exc:
                     self.error = exc
-            if self._closed:
+            if self._closed and self._text is None:      # a text handed over before close is written
                 return
 
 

@@ -149,11 +149,11 @@ class PlantSim(ManagedLoopNode):
             # side of the loop, publishes the timing, progress and done
             self.out_timing = self.pub_done = self.pub_progress = NoTopic()
             self.commands = JointCommandReader(self.create_subscription(
-                Float64MultiArray, hw.command_topic, self.on_command_raw, common.QOS_LATEST, raw=True),
+                Float64MultiArray, hw.command_topic, self.on_command_message, common.QOS_LATEST, raw=True),
                 self.cmd_valid, lambda: self.last_state_t)
         else:
             self.out_timing, self.pub_done, self.pub_progress, self.commands = plant_side_topics(
-                self, self.cmd_valid, self.on_command_raw, lockstep=self.mode == 'lockstep')
+                self, self.cmd_valid, self.on_command_message, lockstep=self.mode == 'lockstep')
         self.pub_clock = (self.create_publisher(Clock, TOPIC_CLOCK, common.QOS_PUBLISH)
                           if self.mode == 'lockstep' else None)
         self.recorder_progress = (
@@ -296,6 +296,20 @@ class PlantSim(ManagedLoopNode):
             self.safe = True
             log_watchdog(self, True, t_trip, u_safe, self.guard, 'applying')
         return self.integrate(t - pl.t, t)
+
+    def on_command_message(self, raw: bytes, info: Any) -> None:
+        """The subscription's callback (an executor pass): the command with the middleware's receive time.
+
+        A command that an executor pass takes instead of the loop must keep its arrival time:
+        with the time of the pass instead, one answered just before an injected 100 ms stall
+        counted as arriving at its end, fed the watchdog then, and the stall showed no safe
+        command (tests/ros/test_ros_e2e.py).
+
+        Args:
+            raw: The serialized message.
+            info: rclpy's message info (``received_timestamp``, ns of the system clock).
+        """
+        self.on_command_raw(raw, info['received_timestamp'])
 
     def on_command_raw(self, raw: bytes, received_ns: int | None = None) -> None:
         """Validate a serialized command; lockstep applies it, realtime keeps it for the next tick.
