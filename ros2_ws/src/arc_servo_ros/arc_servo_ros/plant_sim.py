@@ -149,11 +149,11 @@ class PlantSim(ManagedLoopNode):
             # side of the loop, publishes the timing, progress and done
             self.out_timing = self.pub_done = self.pub_progress = NoTopic()
             self.commands = JointCommandReader(self.create_subscription(
-                Float64MultiArray, hw.command_topic, self.on_command_message, common.QOS_LATEST, raw=True),
+                Float64MultiArray, hw.command_topic, self.on_command_raw, common.QOS_LATEST, raw=True),
                 self.cmd_valid, lambda: self.last_state_t)
         else:
             self.out_timing, self.pub_done, self.pub_progress, self.commands = plant_side_topics(
-                self, self.cmd_valid, self.on_command_message, lockstep=self.mode == 'lockstep')
+                self, self.cmd_valid, self.on_command_raw, lockstep=self.mode == 'lockstep')
         self.pub_clock = (self.create_publisher(Clock, TOPIC_CLOCK, common.QOS_PUBLISH)
                           if self.mode == 'lockstep' else None)
         self.recorder_progress = (
@@ -298,12 +298,14 @@ class PlantSim(ManagedLoopNode):
         return self.integrate(t - pl.t, t)
 
     def on_command_message(self, raw: bytes, info: Any) -> None:
-        """The subscription's callback (an executor pass): the command with the middleware's receive time.
+        """The command subscription's callback in the node's own loop: with the middleware's receive time.
 
         A command that an executor pass takes instead of the loop must keep its arrival time:
         with the time of the pass instead, one answered just before an injected 100 ms stall
         counted as arriving at its end, fed the watchdog then, and the stall showed no safe
-        command (tests/ros/test_ros_e2e.py).
+        command (tests/ros/test_ros_e2e.py). Only for rclpy's SingleThreadedExecutor: the
+        EventsExecutor of a shared executor (the in-process tests) cannot call a callback with
+        message info on a raw subscription (``SystemError``), and calls back on arrival anyway.
 
         Args:
             raw: The serialized message.
@@ -448,6 +450,8 @@ class PlantSim(ManagedLoopNode):
             while (got := self.commands.take()) is not None:
                 self.on_command_raw(*got)
             self.on_tick()
+
+        self.commands.subscription.callback = self.on_command_message     # see on_command_message
 
         # done (or diverged): stay until SIGINT, as under the executor, so the reliable
         # writers outlive the delivery of the last samples to the recorder
