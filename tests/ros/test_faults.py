@@ -46,14 +46,15 @@ def runs():
     stop_all(procs)
 
 
-def kill_during_run(bag: Path, duration: float, module: str, runs: list) -> tuple[dict[str, Any], Any]:
+def kill_during_run(bag: Path, duration: float, module: str, runs: list,
+                    *extra: str) -> tuple[dict[str, Any], Any]:
     """Run with ``--respawn`` of the node, SIGKILL it 1.5 s into the recording, wait for the end.
 
     Returns the run's metrics and its bag, after checking that the run ended well with
     exactly one restart, of that node.
     """
     node = module.rsplit('.', 1)[1]
-    proc = start_run(bag, duration, '--respawn', node)
+    proc = start_run(bag, duration, '--respawn', node, *extra)
     runs.append(proc)
     wait_for_data(bag, proc)
     time.sleep(1.5)
@@ -77,7 +78,12 @@ def no_leaks():
 
 def test_controller_killed_plant_goes_safe_and_respawn_recovers(tmp_path: Path, no_leaks: None, runs: list) -> None:
     bag = tmp_path / 'bag'
-    m, data = kill_during_run(bag, 16.0, 'arc_servo_ros.arc_controller', runs)
+    # The outage lasts as long as the respawn takes (2-3.6 s here under CI load) and the plant
+    # drifts to |e| ~5; recovering from that held u at the limit for 0.33 s at a stretch in CI,
+    # which the default divergence rule (0.25 s, docs/deviations.md row 27) calls diverged
+    # (exit 3). Recovery is judged below, by the tracking error after it.
+    m, data = kill_during_run(bag, 16.0, 'arc_servo_ros.arc_controller', runs,
+                              '--set', 'run.diverged_saturation_time=1.0')
     cmd = data[TOPIC_COMMAND].sorted_by('t')['t']
     gaps = np.diff(cmd)
     i = int(np.argmax(gaps))
