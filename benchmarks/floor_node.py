@@ -26,6 +26,7 @@ import signal
 import struct
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -42,6 +43,7 @@ from arc_servo.contract import (
     TOPIC_DESIRED,
     TOPIC_DIAGNOSTICS,
     TOPIC_PLANT_TIMING,
+    TOPIC_ROS_DIAGNOSTICS,
     TOPIC_STATE,
     TOPIC_TRUTH,
     contract,
@@ -58,13 +60,16 @@ from arc_servo_ros.common import (
     TOPIC_PROGRESS,
 )
 from arc_servo_ros.hotpath import Deadlines, RawWriter, Waiter
+from arc_servo_ros.params_file import node_parameters
+from arc_servo_ros.recorder import DEFAULT_TOPICS, POLL_PERIOD
+from arc_servo_ros.trajectory import LOCKSTEP_MIN_PREVIEW, trajectory_params
 
 SPEC = load_scenario('paper')
 PERIOD = SPEC.period
 LAYOUTS = {**contract(SPEC.spec.order, SPEC.spec.p), TOPIC_PLANT_TIMING: PLANT_TIMING_FIELDS}
-BURST = 0.01              # trajectory.publish_period
-PREVIEW = 0.3             # trajectory.preview (lockstep: max(preview, 0.25))
-RECORDED = (TOPIC_STATE, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_TRUTH, TOPIC_PLANT_TIMING)
+_TRAJECTORY = {p.name: p.default for p in trajectory_params()}
+BURST = _TRAJECTORY['publish_period']
+PREVIEW = _TRAJECTORY['preview']
 _LAST = struct.Struct('<d')
 
 
@@ -169,16 +174,17 @@ class Controller:
 
 
 class Trajectory:
-    """trajectory's messages: the samples up to ``t + PREVIEW``, in bursts."""
+    """trajectory's messages: the samples up to ``t + preview``, in bursts."""
 
     def __init__(self, node: Node, lockstep: bool) -> None:
+        self.preview = max(PREVIEW, LOCKSTEP_MIN_PREVIEW) if lockstep else PREVIEW
         self.out = _writer(node, TOPIC_DESIRED, QOS_REFERENCE)
         self.progress = _sub(node, TOPIC_PROGRESS, QOS_CONTROL, Float64) if lockstep else None
         self.j = 0
 
     def burst(self, t: float) -> None:
-        """Publish the samples not yet sent up to ``t + PREVIEW``."""
-        while self.j * PERIOD <= t + PREVIEW:
+        """Publish the samples not yet sent up to ``t + preview``."""
+        while self.j * PERIOD <= t + self.preview:
             self.out.publish(_zeros(TOPIC_DESIRED, self.j * PERIOD))
             self.j += 1
 
@@ -250,10 +256,13 @@ def main() -> int:
     by = {r: rclpy.create_node(f'floor_{r}') for r in roles}
     if role == 'recorder':
         node = by['recorder']
-        subs = [_sub(node, t, QOS_RECORD_LATCHED if t == TOPIC_DESIRED else QOS_RECORD) for t in RECORDED]
-        subs.append(_sub(node, TOPIC_CLOCK, QOS_RECORD, Clock))
+        # the recorder's topics, QoS and poll period, as arc-servo run configures it
+        subs = [_sub(node, t, QOS_RECORD_LATCHED if t == TOPIC_DESIRED else QOS_RECORD,
+                     Clock if t == TOPIC_CLOCK else Float64MultiArray)
+                for t in DEFAULT_TOPICS if t != TOPIC_ROS_DIAGNOSTICS]
+        poll = node_parameters(SPEC, mode, duration, Path('floor'), 'floor')['recorder'].get('poll_period', POLL_PERIOD)
         while not stop:
-            time.sleep(0.01 if lockstep else 0.05)        # the recorder's poll_period
+            time.sleep(poll)
             for s in subs:
                 while _take(s) is not None:
                     pass

@@ -19,7 +19,8 @@ controller_manager:
 - :class:`ExecutorGate`: the 20 Hz executor pass only when it has something to do.
 - :class:`FileWriter`: a file the loop keeps up to date (a checkpoint), written by a thread.
 
-No allocation-heavy work and no I/O happen here; the callers keep the logging throttled.
+No allocation-heavy work and no I/O happen in the loop's thread (``FileWriter`` writes from its
+own); the callers keep the logging throttled (``common.LogThrottle``).
 """
 
 from __future__ import annotations

@@ -82,6 +82,8 @@ GRAPH_KEY = 'arc_servo.graph'
 LOST_KEY = 'arc_servo.recorder_lost'
 DEFAULT_TOPICS = [TOPIC_DESIRED, TOPIC_STATE, TOPIC_COMMAND, TOPIC_DIAGNOSTICS, TOPIC_TRUTH,
                   TOPIC_PLANT_TIMING, TOPIC_CLOCK, TOPIC_ROS_DIAGNOSTICS]
+POLL_PERIOD = 0.05
+"""Default seconds between the recorder's takes of its queues (``poll_period``, process mode)."""
 # the message class and bag type of the topics that are not Float64MultiArray
 _OTHER_TYPES = {TOPIC_CLOCK: (Clock, CLOCK_MSGTYPE), TOPIC_ROS_DIAGNOSTICS: (DiagnosticArray, DIAGNOSTICS_MSGTYPE)}
 
@@ -125,7 +127,7 @@ class Recorder(Node):
             # 50 ms: one wake-up takes ~300 queued messages at once, and the progress it then
             # publishes (to the launcher's monitor and, in lockstep, plant_sim's flow control)
             # stays at <= 20 Hz (at 5 ms: up to 200 Hz, each a wake-up of the monitor)
-            Param('poll_period', 0.05, 'seconds between takes of the queued messages (process mode)', 1e-4, 1.0),
+            Param('poll_period', POLL_PERIOD, 'seconds between takes of the queued messages (process mode)', 1e-4, 1.0),
             Param('stop_reason_file', '', 'file in which the launcher says why it ends the run early, read when '
                   'the bag closes (arc_servo.runstatus; empty: none)'),
         ] + live_params('live.', host=''))

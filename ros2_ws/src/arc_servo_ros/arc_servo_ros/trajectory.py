@@ -37,6 +37,9 @@ from .common import (
 from .hotpath import Deadlines, RawWriter, deadline_loop
 from .params import PAPER, common_params, limits, scenario_error, scenario_param
 
+LOCKSTEP_MIN_PREVIEW = 0.25
+"""Seconds of reference a lockstep run keeps ahead of the plant at least (it is paced by progress every 100 steps)."""
+
 # what each trajectory key means (the keys per type and their defaults are the library's)
 _MEANING = {'amplitudes': 'amplitudes', 'frequencies': 'frequencies (rad/s)', 'phases': 'phases (rad)',
             'offset': 'offset', 'value': 'set-point', 'low': 'lower level', 'high': 'upper level',
@@ -107,7 +110,7 @@ class TrajectoryNode(Node):
         if self.mode == 'lockstep':
             # Paced by the plant's progress (every 100 steps), not by each /clock tick:
             # a lockstep step then costs one message less on a saturated 2-core machine.
-            self.lockstep_preview = max(self.preview, 0.25)
+            self.lockstep_preview = max(self.preview, LOCKSTEP_MIN_PREVIEW)
             self.create_subscription(Float64, TOPIC_PROGRESS, self.on_progress, QOS_CONTROL)
         self.own_loop = False       # set by a composed loop (arc_servo_ros.compose), which ticks it
         self.gate = StartGate(self, self.on_start, values['start_immediately'])
