@@ -18,6 +18,7 @@ from arc_servo.bag import CONFIG_KEY, read_bag, read_with_mcap
 from arc_servo.contract import contract
 from arc_servo.scenario import load_scenario
 from arc_servo.shm import clean_shm
+from arc_servo.sim.result_bag import DIVERGENCE_KEY
 from arc_servo_ros.supervisor import fresh_domain_id
 
 from .graph_procs import assert_commands_answer_states, command_lines, graph_processes
@@ -164,8 +165,9 @@ def test_run_stops_on_divergence(tmp_path: Path) -> None:
                           capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 3, proc.stderr          # the bag stands and is analysed
     assert 'DIVERGED' in proc.stdout and json.loads((bag / 'metrics.json').read_text())['diverged'] is True
-    status = read_bag(bag).custom_data['arc_servo.status']
-    assert status.startswith('diverged: plant_sim stopped the loop (exit code 3); t reached '), status
+    custom = read_bag(bag).custom_data
+    assert custom['arc_servo.status'].startswith('diverged: plant_sim stopped the loop (exit code 3); t reached ')
+    assert 'could not be computed' in json.loads(custom[DIVERGENCE_KEY])['diverged_reason']   # the bag says so
     assert graph_processes() <= before
 
 

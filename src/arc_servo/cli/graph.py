@@ -204,12 +204,6 @@ def run_graph(args: argparse.Namespace) -> int:
     lost = data.custom_data.get('arc_servo.recorder_lost')
     metrics['recorder_lost'] = None if lost is None else int(lost)
     metrics['restarts'] = result.restarts
-    if result.diverged and not metrics.get('diverged'):
-        # the plant side stopped where its state could not be computed: after the last sample recorded
-        st = data.topics[TOPIC_STATE]['t']
-        metrics.update(diverged=True, diverged_at=float(st.max()),
-                       diverged_reason=f'{result.diverged} stopped the loop after this sample: its state '
-                                       'could not be computed (exit code 3)')
     warnings = record_lines(metrics, data.custom_data.get(STATUS_KEY), scenario.run)
     from ..analysis.health_report import diagnostics_lines, diagnostics_summary  # noqa: PLC0415 - lazy: as the other analysis imports
 
