@@ -723,8 +723,7 @@ def run_montecarlo(scenario: Scenario, n: int = DEFAULT_N, seed: int = 1, durati
         raise StudyInterrupted(len(shards), len(ranges), root) from None
     elapsed = time.perf_counter() - t0
     parts = [shards[a] for a, _ in ranges]
-    params = BatchParams(np.concatenate([r.params.a for r in parts], axis=1),
-                         *(np.concatenate([getattr(r.params, k) for r in parts]) for k in ('b', 'm', 'B_r', 'B_l')))
+    params = BatchParams.concat([r.params for r in parts])
     mt = PlantMetrics.concat([r.metrics for r in parts])
     n_div = int(mt.diverged.sum())
     reason = f'{n_div} of {n} plants: {scenario.divergence.describe()}' if n_div else None

@@ -194,9 +194,6 @@ class ActuatorGuard:
             ``watchdog``.
         """
         if t - self.last_valid > self.config.watchdog:
-            if not self.active:
-                self.active = True
-                self.trips += 1
-            return self.config.safe_u, True
+            return (self.config.safe_u if self.active else self.trip()), True
         self.active = False
         return self.u, False

@@ -455,6 +455,19 @@ class BatchParams:
         """N."""
         return int(self.b.shape[0])
 
+    @classmethod
+    def concat(cls, parts: Sequence[BatchParams]) -> BatchParams:
+        """The plants of ``parts``, in order, as one batch.
+
+        Args:
+            parts: Batches of the same scenario (same p).
+
+        Returns:
+            One batch of all their plants.
+        """
+        return cls(np.concatenate([d.a for d in parts], axis=1),
+                   *(np.concatenate([getattr(d, k) for d in parts]) for k in ('b', 'm', 'B_r', 'B_l')))
+
 
 def draw_parameters(scenario: Scenario, count: int, rng: np.random.Generator) -> BatchParams:
     """Draw plants uniformly from the boxes of Assumptions 1 and 4.
@@ -517,8 +530,7 @@ def draw_plants(scenario: Scenario, seed: int, start: int, stop: int) -> BatchPa
     if not 0 <= start < stop:
         raise ModelError(f'need 0 <= start < stop, got {start}, {stop}')
     one = [draw_parameters(scenario, 1, plant_stream(int(seed), i)) for i in range(start, stop)]
-    return BatchParams(np.concatenate([d.a for d in one], axis=1),
-                       *(np.concatenate([getattr(d, k) for d in one]) for k in ('b', 'm', 'B_r', 'B_l')))
+    return BatchParams.concat(one)
 
 
 def check_batch(scenario: Scenario, duration: float | None = None) -> None:
