@@ -93,8 +93,7 @@ def driver(duration: float, work: Path, prio: int) -> dict[str, object]:
 
 
 _TICK = os.sysconf('SC_CLK_TCK')
-NODES = ('plant_sim', 'arc_controller', 'trajectory', 'recorder', 'servo_driver', 'compose', 'live', 'monitor',
-         'device')
+NODES = ('plant_sim', 'arc_controller', 'trajectory', 'recorder', 'servo_driver', 'compose', 'monitor', 'device')
 """Process names in the CPU table (``compose``: the composed loop nodes, ``device``: the virtual drive)."""
 
 
@@ -139,11 +138,7 @@ def cpu_seconds(root: int, extra: Sequence[int] = ()) -> dict[str, float]:
         name = _name(pid)
         if name is None:
             continue
-        try:
-            f = (Path('/proc') / str(pid) / 'stat').read_text().rsplit(')', 1)[1].split()
-        except OSError:
-            continue
-        out[name] = out.get(name, 0.0) + (int(f[11]) + int(f[12])) / _TICK
+        out[name] = out.get(name, 0.0) + _proc_cpu(pid)
     return out
 
 

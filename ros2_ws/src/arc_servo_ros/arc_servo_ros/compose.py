@@ -51,7 +51,7 @@ def _realtime(plant: PlantSim, ctrl: ArcControllerNode, traj: TrajectoryNode, ex
               stop: Callable[[], bool]) -> None:
     plant.deadlines = Deadlines(plant.period, time.monotonic() + max(-plant.gate.now(), 0.0))
     serve = next_traj = time.monotonic()
-    plant.commands.subscription.callback = plant.on_command_message    # an executor pass keeps the arrival time
+    plant.own_commands()
     gates = [ExecutorGate(plant, [plant.commands.subscription]),
              ExecutorGate(ctrl, [ctrl.states.subscription, ctrl.desired.subscription]), ExecutorGate(traj, [])]
     while not (stop() or plant.finished_run or plant.shut_down):

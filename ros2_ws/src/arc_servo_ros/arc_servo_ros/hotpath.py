@@ -254,7 +254,7 @@ class ExecutorGate:
     def __init__(self, node: Any, hot: Sequence[Any]) -> None:
         self._node = node
         self._hot = {id(s) for s in hot}
-        self._key: tuple[int, ...] = ()
+        self._key: tuple[Any, ...] = ()
         self._entities: list[tuple[Callable[[Any], None], Any]] = []
         self._ws: Any = None
 
@@ -273,7 +273,8 @@ class ExecutorGate:
         """True if a timer is due, a request or a reply is waiting, or a non-hot subscription has data."""
         node = self._node
         # entities come and go (the start gate's one-shot timer, a respawn's autostart)
-        key = tuple(map(id, chain(node.subscriptions, node.timers, node.clients, node.services)))
+        # (the entities themselves, not their ids: the key keeps them alive, so no id is reused)
+        key = tuple(chain(node.subscriptions, node.timers, node.clients, node.services))
         if key != self._key:
             self._key = key
             self._build()

@@ -72,8 +72,6 @@ from .hotpath import Deadlines
 from .params import DEFAULT_HOST, DEFAULT_PORT, PAPER, live_params
 from .params_file import LIVE_VIEW
 
-LIVE_NODE = LIVE_VIEW
-"""Node name (and log name) of the live view of a replay."""
 FULL_RATE_POLL = 0.02
 """Seconds between polls at ``rate`` 0 (every sample that came meanwhile is sent)."""
 REFERENCE_WAIT = 0.1
@@ -481,7 +479,7 @@ class LiveView(Node):
     """
 
     def __init__(self, **kwargs: Any) -> None:
-        super().__init__(LIVE_NODE, **kwargs)
+        super().__init__(LIVE_VIEW, **kwargs)
         values = declare(self, live_params())
         self.feed = start_feed(values)
         newest = QOS_LIVE_QUEUE if self.feed.every else QOS_LATEST

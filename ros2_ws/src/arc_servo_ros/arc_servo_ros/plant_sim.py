@@ -313,6 +313,10 @@ class PlantSim(ManagedLoopNode):
         """
         self.on_command_raw(raw, info['received_timestamp'])
 
+    def own_commands(self) -> None:
+        """A loop of this node's own (SingleThreadedExecutor) serves it: commands keep their arrival time."""
+        self.commands.subscription.callback = self.on_command_message      # see on_command_message
+
     def on_command_raw(self, raw: bytes, received_ns: int | None = None) -> None:
         """Validate a serialized command; lockstep applies it, realtime keeps it for the next tick.
 
@@ -451,7 +455,7 @@ class PlantSim(ManagedLoopNode):
                 self.on_command_raw(*got)
             self.on_tick()
 
-        self.commands.subscription.callback = self.on_command_message     # see on_command_message
+        self.own_commands()
 
         # done (or diverged): stay until SIGINT, as under the executor, so the reliable
         # writers outlive the delivery of the last samples to the recorder

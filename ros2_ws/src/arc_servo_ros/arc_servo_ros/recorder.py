@@ -75,6 +75,7 @@ from .common import (
     run_node,
     wall_ns,
 )
+from .hotpath import take_message
 from .params import live_params
 
 SINCE_FIRST = frozenset({TOPIC_ROS_DIAGNOSTICS})
@@ -290,10 +291,8 @@ class Recorder(Node):
         if self.live is not None:
             self._feed_live()
         if self.done is None:
-            with self.done_sub.handle:
-                got = self.done_sub.handle.take_message(self.done_sub.msg_type, False)
-            if got is not None:
-                self._on_done(got[0])
+            if (msg := take_message(self.done_sub)) is not None:
+                self._on_done(msg)
         return n
 
     def _check_seq(self, topic: str, info: dict[str, Any]) -> None:

@@ -19,9 +19,9 @@ from arc_servo.scenario import load_scenario
 
 from .common import TOPIC_START
 from .launcher import LOCKSTEP_STALL, LaunchError, UsageError, live_view
-from .live import LIVE_NODE, watched
+from .live import watched
 from .monitor import start_monitor
-from .params_file import node_parameters, write_params_file
+from .params_file import LIVE_VIEW, node_parameters, write_params_file
 from .supervisor import Proc, fresh_domain_id, graph_env, say, shut_down, start_node, watch, work_dir
 
 
@@ -79,11 +79,11 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
               'bag_player': {'bag': str(bag), 'mode': mode, 'rate': rate, 'loop': loop,
                              'start_offset': start_offset, 'clock': clock, 'check': check,
                              'report': str(report)},
-              **({LIVE_NODE: params[LIVE_NODE]} if view is not None else {})}
+              **({LIVE_VIEW: params[LIVE_VIEW]} if view is not None else {})}
     params_file = work / 'params.yaml'
     write_params_file(params, params_file)
     names = ['bag_player'] + (['arc_controller'] if controller else [])
-    started = names + ([LIVE_NODE] if view is not None else [])     # the view needs no start stamp
+    started = names + ([LIVE_VIEW] if view is not None else [])     # the view needs no start stamp
     procs: dict[str, Proc] = {}
     mon = None
     try:

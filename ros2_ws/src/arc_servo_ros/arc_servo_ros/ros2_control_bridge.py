@@ -61,7 +61,7 @@ from .common import (
     wall_ns,
 )
 from .diagnostics import DiagnosticsPublisher, LoopWindow
-from .hotpath import RawWriter, plant_side_topics, serve_loop
+from .hotpath import RawWriter, plant_side_topics, serve_loop, take_message
 from .managed import ManagedLoopNode
 from .params import hardware_side_params, scenario_error
 from .ros2_control_io import (
@@ -270,12 +270,6 @@ class Ros2ControlBridge(ManagedLoopNode):
         extra.update({f'jointstate_{k}': str(js.counts[k]) for k in REJECT_REASONS})
         return window, extra
 
-    def _take_state(self) -> JointState | None:
-        h = self.state_sub.handle
-        with h:
-            got = h.take_message(JointState, False)
-        return None if got is None else got[0]
-
     def spin_polling(self, stop: Callable[[], bool]) -> None:
         """Process mode: wait for states and commands (at most a period), forward them, run the watchdog.
 
@@ -285,7 +279,7 @@ class Ros2ControlBridge(ManagedLoopNode):
         self.own_loop = True
 
         def take() -> None:
-            while (msg := self._take_state()) is not None:
+            while (msg := take_message(self.state_sub)) is not None:
                 self.on_joint_state(msg)
             while (got := self.commands.take()) is not None:
                 self.on_command_raw(got[0])
