@@ -57,7 +57,7 @@ from arc_servo.contract import (
     contract,
 )
 from arc_servo.errors import BagError, ContractError
-from arc_servo.runstatus import DONE_DIVERGED, read_reason, run_status
+from arc_servo.runstatus import DIVERGED, read_reason, run_status, status_kind
 from arc_servo.sim.result_bag import DIVERGENCE_KEY
 
 from .common import (
@@ -361,14 +361,15 @@ class Recorder(Node):
             self.writer.set_custom_data(LOST_KEY, str(sum(self.lost.values())))
             if self.live is not None:
                 self.get_logger().info(self.live.close())
-            if self.done == DONE_DIVERGED:
-                # the producer's stop, as an offline run records it: every reader of the bag
-                # (analyze, compare, the metrics) then judges the run diverged, not only `run`
+            status = self.status()
+            if status_kind(status) == DIVERGED:
+                # the producer's stop (its /servo/done, or the launcher's word when the done did
+                # not reach this recorder first), as an offline run records it: every reader of
+                # the bag (analyze, compare, the metrics) then judges the run diverged, not only `run`
                 self.writer.set_custom_data(DIVERGENCE_KEY, json.dumps({
                     'diverged_at': self.newest.get(TOPIC_STATE, -1.0),
                     'diverged_reason': 'the plant side stopped the loop after this sample: its state could not '
                                        'be computed (exit code 3)'}))
-            status = self.status()
             self.writer.close(status=status)
             self.get_logger().info(f'run status: {status}')
             total = sum(self.counts.values())
