@@ -94,6 +94,9 @@ def test_controller_killed_plant_goes_safe_and_respawn_recovers(tmp_path: Path, 
     tm = data[TOPIC_PLANT_TIMING].sorted_by('t')
     fresh = (tm['fresh'] > 0.5) & (tm['t'] <= t_last + 0.1)
     k = int(np.flatnonzero(fresh)[-1])
+    # Back when the plant latched the new instance's first command: the recorder may match the
+    # new writer after the plant did and miss its first commands (seen in CI: 15 ms of them).
+    t_back = min(t_back, float(tm['t'][(tm['fresh'] > 0.5) & (tm['t'] > t_last + 0.1)][0]))
     arrival = tm['t'][k] - tm['cmd_age'][k] + tm['latency'][k]
     out_ = (tm['t'] > tm['t'][k]) & (tm['t'] < t_back)
     expect_safe = tm['t'][out_] - arrival > WATCHDOG
