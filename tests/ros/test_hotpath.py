@@ -6,6 +6,7 @@
 - FileWriter: the checkpoint written by a thread, the newest text last, errors kept.
 - RawReader: the fast path (our own canonical bytes) and the long way (another writer's
   bytes, rclpy's deserializer and the Validator) give the same values and the same verdicts.
+- The recorder's per-message loss count (sequence gaps per publisher).
 - The separate-process graph (deadline loop, wait-set controller, raw messages) and the
   composed one (--compose) in lockstep equal the offline simulator bit for bit.
 """
@@ -19,6 +20,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Iterator
 
 import numpy as np
@@ -29,12 +31,13 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from arc_servo.bag import read_bag
-from arc_servo.contract import state_fields
+from arc_servo.contract import TOPIC_ROS_DIAGNOSTICS, TOPIC_STATE, state_fields
 from arc_servo.scenario import load_scenario
 from arc_servo.sim.simulate import simulate
 from arc_servo_ros import hotpath
 from arc_servo_ros.common import QOS_LATEST, LogThrottle, Validator
 from arc_servo_ros.hotpath import Deadlines, ExecutorGate, FileWriter, RawReader, RawWriter
+from arc_servo_ros.recorder import Recorder
 
 
 class FakeClock:
@@ -239,3 +242,22 @@ def test_compose_refuses_a_drive_and_respawn(tmp_path: Path) -> None:
                               timeout=60)
         assert proc.returncode == 2 and word in proc.stderr and 'Traceback' not in proc.stderr, proc.stderr
         assert not (tmp_path / 'b').exists()
+
+
+def test_recorder_counts_sequence_gaps_per_publisher() -> None:
+    """The recorder's loss count (``arc_servo.recorder_lost``) per message: a gap is lost until
+    its sample arrives late (a reliable repair), each publisher counts from its sample 1, and
+    /diagnostics from the first sample received (it is published before the recording)."""
+    rec = SimpleNamespace(_seq={}, lost={TOPIC_STATE: 0, TOPIC_ROS_DIAGNOSTICS: 0})
+
+    def got(topic: str, gid: int, seq: int) -> int:
+        Recorder._check_seq(rec, topic, {'publication_sequence_number': seq,     # type: ignore[arg-type]
+                                         'publisher_gid': {'data': [gid] * 24}})
+        return rec.lost[topic]
+
+    assert [got(TOPIC_STATE, 1, s) for s in (1, 2, 4, 3, 6, 7)] == [0, 0, 1, 0, 1, 1]
+    assert got(TOPIC_STATE, 2, 3) == 3            # a second writer: its samples 1 and 2 never came
+    assert got(TOPIC_STATE, 2, 1) == 2
+    assert [got(TOPIC_ROS_DIAGNOSTICS, 1, s) for s in (10, 11, 13, 12)] == [0, 0, 1, 0]
+    Recorder._check_seq(rec, TOPIC_STATE, {})     # a middleware without sequence numbers: nothing
+    assert rec.lost[TOPIC_STATE] == 2

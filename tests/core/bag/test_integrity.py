@@ -12,6 +12,7 @@ import shutil
 import struct
 import zlib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -357,3 +358,19 @@ def test_a_damaged_leading_magic_is_damage_not_a_foreign_file(sim_bag: Path, tmp
     report = repair_bag(bag)
     assert report.damaged and sum(report.messages.values()) == sum(read_bag(sim_bag).message_counts.values())
     assert read_bag(bag).custom_data['arc_servo.status'] == 'repaired: complete'    # how the run ended, kept
+
+
+def test_crc_writer_writes_rosbags_records_byte_for_byte(sim_bag: Path, old_bag: Path) -> None:
+    """CrcMcapWriter packs each Message record itself (one struct call, for the recorder's
+    rate); its chunks and message indexes hold exactly the bytes rosbags' own writer wrote
+    for the same run, the CRC fields aside."""
+    def chunks_and_indexes(bag: Path) -> tuple[list[Any], list[Any]]:
+        with next(bag.glob('*.mcap')).open('rb') as fh:
+            records = list(StreamReader(fh, emit_chunks=True).records)
+        return ([(c.message_start_time, c.message_end_time, c.uncompressed_size, c.data)
+                 for c in records if isinstance(c, Chunk)],
+                [(r.channel_id, r.records) for r in records if isinstance(r, MessageIndex)])
+
+    new, old = chunks_and_indexes(sim_bag), chunks_and_indexes(old_bag)
+    assert len(new[0]) == 4 and sum(len(r) for _, r in new[1]) == 25_000
+    assert new == old

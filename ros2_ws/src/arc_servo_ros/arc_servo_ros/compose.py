@@ -13,8 +13,11 @@ loop asks for it, and the command before the plant's next cycle. Each cycle (rea
 the plant takes the newest command and ticks (integrate, latch, publish state, truth and
 timing), the trajectory publishes its burst when due, the controller takes the reference
 samples and the state and publishes its command. Lockstep runs the same takes until none
-is left, without deadlines. The executor (start stamp, progress, parameter services, the
-lockstep start timer) is served at 20 Hz, and whenever the loop has nothing to do.
+is left, without deadlines, and takes the progress messages that pace the trajectory and
+the plant (the recorder's) itself too. The executor (start stamp, parameter and lifecycle
+services, /diagnostics, the lockstep start timer) gets a pass only when an
+:class:`~arc_servo_ros.hotpath.ExecutorGate` finds work for it, checked at 20 Hz and
+whenever the loop has nothing to do.
 With ``arc_controller.trigger=timer`` the nodes take the executor path instead.
 """
 
@@ -27,7 +30,7 @@ from rclpy.executors import SingleThreadedExecutor
 
 from .arc_controller import ArcControllerNode
 from .common import run_node, spin_until
-from .hotpath import SERVICE_PERIOD, Deadlines, ExecutorGate
+from .hotpath import SERVICE_PERIOD, Deadlines, ExecutorGate, Waiter, take_message
 from .plant_sim import PlantSim
 from .trajectory import TrajectoryNode
 
@@ -70,18 +73,41 @@ def _realtime(plant: PlantSim, ctrl: ArcControllerNode, traj: TrajectoryNode, ex
                 executor.spin_once(timeout_sec=0.0)
 
 
-def _lockstep(plant: PlantSim, ctrl: ArcControllerNode, executor: Any, stop: Callable[[], bool]) -> None:
+def _lockstep(plant: PlantSim, ctrl: ArcControllerNode, traj: TrajectoryNode, executor: Any,
+              stop: Callable[[], bool]) -> None:
+    # The loop takes every subscription of the step itself, the progress messages that pace
+    # the trajectory and the recorder's (flow control) too: an executor pass over the three
+    # managed nodes took 1.4 ms here (2.1 ms with its 1 ms timeout), and the earlier loop ran
+    # one every 64 passes and at every idle pass, 18 % of a lockstep run's wall time
+    # (2026-12-15). The executor now gets a pass only when an ExecutorGate finds work for it
+    # (step 0's timer, services, /diagnostics), at most every SERVICE_PERIOD while busy.
+    paced = [(sub, on_msg) for sub, on_msg in ((traj.progress, traj.on_progress),
+                                               (plant.recorder_progress, plant.on_recorder)) if sub is not None]
+    hot = {plant: [plant.commands.subscription, *(s for s, _ in paced if s is plant.recorder_progress)],
+           ctrl: [ctrl.states.subscription, ctrl.desired.subscription],
+           traj: [s for s, _ in paced if s is traj.progress]}
+    gates = [ExecutorGate(node, subs) for node, subs in hot.items()]
+    waiter = Waiter(plant, [s for subs in hot.values() for s in subs])
+    serve = 0.0
     passes = 0
+    busy = False
     while not (stop() or plant.finished_run or plant.exit_code or plant.shut_down):
+        passes += 1
+        if not busy or passes % 16 == 0:      # progress: every 100 steps; the preview: >= 250 steps
+            for sub, on_msg in paced:
+                while (msg := take_message(sub)) is not None:
+                    on_msg(msg)
         busy = _controller_pass(ctrl)
         while (got := plant.commands.take()) is not None:
             plant.on_command_raw(*got)        # applies it and publishes the next state
             busy = True
-        passes += 1
         if not busy:                          # waiting: for step 0, the reference or the recorder
-            executor.spin_once(timeout_sec=0.001)
-        elif passes % 64 == 0:                # the plant's progress paces the trajectory
-            executor.spin_once(timeout_sec=0.0)
+            waiter.wait(0.001)
+        now = time.monotonic()
+        if not busy or now >= serve:
+            serve = now + SERVICE_PERIOD
+            if any(g.ready() for g in gates):
+                executor.spin_once(timeout_sec=0.0)
 
 
 def spin_composed(nodes: list[Any], stop: Callable[[], bool]) -> None:
@@ -104,7 +130,7 @@ def spin_composed(nodes: list[Any], stop: Callable[[], bool]) -> None:
         if plant.mode == 'realtime':
             _realtime(plant, ctrl, traj, executor, stop)
         else:
-            _lockstep(plant, ctrl, executor, stop)
+            _lockstep(plant, ctrl, traj, executor, stop)
         # done (or diverged): stay until SIGINT, so the writers outlive the delivery of the
         # last samples to the recorder
         while not (stop() or plant.exit_code != 0 or plant.shut_down):

@@ -32,6 +32,7 @@ from .common import (
     TOPIC_START,
     ros_env_defaults,
 )
+from .hotpath import Waiter, take_message
 from .managed import bring_up
 from .supervisor import preexec, say
 
@@ -106,10 +107,25 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
         start_pub = node.create_publisher(Int64, TOPIC_START, QOS_LATCHED)
         t_end = duration if t_end is None else t_end
         state = {'done': False, 't': t_end - duration, 'rec': -1.0}    # t: the newest progress
-        node.create_subscription(Int64, TOPIC_DONE, lambda m: state.update(done=True), QOS_LATCHED)
-        node.create_subscription(Float64, TOPIC_PROGRESS, lambda m: state.update(t=m.data), QOS_CONTROL)
-        node.create_subscription(Float64, TOPIC_RECORDER_PROGRESS, lambda m: state.update(rec=m.data),
-                                 QOS_CONTROL)
+
+        def note(key: str, msg: Any) -> None:
+            state[key] = True if key == 'done' else msg.data
+
+        subs = {key: node.create_subscription(cls, topic, lambda m, key=key: note(key, m), qos)
+                for key, cls, topic, qos in (('done', Int64, TOPIC_DONE, QOS_LATCHED),
+                                             ('t', Float64, TOPIC_PROGRESS, QOS_CONTROL),
+                                             ('rec', Float64, TOPIC_RECORDER_PROGRESS, QOS_CONTROL))}
+        # After t = 0 the monitor takes these three itself, woken by one wait set: an executor
+        # pass over the node cost 0.36 ms here, and ~90 of them a second (the progress
+        # topics) made the monitor 0.031 core of the graph's (perf, 2026-12-15).
+        waiter = Waiter(node, list(subs.values()))
+
+        def wait(timeout: float) -> None:
+            waiter.wait(timeout)
+            for key, sub in subs.items():
+                while (msg := take_message(sub)) is not None:
+                    note(key, msg)
+
         # Wait for every publisher/subscriber pair (discovery here can take 2–3 s).
         deadline = time.monotonic() + timeout
         exp = expected_endpoints(mode) if endpoints is None else endpoints
@@ -142,7 +158,7 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
         last_print = 0.0
         moved_t, moved_at = state['t'], t_start
         while not state['done']:
-            executor.spin_once(timeout_sec=0.1)
+            wait(0.1)
             now = time.monotonic()
             if now - t_start > limit:
                 print(f'run did not finish within {limit:.0f} s (the plant-side node never reported done)', flush=True)
@@ -166,11 +182,11 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
         if node.count_publishers(TOPIC_RECORDER_PROGRESS):
             settle = time.monotonic() + 0.2
             while time.monotonic() < settle:
-                executor.spin_once(timeout_sec=0.02)
+                wait(0.02)
             deadline = time.monotonic() + 20.0
             moved_rec, moved_at = state['rec'], time.monotonic()
             while state['rec'] < state['t'] - 1e-9 and time.monotonic() < deadline:
-                executor.spin_once(timeout_sec=0.05)
+                wait(0.05)
                 if state['rec'] != moved_rec:
                     moved_rec, moved_at = state['rec'], time.monotonic()
                 elif mode == 'realtime' and time.monotonic() - moved_at > 1.0:

@@ -169,7 +169,7 @@ class Recorder(Node):
         self._labels: dict[str, Any] = {t: f for t, f in layouts.items() if t in self.newest}
         self.foreign = {t: 0 for t in self.newest}    # recorded, but not counted in the progress
         self.lost = {t: 0 for t in values['topics']}
-        self._seq: dict[tuple[str, bytes], tuple[int, int]] = {}   # (highest seq, received)
+        self._seq: dict[tuple[str, bytes], list[int]] = {}   # [highest seq, received] per publisher
         self.last_rx = time.monotonic()
         self.closed = False
         self.flush_period = values['flush_period']
@@ -309,13 +309,16 @@ class Recorder(Node):
         if seq is None:
             return
         key = (topic, bytes(info['publisher_gid']['data']))
-        if key not in self._seq and topic in SINCE_FIRST:
-            self._seq[key] = (seq - 1, 0)          # the samples before this one were before the recording
-        top, got = self._seq.get(key, (0, 0))
-        new = (max(top, seq), got + 1)
-        self._seq[key] = new
-        # incremental: the sum over every publisher of the topic, per message, cost O(publishers)
-        self.lost[topic] += max(new[0] - new[1], 0) - max(top - got, 0)
+        entry = self._seq.get(key)
+        if entry is None:       # [highest seen, received]; before a SINCE_FIRST topic's first: not recorded
+            entry = self._seq[key] = [seq - 1 if topic in SINCE_FIRST else 0, 0]
+        top, got = entry
+        before = top - got if top > got else 0
+        if seq > top:
+            entry[0] = top = seq
+        entry[1] = got = got + 1
+        # incremental (per message, ~6,000 a second): the sum over every publisher cost O(publishers)
+        self.lost[topic] += (top - got if top > got else 0) - before
 
     def spin_polling(self, stop: Any) -> None:
         """Process mode: take queued messages every ``poll_period`` until ``stop()``, then drain."""
