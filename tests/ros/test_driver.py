@@ -92,9 +92,10 @@ def procs():
     assert clean_shm().removed == 0
 
 
-def test_driver_run_against_virtual_device(tmp_path: Path, procs: list) -> None:
-    """Same controller, trajectory and recorder; the bag has the contract's topics but no truth."""
-    link, dev, bag, run = _device_and_run(tmp_path, procs, 5.0)
+def _checked_driver_run(tmp: Path, procs: list) -> tuple[Path, dict]:
+    """A 5 s driver run whose record is checked (every attempt); returns the bag and its metrics."""
+    tmp.mkdir(exist_ok=True)
+    link, dev, bag, run = _device_and_run(tmp, procs, 5.0)
     out, err = run.communicate(timeout=120)
     assert run.returncode == 0, err + out
     data = read_bag(bag)
@@ -111,14 +112,28 @@ def test_driver_run_against_virtual_device(tmp_path: Path, procs: list) -> None:
     assert json.loads(data.custom_data['arc_servo.graph'])['plant'] == 'driver'
     counts = read_with_mcap(bag)
     assert all(counts.get(t, 0) == len(s) for t, s in data.topics.items())
-    # tracking through the serial link (one period of loop delay plus the pty): measured
-    # max 1.3e-3 after the transient, against 3.8e-4 for plant_sim
-    e_max, _ = tracking_error(bag, 2.0)
-    assert e_max < 5e-3, e_max
     m = json.loads((bag / 'metrics.json').read_text())
     assert m['loop']['invalid_commands'] == 0
     summary = _stop(dev)
     assert ' 0 crc errors' in summary, summary
+    return bag, m
+
+
+def test_driver_run_against_virtual_device(tmp_path: Path, procs: list) -> None:
+    """Same controller, trajectory and recorder; the bag has the contract's topics but no truth.
+
+    Tracking through the serial link (one period of loop delay plus the pty): measured max
+    1.3e-3 after the transient, against 3.8e-4 for plant_sim. A run that misses the bound
+    fails, unless the VM disturbed it and its metrics say so (``degraded``; CI, 2026-12-15:
+    a 77 ms stall of the loop, 3 watchdog trips, max |e| 7.1e-3): such a run does not
+    stand for the loop, and it is run once more (the second must meet the bound).
+    """
+    for attempt in (1, 2):
+        bag, m = _checked_driver_run(tmp_path / f'run{attempt}', procs)
+        e_max, _ = tracking_error(bag, 2.0)
+        if e_max < 5e-3 or not m['degraded']:
+            break
+    assert e_max < 5e-3, (e_max, m['degraded_reasons'])
 
 
 def test_driver_reconnects_after_the_device_restarts(tmp_path: Path, procs: list) -> None:
