@@ -308,3 +308,49 @@ def test_driver_resync_after_drive_reboot_and_host_safety(rclpy_ctx) -> None:
         node.destroy_node()
         probe.destroy_node()
         drive.close()
+
+
+def test_driver_port_io_reads_what_is_there_and_writes_whole_frames() -> None:
+    """The reader takes what the port holds in one read (nothing after its timeout), and a
+    command frame that does not fit the port's buffer now is finished by pyserial's waiting
+    write, never cut. A pipe stands in for the port (non-blocking, as pyserial opens one)."""
+    r, w = os.pipe()
+    os.set_blocking(r, False)
+    os.set_blocking(w, False)
+    written: list[bytes] = []
+
+    class Port:
+        def __init__(self, fd: int) -> None:
+            self.fd = fd
+
+        def fileno(self) -> int:
+            return self.fd
+
+        def write(self, data: bytes) -> None:      # pyserial's waiting write
+            written.append(bytes(data))
+
+    try:
+        drv = type('Drv', (), {'ser': Port(r)})()
+        assert ServoDriver._read_available(drv) == b''          # type: ignore[arg-type]
+        os.write(w, b'abc')
+        os.write(w, b'def')
+        assert ServoDriver._read_available(drv) == b'abcdef'    # type: ignore[arg-type]
+        drv.ser = Port(w)
+        frame = bytes(range(31))
+        ServoDriver._write(drv, frame)                          # type: ignore[arg-type]
+        assert written == [] and os.read(r, 100) == frame
+        while True:                                             # fill the pipe's buffer
+            try:
+                os.write(w, b'x' * 4096)
+            except BlockingIOError:
+                break
+        while True:                                             # to fewer bytes free than a frame
+            try:
+                os.write(w, b'x')
+            except BlockingIOError:
+                break
+        ServoDriver._write(drv, frame)                          # type: ignore[arg-type]
+        assert written == [frame]
+    finally:
+        os.close(r)
+        os.close(w)
