@@ -7,6 +7,7 @@
 - RawReader: the fast path (our own canonical bytes) and the long way (another writer's
   bytes, rclpy's deserializer and the Validator) give the same values and the same verdicts.
 - The recorder's per-message loss count (sequence gaps per publisher).
+- wall_ns: the system clock read directly, /clock's time under use_sim_time.
 - The separate-process graph (deadline loop, wait-set controller, raw messages) and the
   composed one (--compose) in lockstep equal the offline simulator bit for bit.
 """
@@ -27,7 +28,9 @@ import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
 from rclpy.serialization import serialize_message
+from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from arc_servo.bag import read_bag
@@ -35,7 +38,7 @@ from arc_servo.contract import TOPIC_ROS_DIAGNOSTICS, TOPIC_STATE, state_fields
 from arc_servo.scenario import load_scenario
 from arc_servo.sim.simulate import simulate
 from arc_servo_ros import hotpath
-from arc_servo_ros.common import QOS_LATEST, LogThrottle, Validator
+from arc_servo_ros.common import QOS_LATEST, LogThrottle, Validator, wall_ns
 from arc_servo_ros.hotpath import Deadlines, ExecutorGate, FileWriter, RawReader, RawWriter
 from arc_servo_ros.recorder import Recorder
 
@@ -261,3 +264,29 @@ def test_recorder_counts_sequence_gaps_per_publisher() -> None:
     assert [got(TOPIC_ROS_DIAGNOSTICS, 1, s) for s in (10, 11, 13, 12)] == [0, 0, 1, 0]
     Recorder._check_seq(rec, TOPIC_STATE, {})     # a middleware without sequence numbers: nothing
     assert rec.lost[TOPIC_STATE] == 2
+
+
+def test_wall_ns_reads_the_system_clock_unless_the_node_runs_on_sim_time(ros: None) -> None:
+    """The loop nodes' clock read: the system clock without ``Clock.now()`` (``time.time_ns``,
+    the same CLOCK_REALTIME as rcl's), but /clock's time for a node with ``use_sim_time``."""
+    node = rclpy.create_node('wall_probe')
+    sim = rclpy.create_node('sim_probe', parameter_overrides=[Parameter('use_sim_time', value=True)])
+    pub = node.create_publisher(Clock, '/clock', 10)
+    ex = SingleThreadedExecutor()
+    ex.add_node(sim)
+    try:
+        before = time.time_ns()
+        got = wall_ns(node)
+        assert before <= got <= time.time_ns()
+        assert abs(got - node.get_clock().now().nanoseconds) < 50_000_000
+        deadline = time.monotonic() + 10
+        while wall_ns(sim) != 1_234_000_000_042 and time.monotonic() < deadline:
+            msg = Clock()
+            msg.clock.sec, msg.clock.nanosec = 1234, 42
+            pub.publish(msg)
+            ex.spin_once(timeout_sec=0.05)
+        assert wall_ns(sim) == sim.get_clock().now().nanoseconds == 1_234_000_000_042
+    finally:
+        ex.remove_node(sim)
+        sim.destroy_node()
+        node.destroy_node()
