@@ -251,8 +251,12 @@ def domain_id(text: str) -> int:
 def parse_node_params(items: Sequence[str]) -> dict[str, dict[str, Any]]:
     """``['arc_controller.trigger=timer']`` -> ``{'arc_controller': {'trigger': 'timer'}}``.
 
+    ``NODE.NAME=`` sets the empty string (``arc_controller.resume_file=``: no checkpoint);
+    YAML's null is no parameter value (ROS would take the parameter as not set, and a string
+    parameter came out as the text ``null``).
+
     Raises:
-        ScenarioError: An item without ``NODE.NAME=VALUE`` form.
+        ScenarioError: An item without ``NODE.NAME=VALUE`` form, or a null value.
     """
     out: dict[str, dict[str, Any]] = {}
     for item in items:
@@ -260,7 +264,10 @@ def parse_node_params(items: Sequence[str]) -> dict[str, dict[str, Any]]:
         node, dot, name = key.partition('.')
         if not sep or not dot or not node or not name:
             raise ScenarioError('--param', f'expected NODE.NAME=VALUE, got {item!r}')
-        out.setdefault(node, {})[name] = yaml_numbers(yaml.safe_load(value))
+        parsed = yaml_numbers(yaml.safe_load(value)) if value.strip() else ''
+        if parsed is None:
+            raise ScenarioError('--param', f'{key}: {value.strip()!r} is no value (for an empty string: {key}=)')
+        out.setdefault(node, {})[name] = parsed
     return out
 
 

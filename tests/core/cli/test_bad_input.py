@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from arc_servo.cli import main
+from arc_servo.cli.common import parse_node_params
 from arc_servo.limits import MAX_STEPS
 
 sim_module = importlib.import_module('arc_servo.sim.simulate')     # the module, not the function of arc_servo.sim
@@ -103,3 +104,15 @@ def test_out_not_writable(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
                                                              'writable (')
     finally:
         (tmp_path / 'ro').chmod(0o700)
+
+
+def test_param_null_is_refused_and_an_empty_value_is_the_empty_string(tmp_path: Path) -> None:
+    """``--param NODE.NAME=`` is the empty string; YAML's null is no value (a string parameter
+    came out as the text 'null', and the controller wrote its checkpoint to a file ./null)."""
+    assert parse_node_params(['arc_controller.resume_file=', 'trajectory.preview=0.05']) == {
+        'arc_controller': {'resume_file': ''}, 'trajectory': {'preview': 0.05}}
+    proc = _cli('run', '--duration', '1', '--param', 'arc_controller.resume_file=null', cwd=tmp_path)
+    assert proc.returncode == 2
+    assert _one_line(proc.stderr) == ("arc-servo: error: --param: arc_controller.resume_file: 'null' is no value "
+                                      '(for an empty string: arc_controller.resume_file=)')
+    assert not (tmp_path / 'bags').exists()                       # nothing started
