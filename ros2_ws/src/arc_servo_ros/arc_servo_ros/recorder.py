@@ -310,7 +310,7 @@ class Recorder(Node):
             return
         key = (topic, bytes(info['publisher_gid']['data']))
         entry = self._seq.get(key)
-        if entry is None:       # [highest seen, received]; before a SINCE_FIRST topic's first: not recorded
+        if entry is None:       # [highest seen, received]; a SINCE_FIRST topic counts from this sample
             entry = self._seq[key] = [seq - 1 if topic in SINCE_FIRST else 0, 0]
         top, got = entry
         before = top - got if top > got else 0
