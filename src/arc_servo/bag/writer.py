@@ -48,7 +48,6 @@ _MESSAGE_HEAD = struct.Struct('<BQHIQQ')
 """A Message record's opcode, length and fields before the data (MCAP specification)."""
 
 
-
 class CrcMcapWriter(McapWriter):
     """rosbags' MCAP storage writer, with the CRCs the MCAP specification provides for.
 
