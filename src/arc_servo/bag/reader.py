@@ -236,9 +236,7 @@ def read_bag(path: Path | str, *, topics: Iterable[str] | None = None, verify: b
     differ = {name: (counts[name], len(raws[name])) for name in raws if len(raws[name]) != counts[name]}
     if differ:
         text = ', '.join(f'{name} {want} -> {got}' for name, (want, got) in sorted(differ.items()))
-        msg = f'{path} is DAMAGED: its metadata counts other messages than were read ({text}); ' + \
-            REPAIR_HINT.format(path=path)
-        raise BagDamagedError(msg)
+        raise BagDamagedError(damage_line(path, [], [f'its metadata counts other messages than were read ({text})']))
 
     try:
         series = {name: _series(name, stamps[name], raws[name]) for name in sorted(stamps)}

@@ -374,3 +374,18 @@ def test_crc_writer_writes_rosbags_records_byte_for_byte(sim_bag: Path, old_bag:
     new, old = chunks_and_indexes(sim_bag), chunks_and_indexes(old_bag)
     assert len(new[0]) == 4 and sum(len(r) for _, r in new[1]) == 25_000
     assert new == old
+
+
+def test_metadata_counts_other_messages_than_the_file_holds(sim_bag: Path, tmp_path: Path) -> None:
+    """metadata.yaml claims 7 messages of a topic, the intact file holds 5,000: DAMAGED, in the
+    one format of a damaged bag (``integrity.damage_line``), with the repair hint."""
+    bag, _ = _copy(sim_bag, tmp_path / 'bag')
+    meta = bag / 'metadata.yaml'
+    text = meta.read_text()
+    entry = f'- message_count: 5000\n    topic_metadata:\n      name: {TOPIC_STATE}\n'
+    assert entry in text
+    meta.write_text(text.replace(entry, entry.replace('5000', '7')))
+    with pytest.raises(BagDamagedError) as err:
+        read_bag(bag)
+    assert str(err.value) == (f'{bag} is DAMAGED: its metadata counts other messages than were read '
+                              f'({TOPIC_STATE} 7 -> 5000); repair it with `arc-servo bag repair {bag}`')
