@@ -272,8 +272,7 @@ def rosbag2_metadata(path: Path) -> dict[str, Any]:
     """
     info, problem = metadata_problem(path)
     if info is None:
-        msg = f'{path} is DAMAGED: {problem}; {REPAIR_HINT.format(path=path)}'
-        raise BagDamagedError(msg)
+        raise BagDamagedError(damage_line(path, [], [problem]))
     return info
 
 
@@ -293,9 +292,7 @@ def bag_files(path: Path, info: dict[str, Any]) -> list[Path]:
     files = [path / str(x) for x in info.get('relative_file_paths') or ()]
     missing = [x.name for x in files if not x.is_file()]
     if missing:
-        msg = f'{path} is DAMAGED: metadata.yaml lists missing file(s) {", ".join(missing)}; ' + \
-            REPAIR_HINT.format(path=path)
-        raise BagDamagedError(msg)
+        raise BagDamagedError(damage_line(path, [], [f'metadata.yaml lists missing file(s) {", ".join(missing)}']))
     return [x for x in files if x.suffix == '.mcap']
 
 
