@@ -344,7 +344,7 @@ def test_driver_port_io_reads_what_is_there_and_writes_whole_frames() -> None:
                 os.write(w, b'x' * 4096)
             except BlockingIOError:
                 break
-        while True:                                             # to fewer bytes free than a frame
+        while True:                                             # and byte by byte: no room left
             try:
                 os.write(w, b'x')
             except BlockingIOError:
