@@ -11,10 +11,12 @@ know whether the plant is plant_sim, a hardware driver or a bag player.
 Trigger: by default the law runs on each state's arrival (``trigger: state``), so the
 command leaves within the computation time instead of waiting up to a period for a
 free-running timer; ``trigger: timer`` runs it on a timer for comparison. As a process of
-its own (``main``) with ``trigger: state``, the node blocks on one wait set of its state
-and reference subscriptions and takes their messages itself (:mod:`arc_servo_ros.hotpath`):
-woken by a state and nothing else, the reference samples that came meanwhile taken in the
-same wake-up, command and diagnostics published as pre-serialized CDR. The executor only
+its own (``main``) with ``trigger: state``, the node blocks on a wait set and takes its
+messages itself (:mod:`arc_servo_ros.hotpath`): in realtime woken by a state and nothing
+else, the reference samples that came meanwhile taken after the command is out (before it
+only when the buffer does not reach past the state); in lockstep woken by a state or a
+reference sample (a state may wait for its sample). Command and diagnostics are published
+as pre-serialized CDR. The executor only
 serves the start stamp and the parameter services, at 20 Hz. In a shared executor (tests),
 or with ``trigger: timer``, the subscriptions' callbacks do the same work.
 
@@ -430,14 +432,35 @@ class ArcControllerNode(ManagedLoopNode):
             executor.remove_node(self)
             return
 
-        def take() -> None:
-            # the reference first: a state's sample may have come in the same burst
+        def take_references() -> None:
             while (got := self.desired.take()) is not None:
                 self.on_desired_raw(got[0])
+
+        if self.mode == 'lockstep':
+            def take() -> None:
+                # the reference first: a state's sample may have come in the same burst, and
+                # a state held for its reference is computed when the sample comes
+                take_references()
+                while (got := self.states.take()) is not None:
+                    self.on_state_raw(got[0])
+
+            serve_loop(self, [self.states.subscription, self.desired.subscription], stop, take)
+            return
+        margin = 2 * self.ctrl.config.period
+
+        def take_realtime() -> None:
+            # Woken by a state and nothing else: the reference samples (published `preview`
+            # ahead, in bursts) are taken after the command is out, off the state -> command
+            # path. Waking for each burst as well cost 100 waits a second (~45 µs of CPU
+            # each here, 2026-12-15). They are taken first only when the buffer does not
+            # reach past the newest state (the start, or a trajectory that fell behind).
+            if not self.refs.newest() >= self.last_state_t + margin:      # (NaN before the first state)
+                take_references()
             while (got := self.states.take()) is not None:
                 self.on_state_raw(got[0])
+            take_references()
 
-        serve_loop(self, [self.states.subscription, self.desired.subscription], stop, take)
+        serve_loop(self, [self.states.subscription], stop, take_realtime, taken=[self.desired.subscription])
 
 
 def main(args: list[str] | None = None) -> int:

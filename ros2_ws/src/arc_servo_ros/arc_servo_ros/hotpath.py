@@ -382,7 +382,8 @@ def deadline_loop(node: Any, stop: Callable[[], bool], cycle: Callable[[], None]
 
 
 def serve_loop(node: Any, subscriptions: Sequence[Any], stop: Callable[[], bool], on_wake: Callable[[], None], *,
-               period: float | None = None, on_period: Callable[[], None] | None = None) -> None:
+               period: float | None = None, on_period: Callable[[], None] | None = None,
+               taken: Sequence[Any] = ()) -> None:
     """A node's own loop: woken by its hot subscriptions, the executor served at 20 Hz.
 
     Each pass waits on ``subscriptions`` (at most ``period``, or :data:`SERVICE_PERIOD`),
@@ -398,12 +399,14 @@ def serve_loop(node: Any, subscriptions: Sequence[Any], stop: Callable[[], bool]
         on_wake: Called after every wake-up.
         period: Longest wait, and the interval of ``on_period``.
         on_period: Called once per ``period`` after t = 0.
+        taken: Further subscriptions ``on_wake`` takes from without waking the loop (never a
+            reason for an executor pass either).
     """
     # Not the EventsExecutor: it would queue one event per message the loop takes itself.
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     waiter = Waiter(node, subscriptions)
-    gate = ExecutorGate(node, subscriptions)
+    gate = ExecutorGate(node, [*subscriptions, *taken])
     wait = SERVICE_PERIOD if period is None else period
     serve = next_period = 0.0
     while not (stop() or node.shut_down):
