@@ -16,9 +16,9 @@ messages itself (:mod:`arc_servo_ros.hotpath`): in realtime woken by a state and
 else, the reference samples that came meanwhile taken after the command is out (before it
 only when the buffer does not reach past the state); in lockstep woken by a state or a
 reference sample (a state may wait for its sample). Command and diagnostics are published
-as pre-serialized CDR. The executor only
-serves the start stamp and the parameter services, at 20 Hz. In a shared executor (tests),
-or with ``trigger: timer``, the subscriptions' callbacks do the same work.
+as pre-serialized CDR. The executor only serves the start stamp and the parameter
+services, at 20 Hz. In a shared executor (tests), or with ``trigger: timer``, the
+subscriptions' callbacks do the same work.
 
 QoS (realtime): the state reader keeps only the newest sample and, like the reference
 reader, is best effort: a controller that falls behind computes on the present state, and
