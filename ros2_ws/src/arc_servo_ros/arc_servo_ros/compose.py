@@ -81,11 +81,14 @@ def _lockstep(plant: PlantSim, ctrl: ArcControllerNode, traj: TrajectoryNode, ex
     # one every 64 passes and at every idle pass, 18 % of a lockstep run's wall time
     # (2026-12-15). The executor now gets a pass only when an ExecutorGate finds work for it
     # (step 0's timer, services, /diagnostics), at most every SERVICE_PERIOD while busy.
-    paced = [(sub, on_msg) for sub, on_msg in ((traj.progress, traj.on_progress),
-                                               (plant.recorder_progress, plant.on_recorder)) if sub is not None]
-    hot = {plant: [plant.commands.subscription, *(s for s, _ in paced if s is plant.recorder_progress)],
-           ctrl: [ctrl.states.subscription, ctrl.desired.subscription],
-           traj: [s for s, _ in paced if s is traj.progress]}
+    hot: dict[Any, list[Any]] = {plant: [plant.commands.subscription],
+                                 ctrl: [ctrl.states.subscription, ctrl.desired.subscription], traj: []}
+    paced = []
+    for node, sub, on_msg in ((traj, traj.progress, traj.on_progress),
+                              (plant, plant.recorder_progress, plant.on_recorder)):
+        if sub is not None:
+            paced.append((sub, on_msg))
+            hot[node].append(sub)
     gates = [ExecutorGate(node, subs) for node, subs in hot.items()]
     waiter = Waiter(plant, [s for subs in hot.values() for s in subs])
     serve = 0.0

@@ -163,17 +163,6 @@ class RawReader:
             return self.validator.reject(f'undecodable message of {len(raw)} bytes')
         return self.validator(msg)
 
-    def newest(self) -> tuple[Sequence[float] | None, int]:
-        """Drain the queue; the newest valid message's values and how many were taken."""
-        newest = None
-        n = 0
-        while (got := self.take()) is not None:
-            n += 1
-            data = self.decode(got[0])
-            if data is not None:
-                newest = data
-        return newest, n
-
 
 def take_message(subscription: Any) -> Any:
     """The oldest queued message of any subscription (bytes if it is raw), or None; no executor.

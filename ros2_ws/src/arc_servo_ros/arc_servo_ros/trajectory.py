@@ -107,12 +107,12 @@ class TrajectoryNode(Node):
         self.out = RawWriter(self.pub, desired_fields(self.n))    # pre-serialized: no message object
         self.j = 0                  # next grid sample to publish
         self.last = int(round(self.duration / self.period))
+        self.progress = None        # lockstep: the plant's progress (a composed loop takes from it itself)
         if self.mode == 'lockstep':
             # Paced by the plant's progress (every 100 steps), not by each /clock tick:
             # a lockstep step then costs one message less on a saturated 2-core machine.
             self.lockstep_preview = max(self.preview, LOCKSTEP_MIN_PREVIEW)
-        self.progress = (self.create_subscription(Float64, TOPIC_PROGRESS, self.on_progress, QOS_CONTROL)
-                         if self.mode == 'lockstep' else None)     # a composed loop takes from it itself
+            self.progress = self.create_subscription(Float64, TOPIC_PROGRESS, self.on_progress, QOS_CONTROL)
         self.own_loop = False       # set by a composed loop (arc_servo_ros.compose), which ticks it
         self.gate = StartGate(self, self.on_start, values['start_immediately'])
 
