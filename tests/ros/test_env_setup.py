@@ -1,5 +1,6 @@
 """The sourced environment (scripts/env.sh) is usable and network-safe."""
 
+import json
 import os
 import subprocess
 import xml.etree.ElementTree as ET
@@ -87,3 +88,63 @@ def test_fastdds_profile_installed_and_exported():
         env={k: v for k, v in env.items() if k != "FASTDDS_DEFAULT_PROFILES_FILE"},
         capture_output=True, text=True, timeout=60, check=True).stdout.strip()
     assert Path(out).resolve() == xml.resolve()
+
+
+# A reliable writer with one reliable reader in another process; prints how often the
+# writer's Fast DDS event thread (dds.ev.*) woke per sample while it published 500.
+_WAKES_PER_SAMPLE = r"""
+import json, sys, time
+from pathlib import Path
+import rclpy
+from std_msgs.msg import Float64MultiArray
+from arc_servo_ros.common import QOS_PUBLISH, QOS_RECORD
+rclpy.init()
+node = rclpy.create_node('profile_probe_' + sys.argv[1])
+if sys.argv[1] == 'reader':
+    sub = node.create_subscription(Float64MultiArray, '/probe', lambda _: None, QOS_RECORD, raw=True)
+    while rclpy.ok():  # until SIGTERM (rclpy's handler shuts the context down)
+        time.sleep(0.02)
+        while rclpy.ok() and sub.handle.take_message(sub.msg_type, True) is not None:
+            pass
+    sys.exit(0)
+def wakes():
+    n = 0
+    for task in Path('/proc/self/task').iterdir():
+        if (task / 'comm').read_text().startswith('dds.ev'):
+            n += sum(int(line.split()[1]) for line in (task / 'status').read_text().splitlines()
+                     if 'ctxt_switches:' in line)
+    return n
+pub = node.create_publisher(Float64MultiArray, '/probe', QOS_PUBLISH)
+end = time.monotonic() + 30
+while pub.get_subscription_count() < 1 and time.monotonic() < end:
+    time.sleep(0.05)
+time.sleep(0.5)
+msg = Float64MultiArray(data=[0.0, 1.0, 2.0])
+before = wakes()
+for _ in range(500):
+    pub.publish(msg)
+    time.sleep(0.001)
+print(json.dumps({'matched': pub.get_subscription_count(), 'wakes_per_sample': (wakes() - before) / 500}))
+"""
+
+
+@pytest.mark.ros
+def test_fastdds_profile_takes_effect_in_a_reliable_writer():
+    """The profile reaches Fast DDS: with its 10 ms nack suppression a reliable writer's
+    event thread no longer wakes for every sample sent to a reliable reader in another
+    process (Fast DDS's default 0 ms: 2.55 wake-ups per sample on the project's VM, 2026-12-16)."""
+
+    env = _sourced_env()
+    python = str(VENV / "bin" / "python")
+    reader = subprocess.Popen([python, "-c", _WAKES_PER_SAMPLE, "reader"], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        out = subprocess.run([python, "-c", _WAKES_PER_SAMPLE, "writer"], env=env,
+                             capture_output=True, text=True, timeout=90, check=True).stdout
+    finally:
+        reader.terminate()
+        reader.wait(timeout=30)
+    res = json.loads(out.splitlines()[-1])
+    assert res["matched"] == 1
+    # with the profile ~0.3 here (its timers and the 50 ms heartbeats), without it 2.55
+    assert res["wakes_per_sample"] < 1.0, res

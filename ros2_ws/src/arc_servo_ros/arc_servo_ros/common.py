@@ -272,8 +272,8 @@ def fastdds_profile() -> Path | None:
 def ros_env_defaults(env: MutableMapping[str, str]) -> None:
     """Fill in what every process of the project runs with, unless the caller set it.
 
-    Loopback-only discovery, Fast DDS, and the project's Fast DDS profile (50 ms heartbeats
-    instead of 3 s: a lost sample held a lockstep run still for 2 s). For ``os.environ``
+    Loopback-only discovery, Fast DDS, and the project's Fast DDS profile
+    (``config/fastdds.xml``, whose comment says what it sets and why). For ``os.environ``
     this must run before ``rclpy.init``.
 
     Args:

@@ -48,8 +48,8 @@ def work_dir() -> Path:
 def graph_env(domain: int) -> dict[str, str]:
     """Environment of every process of the graph.
 
-    Its own domain, loopback-only discovery, and the project's Fast DDS profile (50 ms
-    heartbeats) unless the caller set one.
+    Its own domain, loopback-only discovery, and the project's Fast DDS profile
+    (``config/fastdds.xml``) unless the caller set one.
 
     Args:
         domain: ROS_DOMAIN_ID of the graph.

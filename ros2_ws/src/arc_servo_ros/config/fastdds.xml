@@ -9,8 +9,17 @@
   waits: in lockstep the recorder (which paces the plant) lost ~35 samples per topic and
   the whole loop stood still for 2 s (a 10 s run at 1.1-1.5x instead of 2.5x). 50 ms
   bounds that wait; the cost is a heartbeat per writer and reader every 50 ms while
-  samples are unacknowledged. ROS QoS (reliability, history, depth, durability) still
-  comes from the nodes.
+  samples are unacknowledged.
+
+  nack_supression_duration: after each sample sent to a reliable reader (the recorder) a
+  reliable writer arms a timer for this time, and Fast DDS's default 0 fires it at once:
+  the writer's event thread woke for every sample and took the writer's lock against the
+  publishing thread (~5,000 wake-ups a second in plant_sim, ~45 us of CPU per publish in
+  a two-process micro-benchmark, a reliable reader then costing what a best-effort one
+  does). At 10 ms it fires at most 100 times a second per reader; the price is that a
+  NACK for a sample sent less than 10 ms before is ignored, so a lost sample's repair
+  can wait for one heartbeat more (docs/benchmarks.md, "Fast DDS's nack suppression").
+  ROS QoS (reliability, history, depth, durability) still comes from the nodes.
 -->
 <dds xmlns="http://www.eprosima.com">
   <profiles>
@@ -20,6 +29,10 @@
           <sec>0</sec>
           <nanosec>50000000</nanosec>
         </heartbeat_period>
+        <nack_supression_duration>
+          <sec>0</sec>
+          <nanosec>10000000</nanosec>
+        </nack_supression_duration>
       </times>
     </data_writer>
   </profiles>
