@@ -120,11 +120,12 @@ while pub.get_subscription_count() < 1 and time.monotonic() < end:
     time.sleep(0.05)
 time.sleep(0.5)
 msg = Float64MultiArray(data=[0.0, 1.0, 2.0])
-before = wakes()
-for _ in range(500):
+before, start = wakes(), time.monotonic()
+for k in range(500):  # at 1 kHz on absolute deadlines, as the graph's writers
     pub.publish(msg)
-    time.sleep(0.001)
-print(json.dumps({'matched': pub.get_subscription_count(), 'wakes_per_sample': (wakes() - before) / 500}))
+    time.sleep(max(0.0, start + (k + 1) * 1e-3 - time.monotonic()))
+print(json.dumps({'matched': pub.get_subscription_count(), 'wakes_per_sample': (wakes() - before) / 500,
+                  'seconds': time.monotonic() - start}))
 """
 
 
@@ -146,5 +147,7 @@ def test_fastdds_profile_takes_effect_in_a_reliable_writer():
         reader.wait(timeout=30)
     res = json.loads(out.splitlines()[-1])
     assert res["matched"] == 1
-    # with the profile ~0.3 here (its timers and the 50 ms heartbeats), without it 2.55
+    # With the profile ~0.3 here: its timers fire at most ~100 times a second (the 10 ms
+    # suppression) plus the 50 ms heartbeats, so only a loop 3x slower than 1 kHz would
+    # reach 1; without it 2.55, at any rate (one timer per sample).
     assert res["wakes_per_sample"] < 1.0, res
