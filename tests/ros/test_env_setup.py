@@ -133,7 +133,7 @@ print(json.dumps({'matched': pub.get_subscription_count(), 'wakes_per_sample': (
 def test_fastdds_profile_takes_effect_in_a_reliable_writer():
     """The profile reaches Fast DDS: with its 10 ms nack suppression a reliable writer's
     event thread no longer wakes for every sample sent to a reliable reader in another
-    process (Fast DDS's default 0 ms: 2.55 wake-ups per sample on the project's VM, 2026-12-16)."""
+    process (Fast DDS's default 0 ms: 2.55-2.61 wake-ups per sample on the project's VM, 2026-12-16)."""
 
     env = _sourced_env()
     python = str(VENV / "bin" / "python")
@@ -149,5 +149,5 @@ def test_fastdds_profile_takes_effect_in_a_reliable_writer():
     assert res["matched"] == 1
     # With the profile ~0.3 here: its timers fire at most ~100 times a second (the 10 ms
     # suppression) plus the 50 ms heartbeats, so only a loop 3x slower than 1 kHz would
-    # reach 1; without it 2.55, at any rate (one timer per sample).
+    # reach 1; without it 2.55-2.61, at any rate (one timer per sample).
     assert res["wakes_per_sample"] < 1.0, res
