@@ -1,8 +1,11 @@
-"""The sourced environment (scripts/env.sh) is usable and network-safe."""
+"""The sourced environment (scripts/env.sh) is usable and network-safe; the Fast DDS profile it
+exports reaches Fast DDS; a stopping node waits for its reliable readers' acknowledgements."""
 
 import json
 import os
+import signal
 import subprocess
+import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -151,3 +154,104 @@ def test_fastdds_profile_takes_effect_in_a_reliable_writer():
     # suppression) plus the 50 ms heartbeats, so only a loop 3x slower than 1 kHz would
     # reach 1; without it 2.55-2.61, at any rate (one timer per sample).
     assert res["wakes_per_sample"] < 1.0, res
+
+
+# A node publishes to a reliable reader in another process, stops that process (SIGSTOP),
+# publishes more, and asks common.wait_acked; then lets the reader go on (SIGCONT) and asks again.
+_ACK_PROBE = r"""
+import json, os, signal, sys, time
+import rclpy
+from std_msgs.msg import Float64MultiArray
+from arc_servo_ros.common import QOS_PUBLISH, wait_acked
+reader = int(sys.argv[1])
+rclpy.init()
+node = rclpy.create_node('ack_probe')
+pub = node.create_publisher(Float64MultiArray, '/probe', QOS_PUBLISH)
+end = time.monotonic() + 30
+while pub.get_subscription_count() < 1 and time.monotonic() < end:
+    time.sleep(0.05)
+msg = Float64MultiArray(data=[0.0, 1.0, 2.0])
+for _ in range(50):
+    pub.publish(msg)
+    time.sleep(0.001)
+os.kill(reader, signal.SIGSTOP)
+for _ in range(50):
+    pub.publish(msg)
+t0 = time.monotonic()
+stopped = wait_acked(node, 0.5)
+waited = time.monotonic() - t0
+os.kill(reader, signal.SIGCONT)
+t0 = time.monotonic()
+going = wait_acked(node, 5.0)
+print(json.dumps({'stopped': stopped, 'waited': waited, 'going': going, 'took': time.monotonic() - t0}))
+"""
+
+
+@pytest.mark.ros
+def test_stopping_node_waits_until_its_reliable_readers_acknowledged():
+    """``common.wait_acked`` (run by every node before it is destroyed): a reader that does
+    not acknowledge holds it for its whole budget and it says so; a reader that goes on is
+    waited for until the last sample is acknowledged (its repair, if one was lost)."""
+
+    env = _sourced_env()
+    python = str(VENV / "bin" / "python")
+    reader = subprocess.Popen([python, "-c", _WAKES_PER_SAMPLE, "reader"], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        out = subprocess.run([python, "-c", _ACK_PROBE, str(reader.pid)], env=env,
+                             capture_output=True, text=True, timeout=90, check=True).stdout
+    finally:
+        reader.send_signal(signal.SIGCONT)
+        reader.terminate()
+        reader.wait(timeout=30)
+    res = json.loads(out.splitlines()[-1])
+    assert res["stopped"] is False and res["waited"] >= 0.45, res
+    assert res["going"] is True and res["took"] < 5.0, res
+
+
+# A node run by common.run_node that publishes at 100 Hz until SIGINT.
+_RUN_NODE_WRITER = r"""
+import sys, time
+import rclpy
+from std_msgs.msg import Float64MultiArray
+from arc_servo_ros.common import QOS_PUBLISH, run_node
+def make():
+    node = rclpy.create_node('ack_writer')
+    pub = node.create_publisher(Float64MultiArray, '/probe', QOS_PUBLISH)
+    end = time.monotonic() + 30
+    while pub.get_subscription_count() < 1 and time.monotonic() < end:
+        time.sleep(0.05)
+    node.create_timer(0.01, lambda: pub.publish(Float64MultiArray(data=[1.0])))
+    print('ready', flush=True)
+    return node
+sys.exit(run_node(make))
+"""
+
+
+@pytest.mark.ros
+def test_run_node_waits_for_acknowledgements_before_it_destroys_a_node():
+    """A node stopped by SIGINT while its reliable reader cannot acknowledge waits
+    ``ACK_WAIT`` for it, says so in its log, and still exits 0."""
+
+    env = _sourced_env()
+    python = str(VENV / "bin" / "python")
+    reader = subprocess.Popen([python, "-c", _WAKES_PER_SAMPLE, "reader"], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    writer = subprocess.Popen([python, "-c", _RUN_NODE_WRITER], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    try:
+        assert writer.stdout.readline().strip() == "ready"
+        reader.send_signal(signal.SIGSTOP)
+        time.sleep(0.2)                       # samples the stopped reader cannot acknowledge
+        t0 = time.monotonic()
+        writer.send_signal(signal.SIGINT)
+        _, err = writer.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        writer.kill()
+        reader.send_signal(signal.SIGCONT)
+        reader.terminate()
+        reader.wait(timeout=30)
+    assert writer.returncode == 0, err
+    assert "readers did not acknowledge every sample within 1 s" in err, err
+    assert took >= 0.95, took

@@ -18,6 +18,7 @@ from typing import Any, Callable, Iterable, MutableMapping, Sequence
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.clock import ClockType
+from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -381,6 +382,9 @@ def run_node(factory: Callable[[], Node] | Sequence[Callable[[], Node]], args: l
             close = getattr(node, 'close', None)
             if close is not None:
                 close()
+            if not wait_acked(node):
+                node.get_logger().warning(f'readers did not acknowledge every sample within {ACK_WAIT:g} s: '
+                                          'a sample lost in transit may be missing from the bag')
             node.get_logger().info(f'stopped (exit code {code})')
             node.destroy_node()
         nodes.clear()
@@ -388,6 +392,32 @@ def run_node(factory: Callable[[], Node] | Sequence[Callable[[], Node]], args: l
         if rclpy.ok():
             rclpy.shutdown()
     return code
+
+
+ACK_WAIT = 1.0
+"""Seconds a stopping node waits, over all its publishers, until their reliable readers (the
+recorder) have acknowledged every sample: a sample lost in transit is repaired only by its
+writer, after the writer's next heartbeat (50 ms, ``config/fastdds.xml``), so a writer that
+exits at once can leave a hole in the bag that the run did not have."""
+
+
+def wait_acked(node: Node, budget: float = ACK_WAIT) -> bool:
+    """Wait until every reliable reader has acknowledged what ``node`` published (at most ``budget`` s).
+
+    Args:
+        node: The node about to be destroyed.
+        budget: Seconds for all its publishers together.
+
+    Returns:
+        True if every publisher's samples were acknowledged in time (a best-effort publisher,
+        or one whose readers are gone, at once).
+    """
+    end = time.monotonic() + budget
+    for pub in node.publishers:
+        left = end - time.monotonic()
+        if left <= 0.0 or not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+            return False
+    return True
 
 
 class LogThrottle:
