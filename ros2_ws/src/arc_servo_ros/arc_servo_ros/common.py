@@ -397,8 +397,8 @@ def run_node(factory: Callable[[], Node] | Sequence[Callable[[], Node]], args: l
 ACK_WAIT = 1.0
 """Seconds a stopping node waits, over all its publishers, until their reliable readers (the
 recorder) have acknowledged every sample: a sample lost in transit is repaired only by its
-writer, after the writer's next heartbeat (50 ms, ``config/fastdds.xml``), so a writer that
-exits at once can leave a hole in the bag that the run did not have."""
+writer, after the writer's next heartbeat (``config/fastdds.xml``), so a writer that exits at
+once can leave a hole in the bag that the run did not have."""
 
 
 def wait_acked(node: Node, budget: float = ACK_WAIT) -> bool:
