@@ -366,11 +366,8 @@ def test_cli_options_need_the_plant(tmp_path: Path) -> None:
     assert params.returncode == 2 and '--joint' in params.stderr and 'Traceback' not in params.stderr
 
 
-@pytest.mark.slow
-def test_realtime_run_against_simulated_ros2_control(tmp_path: Path) -> None:
-    """``arc-servo run --plant ros2_control --sim``: the bridge (its own loop) against plant_sim as the
-    robot, the joint in slot 1 of a 3-joint command, tracks as a run with plant_sim does."""
-    bag = tmp_path / 'bag'
+def _checked_ros2_control_run(bag: Path) -> tuple[float, dict[str, Any]]:
+    """A 5 s run through the bridge whose record is checked (every attempt): max |e| after 2 s, metrics."""
     run = start_run(bag, 5.0, '--plant', 'ros2_control', '--sim', '--joint', JOINT, '--joints-in-command', '3',
                     '--joint-index', '1', '--command-topic', '/arm_controller/commands')
     try:
@@ -387,15 +384,31 @@ def test_realtime_run_against_simulated_ros2_control(tmp_path: Path) -> None:
     graph = json.loads(data.custom_data['arc_servo.graph'])
     assert graph['plant'] == 'ros2_control' and graph['ros2_control']['joint_index'] == 1
     assert data.custom_data['arc_servo.recorder_lost'] == '0'
-    # plant_sim through the bridge, one more hop and process than plant_sim alone (3.8e-4 after
-    # 2 s, test_driver): measured 3.1e-4 to 5.8e-4, once 2.8e-3 (a VM stall) in 4 runs; the
-    # bound of the driver path (test_driver), an order of magnitude inside the graph tests' 5e-2
-    e_max, rms = tracking_error(bag, 2.0)
-    print(f'ros2_control: max |e| {e_max:.3g}, rms {rms:.3g} after 2 s')
-    assert e_max < 5e-3, e_max
     m = json.loads((bag / 'metrics.json').read_text())
     assert m['loop']['invalid_commands'] == 0 and m['loop']['latency']['median'] > 0
     logs = bag / 'logs'
     bridge_log = (logs / 'ros2_control_bridge.log').read_text()
     assert 'done after' in bridge_log and '0 missing_joint' in bridge_log, bridge_log[-2000:]
     assert 'dropped invalid command' not in (logs / 'plant_sim.log').read_text()
+    e_max, rms = tracking_error(bag, 2.0)
+    print(f'ros2_control: max |e| {e_max:.3g}, rms {rms:.3g} after 2 s')
+    return e_max, m
+
+
+@pytest.mark.slow
+def test_realtime_run_against_simulated_ros2_control(tmp_path: Path) -> None:
+    """``arc-servo run --plant ros2_control --sim``: the bridge (its own loop) against plant_sim as the
+    robot, the joint in slot 1 of a 3-joint command, tracks as a run with plant_sim does.
+
+    plant_sim through the bridge, one more hop and process than plant_sim alone (3.8e-4 after
+    2 s, test_driver): measured 3.1e-4 to 5.8e-4, once 2.8e-3 (a VM stall) in 4 runs; the bound
+    is the driver path's (test_driver), an order of magnitude inside the graph tests' 5e-2. As
+    there, a run that misses it while its metrics say it was degraded is run once more (CI,
+    2026-12-16: the controller matched the bridge's states only 2.1 s after t = 0, on time
+    0.48, max |e| 0.95, marked degraded); a run that kept its timing and misses it fails.
+    """
+    for attempt in (1, 2):
+        e_max, m = _checked_ros2_control_run(tmp_path / f'bag{attempt}')
+        if e_max < 5e-3 or not m['degraded']:
+            break
+    assert e_max < 5e-3, (e_max, m['degraded_reasons'])
