@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -103,6 +104,31 @@ def tracking_error(bag: Path, after: float, before: float = np.inf, q: float | N
     e = st['x1'][sel] - np.array([PAPER.trajectory.derivatives(tt, 0)[0] for tt in t[sel]])
     a = np.abs(e)
     return float(np.max(a) if q is None else np.quantile(a, q)), float(np.sqrt(np.mean(e * e)))
+
+
+def tracks_within(attempt: Callable[[int], tuple[Path, dict[str, Any]]], after: float, bound: float) -> float:
+    """The slow tracking tests' policy: max |x1 − y_d| after ``after`` s must stay under ``bound``.
+
+    A run that misses it while its metrics say the machine degraded it (``degraded``: a VM
+    stall, a late match at the start) does not stand for the loop and is run once more; the
+    second must meet it. A run that kept its timing and misses it fails.
+
+    Args:
+        attempt: Runs attempt 1 or 2 (checking its record) and returns its bag and metrics.
+        after: Start of the tracking window (s).
+        bound: The bound on max |e|.
+
+    Returns:
+        The max |e| of the run that counted.
+    """
+    for n in (1, 2):
+        bag, m = attempt(n)
+        e_max, rms = tracking_error(bag, after)
+        print(f'attempt {n}: max |e| {e_max:.3g}, rms {rms:.3g} after {after:g} s')
+        if e_max < bound or not m['degraded']:
+            break
+    assert e_max < bound, (e_max, m['degraded_reasons'])
+    return e_max
 
 
 def assert_commands_answer_states(data: BagData, min_fraction: float = 0.5) -> float:

@@ -38,6 +38,7 @@ from .graph_procs import (
     start_run,
     stop_all,
     tracking_error,
+    tracks_within,
     wait_for_data,
 )
 
@@ -128,12 +129,7 @@ def test_driver_run_against_virtual_device(tmp_path: Path, procs: list) -> None:
     a 77 ms stall of the loop, 3 watchdog trips, max |e| 7.1e-3): such a run does not
     stand for the loop, and it is run once more (the second must meet the bound).
     """
-    for attempt in (1, 2):
-        bag, m = _checked_driver_run(tmp_path / f'run{attempt}', procs)
-        e_max, _ = tracking_error(bag, 2.0)
-        if e_max < 5e-3 or not m['degraded']:
-            break
-    assert e_max < 5e-3, (e_max, m['degraded_reasons'])
+    tracks_within(lambda n: _checked_driver_run(tmp_path / f'run{n}', procs), 2.0, 5e-3)
 
 
 def test_driver_reconnects_after_the_device_restarts(tmp_path: Path, procs: list) -> None:

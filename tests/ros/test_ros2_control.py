@@ -35,7 +35,7 @@ from arc_servo_ros.plant_sim import PlantSim
 from arc_servo_ros.ros2_control_bridge import Ros2ControlBridge
 from arc_servo_ros.ros2_control_io import QOS_HARDWARE, REJECT_REASONS, Ros2ControlSetup
 
-from .graph_procs import ENV, assert_commands_answer_states, start_run, stop_all, tracking_error
+from .graph_procs import ENV, assert_commands_answer_states, start_run, stop_all, tracks_within
 
 pytestmark = pytest.mark.ros
 
@@ -366,8 +366,8 @@ def test_cli_options_need_the_plant(tmp_path: Path) -> None:
     assert params.returncode == 2 and '--joint' in params.stderr and 'Traceback' not in params.stderr
 
 
-def _checked_ros2_control_run(bag: Path) -> tuple[float, dict[str, Any]]:
-    """A 5 s run through the bridge whose record is checked (every attempt): max |e| after 2 s, metrics."""
+def _checked_ros2_control_run(bag: Path) -> tuple[Path, dict[str, Any]]:
+    """A 5 s run through the bridge whose record is checked (every attempt); returns the bag and its metrics."""
     run = start_run(bag, 5.0, '--plant', 'ros2_control', '--sim', '--joint', JOINT, '--joints-in-command', '3',
                     '--joint-index', '1', '--command-topic', '/arm_controller/commands')
     try:
@@ -390,9 +390,7 @@ def _checked_ros2_control_run(bag: Path) -> tuple[float, dict[str, Any]]:
     bridge_log = (logs / 'ros2_control_bridge.log').read_text()
     assert 'done after' in bridge_log and '0 missing_joint' in bridge_log, bridge_log[-2000:]
     assert 'dropped invalid command' not in (logs / 'plant_sim.log').read_text()
-    e_max, rms = tracking_error(bag, 2.0)
-    print(f'ros2_control: max |e| {e_max:.3g}, rms {rms:.3g} after 2 s')
-    return e_max, m
+    return bag, m
 
 
 @pytest.mark.slow
@@ -407,8 +405,4 @@ def test_realtime_run_against_simulated_ros2_control(tmp_path: Path) -> None:
     2026-12-16: the controller matched the bridge's states only 2.1 s after t = 0, on time
     0.48, max |e| 0.95, marked degraded); a run that kept its timing and misses it fails.
     """
-    for attempt in (1, 2):
-        e_max, m = _checked_ros2_control_run(tmp_path / f'bag{attempt}')
-        if e_max < 5e-3 or not m['degraded']:
-            break
-    assert e_max < 5e-3, (e_max, m['degraded_reasons'])
+    tracks_within(lambda n: _checked_ros2_control_run(tmp_path / f'bag{n}'), 2.0, 5e-3)
