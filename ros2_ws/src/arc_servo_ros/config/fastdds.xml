@@ -20,9 +20,34 @@
   NACK for a sample sent less than 10 ms before is ignored, so a lost sample's repair
   can wait for one heartbeat more (docs/benchmarks.md, "Fast DDS's nack suppression").
   ROS QoS (reliability, history, depth, durability) still comes from the nodes.
+
+  initialAnnouncements: a participant announces itself (SPDP) this many times at this
+  period when it is created, then every 3 s. A participant created after another's
+  announcements had ended learnt of it only from its next periodic one: with Fast DDS's
+  default 5 at 100 ms, six participants created 0.15 s apart were all matched only
+  2.4-3.3 s after the last one was created, and in 2 of 20 `arc-servo run --plant
+  ros2_control --sim` runs one node missed two others for the whole run although the
+  launcher's monitor saw the whole graph (a bag without states). 50 at 100 ms covers a
+  graph whose processes come up within 5 s: 0.0-0.4 s (once 1.4 s) in the same probe
+  (docs/node_graph.md, "Start").
 -->
 <dds xmlns="http://www.eprosima.com">
   <profiles>
+    <participant profile_name="arc_servo_participant" is_default_profile="true">
+      <rtps>
+        <builtin>
+          <discovery_config>
+            <initialAnnouncements>
+              <count>50</count>
+              <period>
+                <sec>0</sec>
+                <nanosec>100000000</nanosec>
+              </period>
+            </initialAnnouncements>
+          </discovery_config>
+        </builtin>
+      </rtps>
+    </participant>
     <data_writer profile_name="arc_servo_default_writer" is_default_profile="true">
       <times>
         <heartbeat_period>
