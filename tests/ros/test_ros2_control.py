@@ -332,11 +332,12 @@ def test_expected_endpoints_cover_the_hardware_topics() -> None:
     setup = Ros2ControlSetup(joint=JOINT, state_topic='/robot/joint_states', command_topic='/robot/effort/commands')
     real = expected_endpoints('realtime', 'ros2_control', setup)
     sim = expected_endpoints('realtime', 'ros2_control', Ros2ControlSetup(**{**vars(setup), 'simulated': True}))
-    # a real robot may come up after t = 0: only the bridge's own ends are waited for
+    # a real robot may come up after t = 0: only the bridge's own ends are waited for; /servo/start:
+    # the loop nodes and the recorder listen (each once its own endpoints are matched)
     assert real['/robot/joint_states'] == (0, 1) and real['/robot/effort/commands'] == (1, 0)
-    assert real[contract.TOPIC_TRUTH] == (0, 1) and real['/servo/start'] == (1, 3)
+    assert real[contract.TOPIC_TRUTH] == (0, 1) and real['/servo/start'] == (1, 4)
     assert sim['/robot/joint_states'] == (1, 1) and sim['/robot/effort/commands'] == (1, 1)
-    assert sim[contract.TOPIC_TRUTH] == (1, 1) and sim['/servo/start'] == (1, 4)
+    assert sim[contract.TOPIC_TRUTH] == (1, 1) and sim['/servo/start'] == (1, 5)
     assert sim[contract.TOPIC_STATE] == sim[contract.TOPIC_COMMAND] == (1, 2)
 
 

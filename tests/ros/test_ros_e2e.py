@@ -73,6 +73,9 @@ def test_run_records_bag(tmp_path: Path, mode: str, duration: float, prio: int) 
     assert data.custom_data['arc_servo.recorder_lost'] == '0'     # no sequence gap on any topic
     assert data.custom_data['arc_servo.status'] == 'complete'
     assert (bag / 'logs' / 'recorder.log').is_file() and not list(tmp_path.glob('.arc_servo_logs.*'))
+    # every node listened for the start stamp only once its own endpoints were matched
+    for name in ('plant_sim', 'arc_controller', 'trajectory', 'recorder'):
+        assert 'listening for the start stamp' in (bag / 'logs' / f'{name}.log').read_text(), name
     cfg = json.loads(data.custom_data[CONFIG_KEY])
     expected_cfg = load_scenario('paper').to_dict()
     expected_cfg['run']['duration'] = duration

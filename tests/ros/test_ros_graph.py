@@ -20,7 +20,15 @@ from arc_servo.bag import encode_multiarray, read_bag, read_with_mcap
 from arc_servo.scenario import load_scenario
 from arc_servo.sim.simulate import simulate
 from arc_servo_ros.arc_controller import ArcControllerNode
-from arc_servo_ros.common import QOS_PUBLISH, QOS_REFERENCE, ParameterError, make_executor, start_publisher, wall_ns
+from arc_servo_ros.common import (
+    QOS_PUBLISH,
+    QOS_REFERENCE,
+    TOPIC_START,
+    ParameterError,
+    make_executor,
+    start_publisher,
+    wall_ns,
+)
 from arc_servo_ros.params_file import node_parameters
 from arc_servo_ros.plant_sim import PlantSim
 from arc_servo_ros.recorder import Recorder
@@ -131,6 +139,8 @@ def test_realtime_closed_loop_tracks(ros: None, tmp_path: Path) -> None:
     (TrajectoryNode, 'trajectory.type', 'ramp', 'trajectory.type'),
     (TrajectoryNode, 'trajectory.amplitudes', [0.5, 0.5], 'trajectory'),
     (Recorder, 'bag', '', 'bag'),
+    (TrajectoryNode, 'wait_matched', '/servo/desired:1', 'wait_matched'),
+    (PlantSim, 'wait_matched', 'servo/state:1:2', 'wait_matched'),
 ])
 def test_invalid_parameter_stops_node(ros: None, node: Any, name: str, value: Any, needle: str) -> None:
     """An invalid value stops the node at start-up with a message naming the parameter."""
@@ -254,6 +264,43 @@ def test_loop_reader_qos_follows_the_mode(ros: None, mode: str) -> None:
     finally:
         for n in nodes:
             n.destroy_node()
+
+
+def test_start_gate_listens_only_once_the_nodes_own_endpoints_are_matched(ros: None) -> None:
+    """With ``wait_matched`` (as `arc-servo run` sets it) a node subscribes to /servo/start
+    only when each of its endpoints on those topics has the graph's peers, so the monitor's
+    start waits for the node's own discovery, not only for its own view of the graph."""
+    ctrl = ArcControllerNode(parameter_overrides=_overrides({
+        'mode': 'realtime', 'wait_matched': '/servo/state:1:2 /servo/command:1:2 /servo/desired:1:2'}))
+    peer = rclpy.create_node('peer')
+    ex = make_executor()
+    ex.add_node(ctrl)
+    ex.add_node(peer)
+
+    def spin(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.01)
+
+    try:
+        spin(0.3)
+        assert not ctrl.gate.listening and ctrl.count_subscribers(TOPIC_START) == 0
+        peer.create_publisher(Float64MultiArray, contract.TOPIC_STATE, QOS_PUBLISH)
+        peer.create_publisher(Float64MultiArray, contract.TOPIC_DESIRED, QOS_REFERENCE)
+        peer.create_subscription(Float64MultiArray, contract.TOPIC_COMMAND, lambda _: None, QOS_PUBLISH)
+        spin(0.3)
+        # the command writer has one of its two readers (the plant's; the recorder's is missing)
+        assert not ctrl.gate.listening
+        peer.create_subscription(Float64MultiArray, contract.TOPIC_COMMAND, lambda _: None, QOS_PUBLISH)
+        spin(0.3)
+        assert ctrl.gate.listening and ctrl.count_subscribers(TOPIC_START) == 1
+        start_publisher(peer).publish(Int64(data=wall_ns(peer)))
+        spin(0.3)
+        assert ctrl.gate.started
+    finally:
+        ex.shutdown()
+        peer.destroy_node()
+        ctrl.destroy_node()
 
 
 def test_controller_sends_nothing_before_it_knows_t0(ros: None) -> None:

@@ -254,7 +254,7 @@ class ArcControllerNode(ManagedLoopNode):
             Float64MultiArray, TOPIC_DESIRED, self.on_desired_raw,
             QOS_REFERENCE_LIVE if self.mode == 'realtime' else QOS_REFERENCE, raw=True), self.v_desired)
         self.diagnostics = DiagnosticsPublisher(self, values, self._diagnostics_window)
-        self.gate = StartGate(self, self.on_start, values['start_immediately'])
+        self.gate = StartGate(self, self.on_start, values['start_immediately'], values['wait_matched'])
         self.start_managed(values['autostart'])
 
     def _diagnostics_window(self, seconds: float) -> tuple[Window, dict[str, str]]:

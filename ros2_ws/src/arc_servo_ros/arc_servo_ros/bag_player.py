@@ -42,6 +42,7 @@ from arc_servo.errors import ArcServoError
 
 from . import common
 from .common import Param, ParameterError, StartGate, Validator, declare, multiarray, run_node
+from .params import START_IMMEDIATELY, WAIT_MATCHED
 
 
 class BagPlayer(Node):
@@ -64,7 +65,7 @@ class BagPlayer(Node):
             Param('preview', 0.25, 'lockstep: reference published this far ahead (s)', 0.0, 0.3),
             Param('check', False, 'compare the new commands with the recorded ones'),
             Param('report', '', 'JSON file for the check result and counts (optional)'),
-            Param('start_immediately', False, 'start at once instead of waiting for /servo/start'),
+            START_IMMEDIATELY, WAIT_MATCHED,
         ])
         if not v['bag']:
             raise ParameterError("parameter 'bag': a bag folder is required")
@@ -112,7 +113,7 @@ class BagPlayer(Node):
         self.finished_run = False
         self.ending_at = math.inf
         self.timer = None
-        self.gate = StartGate(self, self.on_start, v['start_immediately'])
+        self.gate = StartGate(self, self.on_start, v['start_immediately'], v['wait_matched'])
 
     # -- publishing -------------------------------------------------------------
     def _offset(self) -> float:

@@ -477,28 +477,131 @@ def start_publisher(node: Node) -> Any:
     return node.create_publisher(Int64, TOPIC_START, QOS_LATCHED)
 
 
+MATCH_POLL = 0.05
+"""Seconds between a node's checks of its own endpoints' matches before it listens for the start stamp."""
+MATCH_NOTE = 2.0
+"""Seconds of waiting for matches after which a node says what it still waits for (then every 5 s)."""
+
+
+def parse_matched(text: str) -> dict[str, tuple[int, int]]:
+    """The ``wait_matched`` parameter: ``'TOPIC:PUBLISHERS:SUBSCRIBERS …'`` as a table.
+
+    Args:
+        text: Space-separated ``TOPIC:PUBLISHERS:SUBSCRIBERS`` items ('' for none).
+
+    Returns:
+        topic -> (publishers, subscribers) the run's graph has on it.
+
+    Raises:
+        ParameterError: An item not of that form (counts are integers >= 0).
+    """
+    out: dict[str, tuple[int, int]] = {}
+    for item in text.split():
+        topic, _, counts = item.partition(':')
+        pubs, _, subs = counts.partition(':')
+        if not (topic.startswith('/') and pubs.isdigit() and subs.isdigit()):
+            raise ParameterError(f"parameter 'wait_matched': {item!r} is not TOPIC:PUBLISHERS:SUBSCRIBERS "
+                                 "(e.g. /servo/state:1:2)")
+        out[topic] = (int(pubs), int(subs))
+    return out
+
+
+def format_matched(table: dict[str, tuple[int, int]]) -> str:
+    """Inverse of :func:`parse_matched` (the launcher writes it into every node's parameters)."""
+    return ' '.join(f'{topic}:{pubs}:{subs}' for topic, (pubs, subs) in sorted(table.items()))
+
+
+def unmatched(node: Node, expected: dict[str, tuple[int, int]]) -> list[str]:
+    """This node's endpoints on ``expected`` topics that are matched with fewer peers than the graph has.
+
+    Args:
+        node: The node.
+        expected: topic -> (publishers, subscribers) of the run's graph.
+
+    Returns:
+        One description per endpoint still short of its peers ([] when all are matched).
+    """
+    out = []
+    for pub in node.publishers:
+        want = expected.get(pub.topic_name, (0, 0))[1]
+        if (got := pub.get_subscription_count()) < want:
+            out.append(f'{pub.topic_name} writer: {got}/{want} readers')
+    for sub in node.subscriptions:
+        want = expected.get(sub.topic_name, (0, 0))[0]
+        if (got := sub.get_publisher_count()) < want:
+            out.append(f'{sub.topic_name} reader: {got}/{want} writers')
+    return out
+
+
 class StartGate:
     """Waits for the experiment's t = 0 and converts ROS time into experiment time.
 
     Every node takes t from the same start stamp, so all share one time base (the
     machine's system clock in realtime mode, /clock in lockstep mode).
 
+    With ``wait_matched`` (set by the launcher) the node listens for the stamp only once
+    each of its own endpoints on those topics is matched with as many peers as the graph
+    has: the launcher's monitor publishes the stamp when it has seen the graph *and* every
+    node of the run listens, but each pair of participants discovers the other on its own,
+    and one node once missed two others for a whole run while the monitor saw them all
+    (docs/node_graph.md, "Start"). Without it the node listens at once (a node started by
+    hand, ``arc-servo start``).
+
     Args:
         node: The node.
         on_start: Called once when the start stamp is known.
         immediate: Start now instead of waiting for /servo/start (a node run alone).
+        wait_matched: The ``wait_matched`` parameter (:func:`parse_matched`).
+
+    Raises:
+        ParameterError: ``wait_matched`` is malformed.
     """
 
-    def __init__(self, node: Node, on_start: Callable[[], None], immediate: bool = False) -> None:
+    def __init__(self, node: Node, on_start: Callable[[], None], immediate: bool = False,
+                 wait_matched: str = '') -> None:
         self.node = node
         self.t0_ns: int | None = None
+        self.listening = False
         self._on_start = on_start
+        self._expected = parse_matched(wait_matched)
+        self._since = time.monotonic()
+        self._note = LogThrottle()
+        self._sub: Any = None
+        self._poll_timer: Any = None
         if immediate:
             self.t0_ns = wall_ns(node)
             # Fire from the executor, once construction of the node has finished.
             self._timer = node.create_timer(0.001, self._fire_once)
+        elif self._expected:
+            self._poll_timer = node.create_timer(MATCH_POLL, self.poll)
         else:
-            self._sub = node.create_subscription(Int64, TOPIC_START, self._on_msg, QOS_LATCHED)
+            self._listen()
+
+    def _listen(self) -> None:
+        self.listening = True
+        self._sub = self.node.create_subscription(Int64, TOPIC_START, self._on_msg, QOS_LATCHED)
+
+    def poll(self) -> None:
+        """Listen for the stamp once the node's endpoints are matched.
+
+        Its timer calls this; a node whose loop does not run the executor before t = 0 (the
+        recorder) calls it itself.
+        """
+        if self.listening or self.t0_ns is not None:
+            return
+        short = unmatched(self.node, self._expected)
+        waited = time.monotonic() - self._since
+        if short:
+            if waited > MATCH_NOTE and self._note('unmatched', 5.0):
+                self.node.get_logger().warning(f'still not matched after {waited:.1f} s, not listening for the '
+                                               f'start stamp yet: {"; ".join(short)}')
+            return
+        if self._poll_timer is not None:
+            self._poll_timer.cancel()
+            self.node.destroy_timer(self._poll_timer)
+            self._poll_timer = None
+        self.node.get_logger().info(f'endpoints matched after {waited:.2f} s; listening for the start stamp')
+        self._listen()
 
     def _fire_once(self) -> None:
         self._timer.cancel()

@@ -34,6 +34,7 @@ from arc_servo.runstatus import DIVERGED, EXIT_DIVERGED, write_reason
 from arc_servo.scenario import Scenario
 from arc_servo.shm import CKPT_PREFIX
 
+from .common import format_matched
 from .monitor import expected_endpoints, start_monitor
 from .params import RATE_RANGE
 from .params_file import COMPOSED_PROCESS, LIVE_VIEW, PLANTS, node_parameters, plant_node, write_params_file
@@ -205,6 +206,11 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     if view is not None:
         # the recorder hosts the view (arc_servo_ros.live): one more reader on the 1 kHz topics costs the loop
         params['recorder'].update({f'live.{k}': v for k, v in params.pop(LIVE_VIEW).items()})
+    endpoints = expected_endpoints(mode, plant, ros2_control)
+    for name in params:
+        # each node listens for the start stamp only once its own endpoints are matched as
+        # the monitor expects the graph (common.StartGate): the monitor's view alone is not enough
+        params[name].setdefault('wait_matched', format_matched(endpoints))
     write_params_file(params, params_file)
     modules = {pnode: PLANTS[plant], 'arc_controller': 'arc_servo_ros.arc_controller',
                'trajectory': 'arc_servo_ros.trajectory', 'recorder': 'arc_servo_ros.recorder'}
@@ -213,7 +219,6 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     if compose:
         modules = {COMPOSED_PROCESS: 'arc_servo_ros.compose', 'recorder': 'arc_servo_ros.recorder'}
         names = (COMPOSED_PROCESS, 'recorder')
-    endpoints = expected_endpoints(mode, plant, ros2_control)
     procs: dict[str, Proc] = {}
     result = RunResult(bag, domain=domain)
     mon = None

@@ -52,16 +52,18 @@ def expected_endpoints(mode: str, plant: str = 'sim',
             (it may come up after t = 0: the bridge waits for its states).
 
     Returns:
-        topic -> (publishers, subscribers).
+        topic -> (publishers, subscribers); /servo/start's subscribers are the nodes that
+        listen once their own endpoints are matched (the loop nodes and the recorder,
+        :class:`arc_servo_ros.common.StartGate`).
     """
     sim = plant == 'sim' or (plant == 'ros2_control' and ros2_control is not None and ros2_control.simulated)
     exp = {contract.TOPIC_STATE: (1, 2), contract.TOPIC_COMMAND: (1, 2), contract.TOPIC_DESIRED: (1, 2),
            contract.TOPIC_DIAGNOSTICS: (1, 1), contract.TOPIC_TRUTH: (1, 1) if sim else (0, 1),
-           contract.TOPIC_PLANT_TIMING: (1, 1), TOPIC_START: (1, 3)}
+           contract.TOPIC_PLANT_TIMING: (1, 1), TOPIC_START: (1, 4)}
     if plant == 'ros2_control' and ros2_control is not None:
         exp[ros2_control.state_topic] = (int(sim), 1)
         exp[ros2_control.command_topic] = (1, int(sim))
-        exp[TOPIC_START] = (1, 3 + sim)            # the bridge and plant_sim
+        exp[TOPIC_START] = (1, 4 + sim)            # the bridge and plant_sim
     if mode == 'lockstep':
         exp[contract.TOPIC_CLOCK] = (1, 1)
     return exp
@@ -126,21 +128,25 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
                 while (msg := take_message(sub)) is not None:
                     note(key, msg)
 
-        # Wait for every publisher/subscriber pair (discovery here can take 2–3 s).
+        # Wait for every publisher/subscriber pair, and for every node of the run to listen for
+        # the start stamp, which it does only once its own endpoints are matched (StartGate);
+        # the stamp is latched, but the writer's own match makes it arrive now, not late.
         deadline = time.monotonic() + timeout
         exp = expected_endpoints(mode) if endpoints is None else endpoints
+        listeners = exp.get(TOPIC_START, (0, 0))[1]
         while True:
             missing = [f'{t} (pub {node.count_publishers(t)}/{np_}, sub {node.count_subscribers(t)}/{ns})'
                        for t, (np_, ns) in exp.items()
                        if node.count_publishers(t) < np_ or node.count_subscribers(t) < ns]
+            if start_pub.get_subscription_count() < listeners and not missing:
+                missing = [f'{TOPIC_START} (matched {start_pub.get_subscription_count()}/{listeners})']
             if not missing:
                 break
             if time.monotonic() > deadline:
-                print('graph not matched after {:.0f} s: {}'.format(timeout, '; '.join(missing)), flush=True)
+                print('graph not matched after {:.0f} s: {} (a node listens for {} only once its own endpoints '
+                      'are matched: its log names those that are not)'.format(timeout, '; '.join(missing), TOPIC_START),
+                      flush=True)
                 return 4
-            executor.spin_once(timeout_sec=0.05)
-        settle = time.monotonic() + 0.5          # the peers' own matching completes too
-        while time.monotonic() < settle:
             executor.spin_once(timeout_sec=0.05)
         # the managed nodes wait unconfigured: configure and activate them before t = 0
         failed = bring_up(node, executor, managed, timeout=timeout)

@@ -86,6 +86,12 @@ def section_params(section: str, only: tuple[str, ...] | None = None) -> list[Pa
     return out
 
 
+START_IMMEDIATELY = Param('start_immediately', False, 'start at once instead of waiting for /servo/start')
+WAIT_MATCHED = Param('wait_matched', '', 'listen for /servo/start only once this node\'s endpoints on these topics '
+                     'are matched with as many peers as the graph has: "TOPIC:PUBLISHERS:SUBSCRIBERS ..." '
+                     '(arc-servo run sets it; empty: listen at once)')
+
+
 def common_params(default_period: float = 0.001) -> list[Param]:
     """Parameters every loop node has."""
     return [
@@ -93,7 +99,7 @@ def common_params(default_period: float = 0.001) -> list[Param]:
         Param('period', default_period, 'loop period (s)', *limits('controller.period')),
         Param('duration', DEFAULT_DURATION, 'experiment length (s); the node stops publishing after it',
               *limits('run.duration')),
-        Param('start_immediately', False, 'start at once instead of waiting for /servo/start'),
+        START_IMMEDIATELY, WAIT_MATCHED,
     ]
 
 

@@ -165,7 +165,7 @@ class PlantSim(ManagedLoopNode):
         # the window of /diagnostics: counters at its start, latencies of its latched commands
         self.window = LoopWindow(self.period)
         self.diagnostics = DiagnosticsPublisher(self, values, self._diagnostics_window)
-        self.gate = StartGate(self, self.on_start, values['start_immediately'])
+        self.gate = StartGate(self, self.on_start, values['start_immediately'], values['wait_matched'])
         self.start_managed(values['autostart'])
 
     # -- common -----------------------------------------------------------------

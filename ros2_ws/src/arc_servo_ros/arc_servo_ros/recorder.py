@@ -70,13 +70,14 @@ from .common import (
     LogThrottle,
     Param,
     ParameterError,
+    StartGate,
     declare,
     nest,
     run_node,
     wall_ns,
 )
 from .hotpath import take_message
-from .params import live_params
+from .params import WAIT_MATCHED, live_params
 
 SINCE_FIRST = frozenset({TOPIC_ROS_DIAGNOSTICS})
 """Topics whose writers publish before the graph is matched: loss counted from the first sample received."""
@@ -132,6 +133,7 @@ class Recorder(Node):
             Param('poll_period', POLL_PERIOD, 'seconds between takes of the queued messages (process mode)', 1e-4, 1.0),
             Param('stop_reason_file', '', 'file in which the launcher says why it ends the run early, read when '
                   'the bag closes (arc_servo.runstatus; empty: none)'),
+            WAIT_MATCHED,
         ] + live_params('live.', host=''))
         if not values['bag']:
             raise ParameterError("parameter 'bag': a bag folder is required")
@@ -188,6 +190,11 @@ class Recorder(Node):
         self.create_timer(self.flush_period, self._flush)
         self.pub_progress = self.create_publisher(Float64, TOPIC_RECORDER_PROGRESS, QOS_CONTROL)
         self.state_t = -1.0     # the progress: every progress topic is held up to here
+        # In a launched run the recorder listens for the start stamp too, once its readers are
+        # matched, so that t = 0 waits for it as for the loop nodes (StartGate); it needs no
+        # stamp itself, and started by hand it does not listen (`arc-servo start --expect 3`).
+        self.gate = (StartGate(self, lambda: None, wait_matched=values['wait_matched'])
+                     if values['wait_matched'] else None)
         self.get_logger().info(f'recording {len(self.counts)} topics to {values["bag"]}')
 
     def _start_live(self, values: dict[str, Any]) -> None:
@@ -324,6 +331,8 @@ class Recorder(Node):
         """Process mode: take queued messages every ``poll_period`` until ``stop()``, then drain."""
         next_flush = time.monotonic() + self.flush_period
         while not stop():
+            if self.gate is not None:
+                self.gate.poll()        # its timer needs the executor, which this loop does not run
             self.poll()
             now = time.monotonic()
             if now >= next_flush:

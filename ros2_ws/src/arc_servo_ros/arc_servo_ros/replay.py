@@ -17,7 +17,7 @@ from arc_servo.bag import read_bag
 from arc_servo.contract import TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_STATE
 from arc_servo.scenario import load_scenario
 
-from .common import TOPIC_START
+from .common import TOPIC_START, format_matched
 from .launcher import LOCKSTEP_STALL, LaunchError, UsageError, live_view
 from .live import watched
 from .monitor import start_monitor
@@ -80,10 +80,21 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
                              'start_offset': start_offset, 'clock': clock, 'check': check,
                              'report': str(report)},
               **({LIVE_VIEW: params[LIVE_VIEW]} if view is not None else {})}
-    params_file = work / 'params.yaml'
-    write_params_file(params, params_file)
     names = ['bag_player'] + (['arc_controller'] if controller else [])
     started = names + ([LIVE_VIEW] if view is not None else [])     # the view needs no start stamp
+    endpoints = {TOPIC_START: (1, len(names))}
+    if controller and not remaps:
+        endpoints.update({TOPIC_STATE: (1, 1), TOPIC_DESIRED: (1, 1), TOPIC_COMMAND: (1, 1)})
+    if not controller:
+        state_topic = next((r.split(':=', 1)[1] for r in remaps or [] if r.startswith(TOPIC_STATE + ':=')),
+                           TOPIC_STATE)
+        endpoints[state_topic] = (1, 1)          # somebody must listen before t = 0
+    if view is not None:
+        endpoints = watched(endpoints)
+    for name in names:      # each listens for the start stamp once its own endpoints are matched (StartGate)
+        params[name]['wait_matched'] = format_matched(endpoints)
+    params_file = work / 'params.yaml'
+    write_params_file(params, params_file)
     procs: dict[str, Proc] = {}
     mon = None
     try:
@@ -91,17 +102,9 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
             extra = [a for r in (remaps or []) for a in ('-r', r)] if name == 'bag_player' else []
             procs[name] = start_node(name, f'arc_servo_ros.{name}', params_file=params_file, env=env, work=work,
                                      ros_args=extra)
-        endpoints = {TOPIC_START: (1, len(names))}
-        if controller and not remaps:
-            endpoints.update({TOPIC_STATE: (1, 1), TOPIC_DESIRED: (1, 1), TOPIC_COMMAND: (1, 1)})
         if not controller:
-            state_topic = next((r.split(':=', 1)[1] for r in remaps or [] if r.startswith(TOPIC_STATE + ':=')),
-                               TOPIC_STATE)
-            endpoints[state_topic] = (1, 1)          # somebody must listen before t = 0
             say(progress, f'[replay] ROS_DOMAIN_ID={domain}: waiting up to {timeout:g} s for your '
                           f'controller to subscribe to {state_topic}')
-        if view is not None:
-            endpoints = watched(endpoints)
         # progress in the bag's own t (from --start to the recording's end); the time
         # limit in wall seconds of playback
         mon = start_monitor(env, mode=mode, duration=duration, timeout=timeout, progress=progress,

@@ -132,7 +132,7 @@ class Ros2ControlBridge(ManagedLoopNode):
             self, self.cmd_valid, self.on_command_raw)
         # keep-last 1, best effort: a bridge that falls behind takes the newest state, as the controller does
         self.state_sub = self.create_subscription(JointState, js.state_topic, self.on_joint_state, common.QOS_LATEST)
-        self.gate = StartGate(self, self.on_start, values['start_immediately'])
+        self.gate = StartGate(self, self.on_start, values['start_immediately'], values['wait_matched'])
         self.window = LoopWindow(self.period)
         self._silences = 0
         self.diagnostics = DiagnosticsPublisher(self, values, self._diagnostics_window,

@@ -162,7 +162,7 @@ class ServoDriver(ManagedLoopNode):
                                    state_fields(self.n))
         self.out_timing, self.pub_done, self.pub_progress, self.commands = plant_side_topics(
             self, self.cmd_valid, self.on_command_raw)
-        self.gate = StartGate(self, self.on_start, values['start_immediately'])
+        self.gate = StartGate(self, self.on_start, values['start_immediately'], values['wait_matched'])
         self.window = LoopWindow(self.period)
         self._links_lost = 0
         self.diagnostics = DiagnosticsPublisher(self, values, self._diagnostics_window, hardware_id=self.port_name)

@@ -114,7 +114,7 @@ class TrajectoryNode(Node):
             self.lockstep_preview = max(self.preview, LOCKSTEP_MIN_PREVIEW)
             self.progress = self.create_subscription(Float64, TOPIC_PROGRESS, self.on_progress, QOS_CONTROL)
         self.own_loop = False       # set by a composed loop (arc_servo_ros.compose), which ticks it
-        self.gate = StartGate(self, self.on_start, values['start_immediately'])
+        self.gate = StartGate(self, self.on_start, values['start_immediately'], values['wait_matched'])
 
     def publish(self, j: int) -> None:
         """Publish grid sample j."""
