@@ -25,11 +25,11 @@
   period when it is created, then every 3 s. A participant created after another's
   announcements had ended learnt of it only from its next periodic one: with Fast DDS's
   default 5 at 100 ms, six participants created 0.15 s apart were all matched only
-  2.4-3.3 s after the last one was created, and in 2 of 20 `arc-servo run --plant
-  ros2_control --sim` runs one node missed two others for the whole run although the
-  launcher's monitor saw the whole graph (a bag without states). 50 at 100 ms covers a
-  graph whose processes come up within 5 s: 0.0-0.4 s (once 1.4 s) in the same probe
-  (docs/node_graph.md, "Start").
+  2.6-3.1 s after the last one was created, and in 2 of 20 ros2_control runs with a
+  simulated robot (six participants) one node missed two others for the whole run
+  although the launcher's monitor saw the whole graph (a bag without states). 50 at
+  100 ms covers a graph whose processes come up within 5 s: 0.06-0.17 s in the same
+  probe (docs/node_graph.md, "Start").
 -->
 <dds xmlns="http://www.eprosima.com">
   <profiles>
