@@ -195,7 +195,7 @@ def test_fastdds_profile_matches_a_graph_as_it_comes_up():
     default (5 at 100 ms) a participant often learnt of an older one only from its next
     periodic announcement, every 3 s: 2.6-2.9 s in 4 of 5 rounds on the project's VM
     (2026-12-16), and in 2 of 20 ros2_control runs a node missed two others for the whole
-    run; with the profile 0.06-0.17 s in 11 of 11."""
+    run; with the profile 0.06-0.17 s in 5 of 5."""
 
     env = _sourced_env()
     out = subprocess.run([str(VENV / "bin" / "python"), "-c", _DISCOVERY_PROBE], env=env,
