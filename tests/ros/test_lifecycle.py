@@ -14,12 +14,15 @@ from typing import Iterator
 import numpy as np
 import pytest
 import rclpy
+from lifecycle_msgs.msg import State, Transition
+from lifecycle_msgs.srv import ChangeState, GetState
 from rclpy.parameter import Parameter
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from arc_servo.bag import read_bag
 from arc_servo.scenario import load_scenario
+from arc_servo_ros import managed
 from arc_servo_ros.arc_controller import ArcControllerNode
 from arc_servo_ros.common import make_executor
 
@@ -157,3 +160,59 @@ def test_deactivate_and_reactivate_a_running_controller(tmp_path: Path) -> None:
     e = np.abs(st['x1'] - np.interp(t, de['t'], de['yd']))
     late = t > after[0] + 3.0
     assert late.any() and np.median(e[late]) < 1e-3      # tracking again, as before the pause
+
+
+class _Future:
+    def __init__(self, result: object | None) -> None:
+        self._result = result
+
+    def done(self) -> bool:
+        return self._result is not None
+
+    def result(self) -> object | None:
+        return self._result
+
+
+class _Client:
+    """A service client whose answers are scripted: None is an answer that never comes."""
+
+    def __init__(self, answers: list[object | None]) -> None:
+        self.answers = answers
+        self.asked = 0
+
+    def service_is_ready(self) -> bool:
+        return True
+
+    def call_async(self, _request: object) -> _Future:
+        self.asked += 1
+        return _Future(self.answers.pop(0) if self.answers else None)
+
+
+class _Idle:
+    def spin_once(self, timeout_sec: float) -> None:
+        time.sleep(0.001)
+
+
+@pytest.mark.parametrize(('changes', 'states', 'expected', 'asked'), [
+    ([True], [], None, (1, 0)),                                   # answered
+    ([False], [], 'configure refused', (1, 0)),                   # refused at once
+    ([None], ['inactive'], None, (1, 1)),                         # its answer lost, the node configured
+    ([None, True], ['unconfigured'], None, (2, 1)),               # the request lost, asked again
+    ([None, False], [None, 'inactive'], None, (2, 2)),            # lost twice: refused as already done
+    ([None, False], [None, 'unconfigured'], 'configure refused', (2, 2)),
+    ([], [], 'configure not answered within 0.5 s', None),
+])
+def test_bring_up_survives_a_lost_answer(monkeypatch: pytest.MonkeyPatch, changes: list[bool | None],
+                                         states: list[str | None], expected: str | None,
+                                         asked: tuple[int, int] | None) -> None:
+    """rmw_fastrtps drops a service's response when the server has not matched the client's
+    response reader within 100 ms of the request (a benchmark run once waited out the whole
+    timeout for a configure): a request not answered is followed by a get_state, and asked again."""
+    monkeypatch.setattr(managed, 'ANSWER_WAIT', 0.05)
+    ids = {'inactive': State.PRIMARY_STATE_INACTIVE, 'unconfigured': State.PRIMARY_STATE_UNCONFIGURED}
+    change = _Client([None if c is None else ChangeState.Response(success=c) for c in changes])
+    get = _Client([None if s is None else GetState.Response(current_state=State(id=ids[s])) for s in states])
+    failed = managed._transition(_Idle(), change, get, 'plant_sim', 'configure', Transition.TRANSITION_CONFIGURE, 0.5)
+    assert (failed is None) if expected is None else expected in failed
+    if asked is not None:
+        assert (change.asked, get.asked) == asked

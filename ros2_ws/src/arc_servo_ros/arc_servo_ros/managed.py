@@ -29,8 +29,8 @@ from __future__ import annotations
 import time
 from typing import Any, Iterable
 
-from lifecycle_msgs.msg import Transition
-from lifecycle_msgs.srv import ChangeState
+from lifecycle_msgs.msg import State, Transition
+from lifecycle_msgs.srv import ChangeState, GetState
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from .common import Param
@@ -112,8 +112,28 @@ class ManagedLoopNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
 
+ANSWER_WAIT = 2.0
+"""Seconds :func:`bring_up` waits for one answer before it asks the node for its state."""
+_TARGET = {'configure': State.PRIMARY_STATE_INACTIVE, 'activate': State.PRIMARY_STATE_ACTIVE}
+
+
+def _answer(executor: Any, future: Any, until: float) -> Any:
+    """The service's answer, or None if none came before ``until`` (monotonic)."""
+    while not future.done() and time.monotonic() < until:
+        executor.spin_once(timeout_sec=0.05)
+    return future.result() if future.done() else None
+
+
 def bring_up(node: Any, executor: Any, names: Iterable[str], timeout: float = 20.0) -> str | None:
     """Configure, then activate, the named managed nodes (the launcher's monitor does this).
+
+    An answer can be lost: rmw_fastrtps drops a service's response when the server has not
+    matched the client's response reader within 100 ms of the request ("failed to send
+    response (timeout)" in the node's log; seen once in a benchmark, which then waited out the
+    whole timeout). So a request not answered within :data:`ANSWER_WAIT` is followed by a
+    ``get_state``: the transition is done if the node is in its target state, else it is
+    asked again (a repeated transition the node already made is refused, and judged by its
+    state too).
 
     Args:
         node: A node of the caller's (for the service clients).
@@ -127,18 +147,37 @@ def bring_up(node: Any, executor: Any, names: Iterable[str], timeout: float = 20
     for transition, tid in (('configure', Transition.TRANSITION_CONFIGURE),
                             ('activate', Transition.TRANSITION_ACTIVATE)):
         for name in names:
-            client = node.create_client(ChangeState, f'/{name}/change_state')
-            end = time.monotonic() + timeout
-            while not client.service_is_ready():
-                if time.monotonic() >= end:
-                    return f'{name}: no lifecycle service /{name}/change_state within {timeout:g} s'
-                executor.spin_once(timeout_sec=0.05)
-            future = client.call_async(ChangeState.Request(transition=Transition(id=tid, label=transition)))
-            while not future.done():
-                if time.monotonic() >= end:
-                    return f'{name}: {transition} not answered within {timeout:g} s'
-                executor.spin_once(timeout_sec=0.05)
-            node.destroy_client(client)
-            if not future.result().success:
-                return f'{name}: {transition} refused (see its log)'
+            change = node.create_client(ChangeState, f'/{name}/change_state')
+            get = node.create_client(GetState, f'/{name}/get_state')
+            try:
+                failed = _transition(executor, change, get, name, transition, tid, timeout)
+            finally:
+                node.destroy_client(change)
+                node.destroy_client(get)
+            if failed is not None:
+                return failed
     return None
+
+
+def _transition(executor: Any, change: Any, get: Any, name: str, transition: str, tid: int,
+                timeout: float) -> str | None:
+    """One node's transition for :func:`bring_up`: None when done, else what failed."""
+    end = time.monotonic() + timeout
+    while not (change.service_is_ready() and get.service_is_ready()):
+        if time.monotonic() >= end:
+            return f'{name}: no lifecycle service /{name}/change_state within {timeout:g} s'
+        executor.spin_once(timeout_sec=0.05)
+    refused = f'{name}: {transition} refused (see its log)'
+    asked = 0
+    while time.monotonic() < end:
+        asked += 1
+        request = ChangeState.Request(transition=Transition(id=tid, label=transition))
+        answer = _answer(executor, change.call_async(request), min(end, time.monotonic() + ANSWER_WAIT))
+        if answer is not None and (answer.success or asked == 1):
+            return None if answer.success else refused
+        state = _answer(executor, get.call_async(GetState.Request()), min(end, time.monotonic() + ANSWER_WAIT))
+        if state is not None and state.current_state.id == _TARGET[transition]:
+            return None                 # done: the answer to an earlier request was lost
+        if answer is not None:          # a repeated request refused, and the node is not there
+            return refused
+    return f'{name}: {transition} not answered within {timeout:g} s'
