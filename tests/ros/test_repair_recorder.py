@@ -47,7 +47,11 @@ def test_killed_recorder_bag_is_repaired(tmp_path: Path) -> None:
         while not list(bag.glob('*.mcap')) and time.monotonic() < deadline:
             time.sleep(0.1)
         assert list(bag.glob('*.mcap')), 'the recorder never created its MCAP file'
-        time.sleep(2.5)
+        # mid-run: once the loop's data reaches the file (t = 0 waits for discovery, which a
+        # fixed 2.5 s once did not cover in CI), then 1 s more of the 6 s run
+        while next(bag.glob('*.mcap')).stat().st_size < 100_000 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)
         found = _pids('arc_servo_ros.recorder') - old_recorders
         parents = {int(Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[1]) for pid in found}
         leaves = found - parents        # the node itself, not a wrapper that started it

@@ -63,7 +63,7 @@ def expected_endpoints(mode: str, plant: str = 'sim',
     if plant == 'ros2_control' and ros2_control is not None:
         exp[ros2_control.state_topic] = (int(sim), 1)
         exp[ros2_control.command_topic] = (1, int(sim))
-        exp[TOPIC_START] = (1, 4 + sim)            # the bridge and plant_sim
+        exp[TOPIC_START] = (1, 4 + sim)            # the bridge in plant_sim's place, plant_sim if it plays the robot
     if mode == 'lockstep':
         exp[contract.TOPIC_CLOCK] = (1, 1)
     return exp
