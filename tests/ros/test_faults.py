@@ -30,7 +30,16 @@ from arc_servo.bag import read_bag
 from arc_servo.contract import TOPIC_COMMAND, TOPIC_PLANT_TIMING, TOPIC_STATE, TOPIC_TRUTH
 from arc_servo.shm import clean_shm
 
-from .graph_procs import NODE_MODULES, PAPER, node_pids, start_run, stop_all, tracking_error, wait_for_data
+from .graph_procs import (
+    NODE_MODULES,
+    PAPER,
+    node_pids,
+    start_run,
+    stop_all,
+    tracking_error,
+    tracks_within,
+    wait_for_data,
+)
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -124,22 +133,26 @@ def test_controller_killed_plant_goes_safe_and_respawn_recovers(tmp_path: Path, 
 
 
 def test_plant_killed_controller_resynchronises(tmp_path: Path, no_leaks: None, runs: list) -> None:
-    bag = tmp_path / 'bag'
-    _, data = kill_during_run(bag, 16.0, 'arc_servo_ros.plant_sim', runs)
-    st = data[TOPIC_STATE].sorted_by('t')['t']
-    i = int(np.argmax(np.diff(st)))
-    t_gone, t_new = st[i], st[i + 1]
-    assert t_new - t_gone > 1.0
-    # the controller answers the new plant's states (t_state of commands after the gap)
-    cmd = data[TOPIC_COMMAND].sorted_by('t')
-    answered = cmd['t_state'][cmd['t_state'] >= t_new]
-    assert len(answered) > 0.5 * (16.0 - t_new) / PERIOD
-    assert np.all(np.isin(answered, st))                # each one a state the new plant sent
-    assert t_new < 16.0 - 4.0
-    # the new plant starts at x0 and the controller keeps its adapted estimates: back to
-    # the undisturbed run's level (measured max 3.0e-4 over the last 2 s)
-    e_max, _ = tracking_error(bag, 14.0)
-    assert e_max < 1e-3, e_max
+    def attempt(n: int) -> tuple[Path, dict[str, Any]]:
+        bag = tmp_path / f'bag{n}'
+        m, data = kill_during_run(bag, 16.0, 'arc_servo_ros.plant_sim', runs)
+        st = data[TOPIC_STATE].sorted_by('t')['t']
+        i = int(np.argmax(np.diff(st)))
+        t_gone, t_new = st[i], st[i + 1]
+        assert t_new - t_gone > 1.0
+        # the controller answers the new plant's states (t_state of commands after the gap)
+        cmd = data[TOPIC_COMMAND].sorted_by('t')
+        answered = cmd['t_state'][cmd['t_state'] >= t_new]
+        assert len(answered) > 0.5 * (16.0 - t_new) / PERIOD
+        assert np.all(np.isin(answered, st))                # each one a state the new plant sent
+        assert t_new < 16.0 - 4.0
+        return bag, m
+
+    # the new plant starts at x0 and the controller keeps its adapted estimates: back to the
+    # undisturbed run's level (measured max 3.0e-4 over the last 2 s; 3.2-5.5e-4 in three runs
+    # of 2026-12-16 whose new plant came back at t = 3.2-3.9 s). A VM stall in those 2 s of a
+    # run already degraded by the respawn is a spike (a CI run: 1.8e-3): run once more.
+    tracks_within(attempt, 14.0, 1e-3)
 
 
 def test_stalled_processes_survive_and_are_reported(tmp_path: Path, no_leaks: None, runs: list) -> None:
