@@ -561,7 +561,6 @@ class StartGate:
                  wait_matched: str = '') -> None:
         self.node = node
         self.t0_ns: int | None = None
-        self.listening = False
         self._on_start = on_start
         self._expected = parse_matched(wait_matched)
         self._since = time.monotonic()
@@ -578,8 +577,12 @@ class StartGate:
             self._listen()
 
     def _listen(self) -> None:
-        self.listening = True
         self._sub = self.node.create_subscription(Int64, TOPIC_START, self._on_msg, QOS_LATCHED)
+
+    @property
+    def listening(self) -> bool:
+        """Whether the node subscribes to /servo/start (its endpoints are matched, or it waits for none)."""
+        return self._sub is not None
 
     def poll(self) -> None:
         """Listen for the stamp once the node's endpoints are matched.

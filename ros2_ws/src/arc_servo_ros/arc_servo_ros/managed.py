@@ -165,7 +165,7 @@ def _transition(executor: Any, change: Any, get: Any, name: str, transition: str
     end = time.monotonic() + timeout
     while not (change.service_is_ready() and get.service_is_ready()):
         if time.monotonic() >= end:
-            return f'{name}: no lifecycle service /{name}/change_state within {timeout:g} s'
+            return f'{name}: no lifecycle services /{name}/change_state, /{name}/get_state within {timeout:g} s'
         executor.spin_once(timeout_sec=0.05)
     refused = f'{name}: {transition} refused (see its log)'
     asked = 0
