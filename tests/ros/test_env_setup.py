@@ -156,54 +156,6 @@ def test_fastdds_profile_takes_effect_in_a_reliable_writer():
     assert res["wakes_per_sample"] < 1.0, res
 
 
-# Discovery as a graph comes up: six participants (one rclpy context each) created 0.15 s
-# apart, each with a publisher and a subscription on one topic; per round, the seconds from
-# the last creation until every endpoint is matched with all six.
-_DISCOVERY_PROBE = r"""
-import json, time
-import rclpy
-from rclpy.context import Context
-from std_msgs.msg import Float64
-from arc_servo_ros.common import QOS_CONTROL
-N = 6
-rounds = []
-for _ in range(3):
-    parts = []
-    for i in range(N):
-        ctx = Context()
-        rclpy.init(context=ctx)
-        node = rclpy.create_node(f'discovery_probe_{i}', context=ctx)
-        parts.append((ctx, node, node.create_publisher(Float64, '/probe', QOS_CONTROL),
-                      node.create_subscription(Float64, '/probe', lambda _: None, QOS_CONTROL)))
-        time.sleep(0.15 if i < N - 1 else 0.0)
-    last = time.monotonic()
-    while time.monotonic() < last + 10 and not all(
-            p.get_subscription_count() >= N and s.get_publisher_count() >= N for _, _, p, s in parts):
-        time.sleep(0.01)
-    rounds.append(time.monotonic() - last)
-    for ctx, node, _, _ in parts:
-        node.destroy_node()
-        rclpy.shutdown(context=ctx)
-print(json.dumps({'seconds': rounds}))
-"""
-
-
-@pytest.mark.ros
-def test_fastdds_profile_matches_a_graph_as_it_comes_up():
-    """The profile's initial announcements (50 at 100 ms): six participants created 0.15 s
-    apart are all matched within a fraction of a second of the last one. With Fast DDS's
-    default (5 at 100 ms) a participant often learnt of an older one only from its next
-    periodic announcement, every 3 s: 2.6-2.9 s in 4 of 5 rounds on the project's VM
-    (2026-12-16), and in 2 of 20 ros2_control runs a node missed two others for the whole
-    run; with the profile 0.06-0.17 s in 5 of 5."""
-
-    env = _sourced_env()
-    out = subprocess.run([str(VENV / "bin" / "python"), "-c", _DISCOVERY_PROBE], env=env,
-                         capture_output=True, text=True, timeout=120, check=True).stdout
-    rounds = json.loads(out.splitlines()[-1])["seconds"]
-    assert max(rounds) < 1.0, rounds
-
-
 # A node publishes to a reliable reader in another process, stops that process (SIGSTOP),
 # publishes more, and asks common.wait_acked; then lets the reader go on (SIGCONT) and asks again.
 _ACK_PROBE = r"""

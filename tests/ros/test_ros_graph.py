@@ -271,7 +271,7 @@ def test_start_gate_listens_only_once_the_nodes_own_endpoints_are_matched(ros: N
     only when each of its endpoints on those topics has the graph's peers, so the monitor's
     start waits for the node's own discovery, not only for its own view of the graph."""
     ctrl = ArcControllerNode(parameter_overrides=_overrides({
-        'mode': 'realtime', 'wait_matched': '/servo/state:1:2 /servo/command:1:2 /servo/desired:1:2'}))
+        'mode': 'realtime', 'wait_matched': '/servo/state:1:2 /servo/command:1:2 /servo/desired:1:2 /servo/start:1:4'}))
     peer = rclpy.create_node('peer')
     ex = make_executor()
     ex.add_node(ctrl)
@@ -293,8 +293,13 @@ def test_start_gate_listens_only_once_the_nodes_own_endpoints_are_matched(ros: N
         assert not ctrl.gate.listening
         peer.create_subscription(Float64MultiArray, contract.TOPIC_COMMAND, lambda _: None, QOS_PUBLISH)
         spin(0.3)
+        # every endpoint matched, but the stamp's writer is not known yet: its latched stamp
+        # could come after t = 0
+        assert not ctrl.gate.listening
+        start = start_publisher(peer)
+        spin(0.3)
         assert ctrl.gate.listening and ctrl.count_subscribers(TOPIC_START) == 1
-        start_publisher(peer).publish(Int64(data=wall_ns(peer)))
+        start.publish(Int64(data=wall_ns(peer)))
         spin(0.3)
         assert ctrl.gate.started
     finally:

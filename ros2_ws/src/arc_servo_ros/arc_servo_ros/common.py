@@ -593,11 +593,16 @@ class StartGate:
         if self.listening or self.t0_ns is not None:
             return
         short = unmatched(self.node, self._expected)
+        # The stamp's writer known to this participant already, so the reader made below is
+        # matched with it at once: else the latched stamp can come after t = 0 (a ros2_control
+        # run: plant_sim got it 0.7 s after the other nodes and joined at t = 0.42 s).
+        if (got := self.node.count_publishers(TOPIC_START)) < (want := self._expected.get(TOPIC_START, (0, 0))[0]):
+            short.append(f'{TOPIC_START} writer: {got}/{want} seen')
         waited = time.monotonic() - self._since
         if short:
             if waited > MATCH_NOTE and self._note('unmatched', 5.0):
-                self.node.get_logger().warning(f'still not matched after {waited:.1f} s, not listening for the '
-                                               f'start stamp yet: {"; ".join(short)}')
+                self.node.get_logger().info(f'still not matched after {waited:.1f} s, not listening for the '
+                                            f'start stamp yet: {"; ".join(short)}')
             return
         if self._poll_timer is not None:
             self._poll_timer.cancel()

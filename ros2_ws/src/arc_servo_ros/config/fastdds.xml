@@ -21,33 +21,16 @@
   can wait for one heartbeat more (docs/benchmarks.md, "Fast DDS's nack suppression").
   ROS QoS (reliability, history, depth, durability) still comes from the nodes.
 
-  initialAnnouncements: a participant announces itself (SPDP) this many times at this
-  period when it is created, then every 3 s. A participant created after another's
-  announcements had ended learnt of it only from its next periodic one: with Fast DDS's
-  default 5 at 100 ms, six participants created 0.15 s apart were all matched only
-  2.6-3.1 s after the last one was created, and in 2 of 20 ros2_control runs with a
-  simulated robot (six participants) one node missed two others for the whole run
-  although the launcher's monitor saw the whole graph (a bag without states). 50 at
-  100 ms covers a graph whose processes come up within 5 s: 0.06-0.17 s in the same
-  probe (docs/node_graph.md, "Start").
+  Participant announcements stay at Fast DDS's defaults (5 at 100 ms, then every 3 s),
+  although a participant created after another's initial announcements learns of it only
+  from the next periodic one: 50 initial announcements made a graph match at once, but a
+  node hung in a clean-clone CI run in a Fast DDS deadlock of that announcement's timer
+  (the event thread in PDP::set_next_announcement_interval waiting for the PDP mutex, held
+  by a receive thread that removed a departing peer and waited for the event thread); the
+  nodes' start gate waits for late matches instead (docs/node_graph.md, "Start").
 -->
 <dds xmlns="http://www.eprosima.com">
   <profiles>
-    <participant profile_name="arc_servo_participant" is_default_profile="true">
-      <rtps>
-        <builtin>
-          <discovery_config>
-            <initialAnnouncements>
-              <count>50</count>
-              <period>
-                <sec>0</sec>
-                <nanosec>100000000</nanosec>
-              </period>
-            </initialAnnouncements>
-          </discovery_config>
-        </builtin>
-      </rtps>
-    </participant>
     <data_writer profile_name="arc_servo_default_writer" is_default_profile="true">
       <times>
         <heartbeat_period>
