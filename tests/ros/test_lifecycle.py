@@ -14,15 +14,15 @@ from typing import Iterator
 import numpy as np
 import pytest
 import rclpy
-from lifecycle_msgs.msg import State, Transition
-from lifecycle_msgs.srv import ChangeState, GetState
+from lifecycle_msgs.msg import State, Transition, TransitionDescription
+from lifecycle_msgs.srv import ChangeState, GetAvailableTransitions, GetState
 from rclpy.parameter import Parameter
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from arc_servo.bag import read_bag
 from arc_servo.scenario import load_scenario
-from arc_servo_ros import managed
+from arc_servo_ros import introspect, managed
 from arc_servo_ros.arc_controller import ArcControllerNode
 from arc_servo_ros.common import make_executor
 
@@ -104,13 +104,14 @@ def test_deactivate_and_reactivate_a_running_controller(tmp_path: Path) -> None:
     at once and the plant's watchdog holds it; a re-activate resumes tracking with the kept estimates."""
     domain = str(random.randint(30, 90))
     bag = tmp_path / 'bag'
-    # While inactive (1 s plus the CLI's discovery: 3.7 s in one CI run) the plant runs open loop
-    # on the safe command and drifted to |x2| = 101 there, past the derived divergence limit 98
-    # (docs/deviations.md row 27), so that run exited 3. The pause is this test's own doing;
-    # tracking afterwards is judged below.
+    # While inactive (1 s plus the CLI's start and discovery: 3.7 and 4.1 s in two CI runs) the
+    # plant runs open loop on the safe command and drifted past the derived divergence limits
+    # (docs/deviations.md row 27): |x2| = 101 > 98 in one run, |e| = 23.8 > 21 in the other, and
+    # each exited 3. The pause is this test's own doing, so every limit is ten times the derived
+    # one here; tracking afterwards is judged below.
     run = subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration', '60',
                             '--domain-id', domain, '--bag', str(bag), '--quiet', '--no-figures',
-                            '--set', 'run.diverged_x_max=[210, 980]'],
+                            '--set', 'run.diverged_x_max=[210, 980]', '--set', 'run.diverged_e_max=210'],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST'))
     try:
@@ -212,7 +213,55 @@ def test_bring_up_survives_a_lost_answer(monkeypatch: pytest.MonkeyPatch, change
     ids = {'inactive': State.PRIMARY_STATE_INACTIVE, 'unconfigured': State.PRIMARY_STATE_UNCONFIGURED}
     change = _Client([None if c is None else ChangeState.Response(success=c) for c in changes])
     get = _Client([None if s is None else GetState.Response(current_state=State(id=ids[s])) for s in states])
-    failed = managed._transition(_Idle(), change, get, 'plant_sim', 'configure', Transition.TRANSITION_CONFIGURE, 0.5)
+    failed = managed.request_transition(_Idle(), change, get, 'plant_sim', 'configure',
+                                        Transition.TRANSITION_CONFIGURE, 0.5)
     assert (failed is None) if expected is None else expected in failed
     if asked is not None:
         assert (change.asked, get.asked) == asked
+
+
+class _Session:
+    """introspect.Session with scripted service clients, by service suffix."""
+
+    def __init__(self, clients: dict[str, _Client]) -> None:
+        self.clients = clients
+        self.executor = _Idle()
+        self.node = self
+
+    def create_client(self, _srv: object, name: str) -> _Client:
+        client = self.clients[name.rsplit('/', 1)[1]]
+        client.service_name = name
+        return client
+
+    def spin(self, seconds: float) -> None:
+        time.sleep(seconds)
+
+
+def test_cli_queries_ask_again_when_an_answer_is_lost(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`arc-servo lifecycle` and `param`: a query whose answer was lost is asked again, not
+    waited out for 10 s; one never answered is a one-line error naming the service."""
+    monkeypatch.setattr(managed, 'ANSWER_WAIT', 0.05)
+    active = GetState.Response(current_state=State(id=State.PRIMARY_STATE_ACTIVE, label='active'))
+    get = _Client([None, active])
+    assert introspect.lifecycle_get(_Session({'get_state': get}), 'arc_controller') == 'active [3]'
+    assert get.asked == 2
+    with pytest.raises(introspect.IntrospectionError, match='^/arc_controller/get_state did not answer within 0.3 s$'):
+        introspect._call(_Session({'get_state': _Client([])}), 'arc_controller', GetState, 'get_state',
+                         GetState.Request(), timeout=0.3)
+
+
+def test_cli_transition_survives_a_lost_answer(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`arc-servo lifecycle NODE deactivate`: the node made the transition but its answer was
+    lost; the state says it is done, so the CLI succeeds without asking twice."""
+    monkeypatch.setattr(managed, 'ANSWER_WAIT', 0.05)
+    deactivate = Transition(id=Transition.TRANSITION_DEACTIVATE, label='deactivate')
+    available = GetAvailableTransitions.Response(available_transitions=[TransitionDescription(transition=deactivate)])
+    inactive = GetState.Response(current_state=State(id=State.PRIMARY_STATE_INACTIVE, label='inactive'))
+    clients = {'get_available_transitions': _Client([available]), 'change_state': _Client([None]),
+               'get_state': _Client([inactive])}
+    assert introspect.lifecycle_set(_Session(clients), 'arc_controller', 'deactivate') == 'Transitioning successful'
+    assert (clients['change_state'].asked, clients['get_state'].asked) == (1, 1)
+    refused = {'get_available_transitions': _Client([available]), 'change_state': _Client([ChangeState.Response()]),
+               'get_state': _Client([GetState.Response(current_state=State(id=3, label='active'))])}
+    with pytest.raises(introspect.IntrospectionError, match='^arc_controller: deactivate refused .*; it is active'):
+        introspect.lifecycle_set(_Session(refused), 'arc_controller', 'deactivate')

@@ -21,7 +21,6 @@ from typing import Any, Callable, Iterator, TextIO
 
 import rclpy
 import yaml
-from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetAvailableTransitions, GetState
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, ListParameters, SetParameters
@@ -32,6 +31,7 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
+from . import managed
 from .common import ros_env_defaults
 
 __all__ = ['TRANSITIONS', 'IntrospectionError', 'Session', 'lifecycle_get', 'lifecycle_set', 'node_list',
@@ -226,7 +226,8 @@ def topic_hz(s: Session, topic: str, *, window: int = 10000, duration: float = 0
     return rate
 
 
-def _call(s: Session, node_name: str, srv: Any, suffix: str, request: Any, timeout: float = 10.0) -> Any:
+def _client(s: Session, node_name: str, srv: Any, suffix: str, timeout: float) -> Any:
+    """A client of the node's service, once the service is there."""
     name = node_name if node_name.startswith('/') else '/' + node_name
     client = s.node.create_client(srv, f'{name}/{suffix}')
     end = time.monotonic() + timeout
@@ -234,13 +235,25 @@ def _call(s: Session, node_name: str, srv: Any, suffix: str, request: Any, timeo
         if time.monotonic() >= end:
             raise IntrospectionError(f'node {name!r} not found (no {name}/{suffix} service within {timeout:g} s)')
         s.spin(0.05)
-    future = client.call_async(request)
+    return client
+
+
+def _call(s: Session, node_name: str, srv: Any, suffix: str, request: Any, timeout: float = 10.0) -> Any:
+    """The answer of a service whose request can be repeated (a query, or setting a value).
+
+    A request not answered within ``managed.ANSWER_WAIT`` is sent again: rmw_fastrtps drops a
+    response the server could not match to the client within 100 ms (``managed.request_transition``).
+    """
+    client = _client(s, node_name, srv, suffix, timeout)
     end = time.monotonic() + timeout
-    while not future.done() and time.monotonic() < end:
-        s.executor.spin_once(timeout_sec=0.05)
-    if not future.done():
-        raise IntrospectionError(f'{name}/{suffix} did not answer within {timeout:g} s')
-    return future.result()
+    while time.monotonic() < end:
+        future = client.call_async(request)
+        until = min(end, time.monotonic() + managed.ANSWER_WAIT)
+        while not future.done() and time.monotonic() < until:
+            s.executor.spin_once(timeout_sec=0.05)
+        if future.done():
+            return future.result()
+    raise IntrospectionError(f'{client.service_name} did not answer within {timeout:g} s')
 
 
 _TYPE_WORDS = {ParameterType.PARAMETER_BOOL: 'Boolean', ParameterType.PARAMETER_INTEGER: 'Integer',
@@ -326,8 +339,11 @@ def lifecycle_set(s: Session, node_name: str, transition: str) -> str:
         state = lifecycle_get(s, node_name)
         raise IntrospectionError(f'cannot {transition} {node_name} in state {state}; available: '
                                  f'{", ".join(sorted(ids)) or "none"}')
-    req = ChangeState.Request(transition=Transition(id=ids[transition], label=transition))
-    if not _call(s, node_name, ChangeState, 'change_state', req).success:
-        raise IntrospectionError(f'{transition} of {node_name} failed (the node refused it: see its log); '
-                                 f'it is {lifecycle_get(s, node_name)}')
+    timeout = 10.0
+    change = _client(s, node_name, ChangeState, 'change_state', timeout)
+    get = _client(s, node_name, GetState, 'get_state', timeout)
+    failed = managed.request_transition(s.executor, change, get, node_name.lstrip('/'), transition,
+                                        ids[transition], timeout)
+    if failed is not None:
+        raise IntrospectionError(f'{failed}; it is {lifecycle_get(s, node_name)}')
     return 'Transitioning successful'

@@ -35,7 +35,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 
 from .common import Param
 
-__all__ = ['ManagedLoopNode', 'bring_up', 'lifecycle_params']
+__all__ = ['ANSWER_WAIT', 'ManagedLoopNode', 'bring_up', 'lifecycle_params', 'request_transition']
 
 
 
@@ -113,8 +113,11 @@ class ManagedLoopNode(LifecycleNode):
 
 
 ANSWER_WAIT = 2.0
-"""Seconds :func:`bring_up` waits for one answer before it asks the node for its state."""
-_TARGET = {'configure': State.PRIMARY_STATE_INACTIVE, 'activate': State.PRIMARY_STATE_ACTIVE}
+"""Seconds a lifecycle or parameter client waits for one answer before it asks again
+(:func:`request_transition`: first for the node's state)."""
+_TARGET = {'configure': State.PRIMARY_STATE_INACTIVE, 'activate': State.PRIMARY_STATE_ACTIVE,
+           'deactivate': State.PRIMARY_STATE_INACTIVE, 'cleanup': State.PRIMARY_STATE_UNCONFIGURED,
+           'shutdown': State.PRIMARY_STATE_FINALIZED}
 
 
 def _answer(executor: Any, future: Any, until: float) -> Any:
@@ -127,13 +130,7 @@ def _answer(executor: Any, future: Any, until: float) -> Any:
 def bring_up(node: Any, executor: Any, names: Iterable[str], timeout: float = 20.0) -> str | None:
     """Configure, then activate, the named managed nodes (the launcher's monitor does this).
 
-    An answer can be lost: rmw_fastrtps drops a service's response when the server has not
-    matched the client's response reader within 100 ms of the request ("failed to send
-    response (timeout)" in the node's log; seen once in a benchmark, which then waited out the
-    whole timeout). So a request not answered within :data:`ANSWER_WAIT` is followed by a
-    ``get_state``: the transition is done if the node is in its target state, else it is
-    asked again (a repeated transition the node already made is refused, and judged by its
-    state too).
+    Each transition is :func:`request_transition`, which survives a lost answer.
 
     Args:
         node: A node of the caller's (for the service clients).
@@ -150,7 +147,7 @@ def bring_up(node: Any, executor: Any, names: Iterable[str], timeout: float = 20
             change = node.create_client(ChangeState, f'/{name}/change_state')
             get = node.create_client(GetState, f'/{name}/get_state')
             try:
-                failed = _transition(executor, change, get, name, transition, tid, timeout)
+                failed = request_transition(executor, change, get, name, transition, tid, timeout)
             finally:
                 node.destroy_client(change)
                 node.destroy_client(get)
@@ -159,9 +156,30 @@ def bring_up(node: Any, executor: Any, names: Iterable[str], timeout: float = 20
     return None
 
 
-def _transition(executor: Any, change: Any, get: Any, name: str, transition: str, tid: int,
-                timeout: float) -> str | None:
-    """One node's transition for :func:`bring_up`: None when done, else what failed."""
+def request_transition(executor: Any, change: Any, get: Any, name: str, transition: str, tid: int,
+                       timeout: float) -> str | None:
+    """Ask a managed node for one transition and wait until it is made.
+
+    An answer can be lost: rmw_fastrtps drops a service's response when the server has not
+    matched the client's response reader within 100 ms of the request ("failed to send
+    response (timeout)" in the node's log; seen once in a benchmark, which then waited out the
+    whole timeout). So a request not answered within :data:`ANSWER_WAIT` is followed by a
+    ``get_state``: the transition is done if the node is in its target state, else it is
+    asked again (a repeated transition the node already made is refused, and judged by its
+    state too).
+
+    Args:
+        executor: The executor serving the clients' node.
+        change: Client of the node's ``change_state``.
+        get: Client of the node's ``get_state``.
+        name: The node's name (for the message).
+        transition: Its label: configure, activate, deactivate, cleanup or shutdown.
+        tid: Its id (shutdown has one per state it leaves: from ``get_available_transitions``).
+        timeout: Seconds for the services to appear and the transition to be made.
+
+    Returns:
+        None when the node made the transition, else what failed (one line).
+    """
     end = time.monotonic() + timeout
     while not (change.service_is_ready() and get.service_is_ready()):
         if time.monotonic() >= end:
