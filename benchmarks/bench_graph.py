@@ -13,7 +13,9 @@ Each repeat runs, one after the other (never two timing jobs at once):
 5. the driver path: ``arc-servo device`` on a pty and ``arc-servo run --plant driver``;
 6. the transport floor (benchmarks/floor_node.py): the same processes, topics, QoS and
    loop shapes with no math, no checks, no /diagnostics and no bag, realtime and lockstep,
-   separate and composed: what rclpy and Fast DDS cost for this topology on the machine;
+   separate and composed, and the driver path's (a drive with no plant on a pty, a driver
+   with servo_driver's two threads): what rclpy, Fast DDS and the pty cost for this
+   topology on the machine;
 7. with ``--live``: the realtime graph of (2) again with ``--live`` (the Foxglove view,
    hosted by the recorder) and a viewer subscribed to every channel all the time (a
    WebSocket client in a thread of this process, as Foxglove would be; its own CPU is not the
@@ -199,24 +201,33 @@ def _proc_cpu(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / _TICK
 
 
-FLOOR_ROLES = {False: ('recorder', 'trajectory', 'controller', 'plant'), True: ('recorder', 'composed')}
-"""The floor's processes, started in this order (the plant side last: it waits for its readers)."""
+FLOOR_ROLES = {'separate': ('recorder', 'trajectory', 'controller', 'plant'), 'composed': ('recorder', 'composed'),
+               'driver': ('recorder', 'trajectory', 'controller', 'device', 'driver')}
+"""The floor's processes per layout, started in this order (the plant side last: it waits for its readers)."""
 
 
-def floor(mode: str, duration: float, prio: int, composed: bool) -> dict[str, Any]:
+def floor(mode: str, duration: float, prio: int, layout: str, work: Path | None = None) -> dict[str, Any]:
     """The graph's topology with nothing but its messages (floor_node.py): the plant side's figures and CPU.
 
     CPU per process over the same window as :func:`graph`'s (1 s after the loop began, for
     ``duration`` - 2 s), realtime only.
+
+    Args:
+        mode: realtime or lockstep (the driver path: realtime).
+        duration: Seconds (simulated in lockstep).
+        prio: SCHED_FIFO priority (0: normal scheduling).
+        layout: A key of :data:`FLOOR_ROLES`.
+        work: Directory for the driver path's pty link.
     """
     env = _env()
     procs: dict[str, subprocess.Popen[str]] = {}
+    link = [str(work / f'floor_tty_{time.time_ns()}')] if layout == 'driver' and work is not None else []
     try:
-        for role in FLOOR_ROLES[composed]:
+        for role in FLOOR_ROLES[layout]:
             procs[role] = subprocess.Popen([*_chrt(prio), sys.executable, str(HERE / 'floor_node.py'), role, mode,
-                                            str(duration)], env=env, stdout=subprocess.PIPE,
+                                            str(duration), *link], env=env, stdout=subprocess.PIPE,
                                            stderr=subprocess.DEVNULL, text=True)
-        side = procs['composed' if composed else 'plant']
+        side = procs[FLOOR_ROLES[layout][-1]]
         assert side.stdout is not None
         if side.stdout.readline().strip() != 'start':
             raise SystemExit(f'floor {mode}: the plant side did not start: {side.stdout.read()}')
@@ -321,10 +332,11 @@ def main() -> int:
                     'composed': graph('realtime', args.duration, Path(tmp), prio, ['--compose']),
                     'lockstep': graph('lockstep', args.duration, Path(tmp), prio),
                     'lockstep_composed': graph('lockstep', args.duration, Path(tmp), prio, ['--compose'])}
-            fl = {(mode, comp): floor(mode, args.duration, prio, comp)
+            fl = {(mode, comp): floor(mode, args.duration, prio, 'composed' if comp else 'separate')
                   for mode in ('realtime', 'lockstep') for comp in (False, True)}
             if not args.no_driver:
                 runs['driver'] = driver(args.duration, Path(tmp), prio)
+                fl['driver'] = floor('realtime', args.duration, prio, 'driver', Path(tmp))
             if args.live:
                 runs['live'] = live_graph(args.duration, Path(tmp), prio)
             g, ls = runs['realtime'], runs['lockstep']
@@ -356,7 +368,11 @@ def main() -> int:
                 dl = runs['driver']['loop']
                 row.update(driver_on_time=dl['on_time_fraction'],
                            driver_cpu=runs['driver']['cpu'].get('total', math.nan),
-                           driver_state_rate=dl['rates']['/servo/state'])
+                           driver_state_rate=dl['rates']['/servo/state'],
+                           floor_driver_on_time=fl['driver']['on_time_fraction'],
+                           floor_driver_state_rate=fl['driver']['state_rate'],
+                           floor_driver_cpu=fl['driver']['cpu'].get('total', math.nan))
+                row['driver_on_time_over_floor'] = row['driver_on_time'] / row['floor_driver_on_time']
             if 'live' in runs:
                 lc = runs['live']['cpu']
                 row.update(live_on_time=runs['live']['loop']['on_time_fraction'],
@@ -380,6 +396,8 @@ def main() -> int:
                     cpus.setdefault(name, []).append(runs[name]['cpu'])
             cpus.setdefault('floor', []).append(fl['realtime', False]['cpu'])
             cpus.setdefault('floor composed', []).append(fl['realtime', True]['cpu'])
+            if 'driver' in fl:
+                cpus.setdefault('floor driver', []).append(fl['driver']['cpu'])
             print(f'repeat {r + 1}: ' + ', '.join(f'{k}={v:.4g}' for k, v in row.items()), flush=True)
     med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
     print(f'\n{os.uname().nodename}, {os.cpu_count()} cores, {time.strftime("%Y-%m-%d")}: medians over', len(rows),
@@ -395,7 +413,9 @@ def main() -> int:
           f'latency {med["latency_ratio"]:.3f} (target <= 1.3)')
     if 'driver_on_time' in med:
         print(f'  driver path    : on time {med["driver_on_time"]:.4f} (target >= 0.95), '
-              f'state rate {med["driver_state_rate"]:.1f} Hz')
+              f'state rate {med["driver_state_rate"]:.1f} Hz, {med["driver_cpu"]:.3f} cores; its floor: on time '
+              f'{med["floor_driver_on_time"]:.4f}, state rate {med["floor_driver_state_rate"]:.1f} Hz, '
+              f'{med["floor_driver_cpu"]:.3f} cores; driver / floor on time {med["driver_on_time_over_floor"]:.3f}')
     print(f'  composed graph : on time {med["composed_on_time"]:.4f} (ratio {med["composed_on_time_ratio"]:.3f}), '
           f'latency median {med["composed_latency_ms"]:.3f} ms, state rate {med["composed_state_rate"]:.1f} Hz')
     print(f'  transport floor: on time {med["floor_on_time"]:.4f} (ratio {med["floor_on_time_ratio"]:.3f}), '
@@ -419,7 +439,7 @@ def main() -> int:
         keys = list(dict.fromkeys(k for c in per for k in c))
         mc = {k: statistics.median(c.get(k, 0.0) for c in per) for k in keys}
         target = ' (target <= 0.6)' if name in ('realtime', 'composed') else ''
-        print(f'    {name:9s}: {_cpu_line(mc)}{target}')
+        print(f'    {name:12s}: {_cpu_line(mc)}{target}')
     return 0
 
 

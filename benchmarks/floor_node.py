@@ -8,24 +8,34 @@ bag. ``benchmarks/bench_graph.py`` runs it in each repeat beside the graph: what
 what rclpy and Fast DDS shared memory cost on the machine for this topology, the floor under
 the graph's CPU, on-time fraction and lockstep speed.
 
-Run by the benchmark (``python benchmarks/floor_node.py ROLE MODE DURATION``):
+Run by the benchmark (``python benchmarks/floor_node.py ROLE MODE DURATION [LINK]``):
 
 - ROLE ``plant`` | ``controller`` | ``trajectory`` | ``recorder``, or ``composed`` (plant,
-  controller and trajectory as three nodes of one process and one loop, as ``--compose``);
+  controller and trajectory as three nodes of one process and one loop, as ``--compose``),
+  or for the driver path (realtime only) ``device`` and ``driver`` with the pty's LINK path:
+  the virtual drive's link traffic without its plant (a STATE frame every period from a
+  deadline loop, the COMMAND frames read and decoded) and servo_driver's shape (a reader
+  thread that parses STATE frames and publishes state and timing, the ROS thread waiting on
+  commands and writing COMMAND frames);
 - MODE ``realtime`` | ``lockstep``.
 
-The plant side prints ``start`` when its loop begins and one JSON line at the end
-(realtime: cycles, state rate, on-time fraction, latency median; lockstep: steps per
-second); the other roles run until SIGTERM.
+The plant side (``plant``, ``composed``, ``driver``) prints ``start`` when its loop begins and
+one JSON line at the end (realtime: cycles, state rate, on-time fraction, latency median;
+lockstep: steps per second); the other roles run until SIGTERM.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import select
 import signal
 import struct
 import sys
+import termios
+import threading
 import time
+import tty
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +57,17 @@ from arc_servo.contract import (
     TOPIC_STATE,
     TOPIC_TRUTH,
     contract,
+)
+from arc_servo.hardware.protocol import (
+    TYPE_COMMAND,
+    TYPE_STATE,
+    FrameParser,
+    ProtocolSpec,
+    decode_command,
+    decode_state,
+    encode_command,
+    encode_state,
+    next_seq,
 )
 from arc_servo.scenario import load_scenario
 from arc_servo_ros.common import (
@@ -189,6 +210,133 @@ class Trajectory:
             self.j += 1
 
 
+N = SPEC.spec.order
+PROTOCOL = ProtocolSpec.default(N)
+
+
+class Drive:
+    """The virtual drive's link without its plant: a STATE frame each period, the COMMAND frames decoded.
+
+    Args:
+        link: Where to put the symlink to the pty (as ``arc-servo device --link``).
+    """
+
+    def __init__(self, link: Path) -> None:
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave, termios.TCSANOW)
+        os.set_blocking(self.master, False)
+        os.symlink(os.ttyname(self.slave), link)
+        self.parser = FrameParser()
+        self.seq = 0
+        self.x = (0.0,) * N
+
+    def cycle(self, t: float) -> None:
+        """Read what came, decode the COMMANDs; send the STATE of device time t."""
+        try:
+            data = os.read(self.master, 4096)
+        except BlockingIOError:
+            data = b''
+        for frame in self.parser.feed(data):
+            if frame.type == TYPE_COMMAND:
+                decode_command(PROTOCOL, frame)
+        try:
+            os.write(self.master, encode_state(PROTOCOL, self.seq, int(round(t * 1e6)), 0, self.x, 0.0))
+        except BlockingIOError:           # no reader yet: drop the stale output, as the device does
+            termios.tcflush(self.slave, termios.TCIFLUSH)
+        self.seq = next_seq(self.seq)
+
+
+class Driver:
+    """servo_driver's messages: STATE frames in (reader thread) to state and timing; commands to COMMAND frames.
+
+    Args:
+        node: The node.
+        link: The pty's link (waited for up to 20 s).
+    """
+
+    def __init__(self, node: Node, link: Path) -> None:
+        deadline = time.monotonic() + 20
+        while not link.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        self.fd = os.open(link, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        tty.setraw(self.fd, termios.TCSANOW)
+        self.state = _writer(node, TOPIC_STATE)
+        self.timing = _writer(node, TOPIC_PLANT_TIMING)
+        self.progress = node.create_publisher(Float64, TOPIC_PROGRESS, QOS_CONTROL)
+        self.commands = _sub(node, TOPIC_COMMAND, QOS_LATEST)
+        self.waiter = Waiter(node, [self.commands])
+        self.parser = FrameParser()
+        self.seq = 0
+        self.k = 0
+        self.on_time = 0
+        self.last_state_t = -1.0
+        self.answered_t = -2.0
+        self.sent_ns = 0
+        self.latency: list[float] = []
+        self.running = False
+        self.t0_us: int | None = None
+
+    def read(self) -> None:
+        """Thread: parse STATE frames; publish the state, and the timing with the on-time flag."""
+        while self.running:
+            if not select.select([self.fd], [], [], 0.1)[0]:
+                continue
+            try:
+                data = os.read(self.fd, 4096)
+            except BlockingIOError:
+                continue
+            for frame in self.parser.feed(data):
+                if frame.type != TYPE_STATE:
+                    continue
+                st = decode_state(PROTOCOL, frame)
+                if self.t0_us is None:
+                    self.t0_us = st.t_us
+                t = (st.t_us - self.t0_us) * 1e-6
+                # on time: the command answering the previous state was sent before this state came
+                on_time = self.answered_t == self.last_state_t
+                self.on_time += self.k > 0 and on_time
+                self.sent_ns = time.time_ns()
+                self.last_state_t = t
+                self.state.publish((t, *st.x))
+                self.timing.publish((t, *[float(on_time)] * (len(LAYOUTS[TOPIC_PLANT_TIMING]) - 1)))
+                if self.k % 100 == 0:
+                    self.progress.publish(Float64(data=t))
+                self.k += 1
+
+    def serve(self) -> None:
+        """Wait for commands (at most a period); forward the newest as a COMMAND frame."""
+        self.waiter.wait(PERIOD)
+        newest = None
+        while (got := _take(self.commands)) is not None:
+            newest = got
+        if newest is None or self.t0_us is None:
+            return
+        t_state = _t_state(newest[0])
+        os.write(self.fd, encode_command(PROTOCOL, self.seq, self.t0_us + int(round(t_state * 1e6)), 0.0))
+        self.seq = next_seq(self.seq)
+        if t_state > self.answered_t:
+            self.answered_t = t_state
+            self.latency.append((newest[1] - self.sent_ns) * 1e-9)
+
+
+def run_driver(driver: Driver, duration: float, stop: list[int]) -> dict[str, float]:
+    """The driver's two threads for ``duration`` s; its figures (as the plant side's)."""
+    termios.tcflush(driver.fd, termios.TCIFLUSH)       # the frames sent while the graph was discovered
+    driver.running = True
+    reader = threading.Thread(target=driver.read, daemon=True)
+    reader.start()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < duration and not stop:
+        driver.serve()
+    driver.running = False
+    wall = time.monotonic() - t0
+    reader.join(1.0)
+    lat = sorted(driver.latency)
+    return {'cycles': driver.k, 'wall': wall, 'state_rate': driver.k / wall,
+            'on_time_fraction': driver.on_time / max(driver.k - 1, 1),
+            'latency_median': lat[len(lat) // 2] if lat else float('nan')}
+
+
 def _wait_for_graph(plant: Plant) -> bool:
     """Until the state has its two readers (controller, recorder) and the truth its one (30 s)."""
     deadline = time.monotonic() + 30
@@ -252,8 +400,28 @@ def main() -> int:
     rclpy.init(signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+    if role == 'device':                  # no ROS: the drive's deadline loop
+        drive = Drive(Path(sys.argv[4]))
+        deadlines = Deadlines(PERIOD)
+        t0 = time.monotonic()
+        while not stop:
+            deadlines.sleep()
+            drive.cycle(time.monotonic() - t0)
+        return 0
     roles = ('plant', 'controller', 'trajectory') if role == 'composed' else (role,)
     by = {r: rclpy.create_node(f'floor_{r}') for r in roles}
+    if role == 'driver':
+        driver = Driver(by['driver'], Path(sys.argv[4]))
+        deadline = time.monotonic() + 30
+        while driver.state.publisher.get_subscription_count() < 2:      # controller, recorder
+            if time.monotonic() > deadline:
+                print(json.dumps({'error': 'graph not discovered within 30 s'}), flush=True)
+                return 1
+            time.sleep(0.05)
+        time.sleep(0.5)
+        print('start', flush=True)
+        print(json.dumps(run_driver(driver, duration, stop)), flush=True)
+        return 0
     if role == 'recorder':
         node = by['recorder']
         # the recorder's topics, QoS and poll period, as arc-servo run configures it
