@@ -26,8 +26,8 @@ DURATION = 60.0
 
 
 def _cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
-    if args[0] != 'analyze' and '--spin-time' not in args:
-        args = (*args, '--spin-time', '2')       # the graph is known: less discovery wait per call
+    if args[:2] in (('topic', 'list'), ('node', 'list')) and '--spin-time' not in args:
+        args = (*args, '--spin-time', '2')       # the graph is known: less discovery wait per listing
     return subprocess.run([sys.executable, '-m', 'arc_servo.cli', *args], capture_output=True, text=True,
                           timeout=timeout, env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST'))
 

@@ -93,8 +93,6 @@ def test_controller_transitions(ros: None) -> None:
 
 
 def _cli(*args: str, timeout: float = 90.0) -> subprocess.CompletedProcess[str]:
-    if '--spin-time' not in args:
-        args = (*args, '--spin-time', '2')       # the graph is known: less discovery wait per call
     return subprocess.run([sys.executable, '-m', 'arc_servo.cli', *args], capture_output=True, text=True,
                           timeout=timeout, env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST'))
 
@@ -117,7 +115,7 @@ def test_deactivate_and_reactivate_a_running_controller(tmp_path: Path) -> None:
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
-            got = _cli('lifecycle', 'arc_controller', 'get', '--domain-id', domain, '--spin-time', '1')
+            got = _cli('lifecycle', 'arc_controller', 'get', '--domain-id', domain)
             if got.stdout.strip() == 'active [3]':
                 break
             time.sleep(0.5)
@@ -227,6 +225,7 @@ class _Session:
         self.clients = clients
         self.executor = _Idle()
         self.node = self
+        self.spin_time, self.wait = 0.0, 1.0
 
     def create_client(self, _srv: object, name: str) -> _Client:
         client = self.clients[name.rsplit('/', 1)[1]]

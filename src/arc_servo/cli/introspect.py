@@ -28,14 +28,22 @@ from . import graph
 from .common import CommandError, Subcommand, domain_id, yaml_numbers
 
 SPIN_TIME = 3.0
-"""Default seconds of discovery before the graph is asked (2-3 s here; there is no ros2 daemon)."""
+"""Default seconds of discovery before a listing (2-3 s here; there is no ros2 daemon)."""
+WAIT = 10.0
+"""Default longest wait, in seconds, for a named node's service or a named topic's publisher."""
 
 
-def _common(p: argparse.ArgumentParser) -> None:
+def _common(p: argparse.ArgumentParser, named: bool = True) -> None:
+    """The options every subcommand has; ``named``: it names a node or a topic (not a listing)."""
     p.add_argument('--domain-id', type=domain_id, default=None, metavar='N',
                    help='ROS_DOMAIN_ID of the graph (default: the environment\'s)')
-    p.add_argument('--spin-time', type=float, default=SPIN_TIME, metavar='S',
-                   help=f'seconds of discovery before asking the graph (default {SPIN_TIME:g})')
+    if named:
+        p.add_argument('--spin-time', type=float, default=WAIT, metavar='S',
+                       help=f'longest wait for the node or topic to be discovered (default {WAIT:g})')
+    else:
+        p.add_argument('--spin-time', type=float, default=SPIN_TIME, metavar='S',
+                       help=f'seconds of discovery before the graph is listed (default {SPIN_TIME:g})')
+    p.set_defaults(named=named)
     p.add_argument('-a', '--include-hidden', action='store_true', help='also hidden topics and nodes (_name)')
 
 
@@ -43,8 +51,10 @@ def _common(p: argparse.ArgumentParser) -> None:
 def _session(args: argparse.Namespace) -> Iterator[tuple[Any, Any]]:
     """The ROS module and the open Session (its node: ``session.node``) for the options.
 
-    The domain is set first. An IntrospectionError (no such topic, node, parameter or
-    transition; no answer) ends the command with its message.
+    The domain is set first. A listing spins ``--spin-time`` first; a command naming a node
+    or topic waits at most ``--spin-time`` for it instead (discovery took 1-3 s here, and
+    no fixed wait is needed once it is found). An IntrospectionError (no such topic, node,
+    parameter or transition; no answer) ends the command with its message.
 
     Raises:
         CommandError: A negative ``--spin-time`` (exit code 2); an IntrospectionError (exit code 1).
@@ -54,7 +64,7 @@ def _session(args: argparse.Namespace) -> Iterator[tuple[Any, Any]]:
     if not args.spin_time >= 0:
         raise CommandError(2, f'--spin-time must be >= 0, got {args.spin_time}')
     ros = graph.ros_module('arc_servo_ros.introspect')
-    session = ros.Session(args.spin_time)
+    session = ros.Session(0.0, args.spin_time) if args.named else ros.Session(args.spin_time, WAIT)
     try:
         with session:
             yield ros, session
@@ -78,7 +88,8 @@ def _add_topic(p: argparse.ArgumentParser) -> None:
     hz.add_argument('topic', metavar='TOPIC')
     hz.add_argument('--window', type=int, default=10000, metavar='N', help='arrivals the statistics use')
     hz.add_argument('--duration', type=float, default=0.0, metavar='S', help='exit after S seconds (default: Ctrl-C)')
-    for q in (ls, echo, hz):
+    _common(ls, named=False)
+    for q in (echo, hz):
         _common(q)
 
 
@@ -100,7 +111,7 @@ def run_topic(args: argparse.Namespace) -> int:
 
 def _add_node(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest='action', metavar='ACTION', required=True)
-    _common(sub.add_parser('list', help='nodes of the graph'))
+    _common(sub.add_parser('list', help='nodes of the graph'), named=False)
 
 
 def run_node_cmd(args: argparse.Namespace) -> int:

@@ -3,9 +3,11 @@
 ``arc-servo topic list | echo TOPIC | hz TOPIC``, ``arc-servo node list`` and ``arc-servo
 param get | set | dump`` (:mod:`arc_servo.cli.introspect`) call these. Each opens one
 short-lived, hidden node (``_arc_servo_cli_<pid>``, hidden as ros2cli's own) on the
-caller's ROS_DOMAIN_ID with loopback-only discovery, waits ``spin_time`` seconds for
-discovery (there is no ros2 daemon here, and discovery takes 2–3 s on this machine), and
-prints what ros2cli prints where that makes sense.
+caller's ROS_DOMAIN_ID with loopback-only discovery and prints what ros2cli prints where
+that makes sense. There is no ros2 daemon here, and discovery takes up to 2–3 s on this
+machine: a listing (``topic list``, ``node list``) spins ``spin_time`` seconds first; a
+command that names a node or a topic starts at once and waits for that node's service or
+that topic's publisher (at most ``wait`` seconds), as ros2cli's own commands do.
 """
 
 from __future__ import annotations
@@ -46,14 +48,16 @@ class IntrospectionError(Exception):
 
 
 class Session:
-    """A hidden node on the current domain, with discovery given ``spin_time`` seconds.
+    """A hidden node on the current domain.
 
     Args:
-        spin_time: Seconds to spin before the graph is asked (discovery).
+        spin_time: Seconds to spin before the graph is asked (discovery, for a listing).
+        wait: Longest wait for a named node's service or topic's publisher.
     """
 
-    def __init__(self, spin_time: float) -> None:
+    def __init__(self, spin_time: float, wait: float) -> None:
         self.spin_time = spin_time
+        self.wait = wait
 
     def __enter__(self) -> Node:
         ros_env_defaults(os.environ)
@@ -98,13 +102,13 @@ def node_list(node: Node, *, hidden: bool = False) -> list[str]:
     return sorted(n for n in names if n != own and _visible(n, hidden))
 
 
-def _message_class(s: Session, topic: str, wait: float = 10.0) -> Any:
-    """The message class of ``topic``, waiting up to ``wait`` s for a publisher (as ros2 topic echo does)."""
-    end = time.monotonic() + wait
+def _message_class(s: Session, topic: str) -> Any:
+    """The message class of ``topic``, waiting up to ``s.wait`` for a publisher (as ros2 topic echo does)."""
+    end = time.monotonic() + s.wait
     while not (types := dict(s.node.get_topic_names_and_types()).get(topic)):
         if time.monotonic() >= end:
             raise IntrospectionError(f'topic {topic!r} does not appear to be published (no publisher '
-                                     f'within {s.spin_time + wait:g} s)')
+                                     f'within {s.spin_time + s.wait:g} s)')
         s.spin(0.1)
     pkg, _, name = types[0].rpartition('/')
     return getattr(importlib.import_module(pkg.replace('/', '.')), name)
@@ -226,14 +230,15 @@ def topic_hz(s: Session, topic: str, *, window: int = 10000, duration: float = 0
     return rate
 
 
-def _client(s: Session, node_name: str, srv: Any, suffix: str, timeout: float) -> Any:
-    """A client of the node's service, once the service is there."""
+def _client(s: Session, node_name: str, srv: Any, suffix: str) -> Any:
+    """A client of the node's service, once the service is there (at most ``s.wait``)."""
     name = node_name if node_name.startswith('/') else '/' + node_name
     client = s.node.create_client(srv, f'{name}/{suffix}')
-    end = time.monotonic() + timeout
+    end = time.monotonic() + s.wait
     while not client.service_is_ready():      # spinning, so the client's own endpoints match meanwhile
         if time.monotonic() >= end:
-            raise IntrospectionError(f'node {name!r} not found (no {name}/{suffix} service within {timeout:g} s)')
+            raise IntrospectionError(f'node {name!r} not found (no {name}/{suffix} service within '
+                                     f'{s.spin_time + s.wait:g} s)')
         s.spin(0.05)
     return client
 
@@ -244,7 +249,7 @@ def _call(s: Session, node_name: str, srv: Any, suffix: str, request: Any, timeo
     A request not answered within ``managed.ANSWER_WAIT`` is sent again: rmw_fastrtps drops a
     response the server could not match to the client within 100 ms (``managed.request_transition``).
     """
-    client = _client(s, node_name, srv, suffix, timeout)
+    client = _client(s, node_name, srv, suffix)
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         future = client.call_async(request)
@@ -340,8 +345,8 @@ def lifecycle_set(s: Session, node_name: str, transition: str) -> str:
         raise IntrospectionError(f'cannot {transition} {node_name} in state {state}; available: '
                                  f'{", ".join(sorted(ids)) or "none"}')
     timeout = 10.0
-    change = _client(s, node_name, ChangeState, 'change_state', timeout)
-    get = _client(s, node_name, GetState, 'get_state', timeout)
+    change = _client(s, node_name, ChangeState, 'change_state')
+    get = _client(s, node_name, GetState, 'get_state')
     failed = managed.request_transition(s.executor, change, get, node_name.lstrip('/'), transition,
                                         ids[transition], timeout)
     if failed is not None:
