@@ -36,8 +36,8 @@ from rclpy.serialization import deserialize_message
 from . import managed
 from .common import ros_env_defaults
 
-__all__ = ['TRANSITIONS', 'IntrospectionError', 'Session', 'lifecycle_get', 'lifecycle_set', 'node_list',
-           'param_dump', 'param_get', 'param_set', 'topic_echo', 'topic_hz', 'topic_list']
+__all__ = ['ANSWER_TIMEOUT', 'TRANSITIONS', 'IntrospectionError', 'Session', 'lifecycle_get', 'lifecycle_set',
+           'node_list', 'param_dump', 'param_get', 'param_set', 'topic_echo', 'topic_hz', 'topic_list']
 
 TRANSITIONS = ('configure', 'activate', 'deactivate', 'cleanup', 'shutdown')
 """The transitions ``arc-servo lifecycle NODE ...`` requests (their labels in lifecycle_msgs)."""
@@ -243,7 +243,11 @@ def _client(s: Session, node_name: str, srv: Any, suffix: str) -> Any:
     return client
 
 
-def _call(s: Session, node_name: str, srv: Any, suffix: str, request: Any, timeout: float = 10.0) -> Any:
+ANSWER_TIMEOUT = 10.0
+"""Seconds a node has to answer a request (asked again meanwhile, ``managed.ANSWER_WAIT``)."""
+
+
+def _call(s: Session, node_name: str, srv: Any, suffix: str, request: Any, timeout: float = ANSWER_TIMEOUT) -> Any:
     """The answer of a service whose request can be repeated (a query, or setting a value).
 
     A request not answered within ``managed.ANSWER_WAIT`` is sent again: rmw_fastrtps drops a
@@ -344,11 +348,10 @@ def lifecycle_set(s: Session, node_name: str, transition: str) -> str:
         state = lifecycle_get(s, node_name)
         raise IntrospectionError(f'cannot {transition} {node_name} in state {state}; available: '
                                  f'{", ".join(sorted(ids)) or "none"}')
-    timeout = 10.0
     change = _client(s, node_name, ChangeState, 'change_state')
     get = _client(s, node_name, GetState, 'get_state')
     failed = managed.request_transition(s.executor, change, get, node_name.lstrip('/'), transition,
-                                        ids[transition], timeout)
+                                        ids[transition], ANSWER_TIMEOUT)
     if failed is not None:
         raise IntrospectionError(f'{failed}; it is {lifecycle_get(s, node_name)}')
     return 'Transitioning successful'
