@@ -217,8 +217,17 @@ def floor(mode: str, duration: float, prio: int, layout: str, work: Path | None 
         duration: Seconds (simulated in lockstep).
         prio: SCHED_FIFO priority (0: normal scheduling).
         layout: A key of :data:`FLOOR_ROLES`.
-        work: Directory for the driver path's pty link.
+        work: Directory for the driver path's pty link (needed for ``driver``).
+
+    Returns:
+        The plant side's JSON line (cycles, state rate, on-time fraction, latency median;
+        lockstep: steps per second) with ``cpu``: cores per process and ``total``.
+
+    Raises:
+        SystemExit: The plant side did not start or failed (its output is in the message).
     """
+    if layout == 'driver' and work is None:
+        raise ValueError('the driver layout needs a work directory for its pty link')
     env = _env()
     procs: dict[str, subprocess.Popen[str]] = {}
     link = [str(work / f'floor_tty_{time.time_ns()}')] if layout == 'driver' and work is not None else []

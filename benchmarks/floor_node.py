@@ -397,7 +397,6 @@ def main() -> int:
     role, mode, duration = sys.argv[1], sys.argv[2], float(sys.argv[3])
     lockstep = mode == 'lockstep'
     stop: list[int] = []
-    rclpy.init(signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
     if role == 'device':                  # no ROS: the drive's deadline loop
@@ -408,6 +407,7 @@ def main() -> int:
             deadlines.sleep()
             drive.cycle(time.monotonic() - t0)
         return 0
+    rclpy.init(signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     roles = ('plant', 'controller', 'trajectory') if role == 'composed' else (role,)
     by = {r: rclpy.create_node(f'floor_{r}') for r in roles}
     if role == 'driver':

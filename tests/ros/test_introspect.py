@@ -92,8 +92,10 @@ def test_topic_node_param_on_a_running_graph(running) -> None:
     dump = _cli('param', 'dump', 'trajectory', '--domain-id', domain)
     params = yaml.safe_load(dump.stdout)['/trajectory']['ros__parameters']
     assert params['mode'] == 'realtime' and params['duration'] == DURATION
-    missing = _cli('param', 'get', 'no_such_node', 'x', '--domain-id', domain, '--spin-time', '0.5', timeout=90)
-    assert missing.returncode == 1 and 'not found' in missing.stderr and 'Traceback' not in missing.stderr
+    missing = _cli('param', 'get', 'no_such_node', 'x', '--domain-id', domain, '--wait', '0.5', timeout=90)
+    assert missing.returncode == 1 and 'Traceback' not in missing.stderr
+    assert missing.stderr.strip().endswith("node '/no_such_node' not found (no /no_such_node/get_parameters "
+                                           "service within 0.5 s)"), missing.stderr
 
 
 def test_diagnostics_report_the_injected_stalls(running) -> None:

@@ -21,6 +21,7 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from arc_servo.bag import read_bag
+from arc_servo.model.divergence import DivergenceRule
 from arc_servo.scenario import load_scenario
 from arc_servo_ros import introspect, managed
 from arc_servo_ros.arc_controller import ArcControllerNode
@@ -105,11 +106,14 @@ def test_deactivate_and_reactivate_a_running_controller(tmp_path: Path) -> None:
     # While inactive (1 s plus the CLI's start and discovery: 3.7 and 4.1 s in two CI runs) the
     # plant runs open loop on the safe command and drifted past the derived divergence limits
     # (docs/deviations.md row 27): |x2| = 101 > 98 in one run, |e| = 23.8 > 21 in the other, and
-    # each exited 3. The pause is this test's own doing, so every limit is ten times the derived
-    # one here; tracking afterwards is judged below.
+    # each exited 3. The pause is this test's own doing, so the e and x limits are ten times the
+    # derived ones here; tracking afterwards is judged below.
+    rule = DivergenceRule.from_config(load_scenario('paper').to_dict())
+    raised = ['--set', f'run.diverged_e_max={10 * rule.e_max!r}',
+              '--set', f'run.diverged_x_max={[10 * x for x in rule.x_max]!r}']
     run = subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration', '60',
                             '--domain-id', domain, '--bag', str(bag), '--quiet', '--no-figures',
-                            '--set', 'run.diverged_x_max=[210, 980]', '--set', 'run.diverged_e_max=210'],
+                            *raised],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST'))
     try:
@@ -162,11 +166,12 @@ def test_deactivate_and_reactivate_a_running_controller(tmp_path: Path) -> None:
 
 
 class _Future:
-    def __init__(self, result: object | None) -> None:
+    def __init__(self, result: object | None, delay: float = 0.0) -> None:
         self._result = result
+        self._at = time.monotonic() + delay        # a slow node's answer comes this much later
 
     def done(self) -> bool:
-        return self._result is not None
+        return self._result is not None and time.monotonic() >= self._at
 
     def result(self) -> object | None:
         return self._result
@@ -175,16 +180,18 @@ class _Future:
 class _Client:
     """A service client whose answers are scripted: None is an answer that never comes."""
 
-    def __init__(self, answers: list[object | None]) -> None:
+    def __init__(self, answers: list[object | None], delay: float = 0.0, ready: bool = True) -> None:
         self.answers = answers
         self.asked = 0
+        self.delay = delay
+        self.ready = ready
 
     def service_is_ready(self) -> bool:
-        return True
+        return self.ready
 
     def call_async(self, _request: object) -> _Future:
         self.asked += 1
-        return _Future(self.answers.pop(0) if self.answers else None)
+        return _Future(self.answers.pop(0) if self.answers else None, self.delay)
 
 
 class _Idle:
@@ -264,3 +271,29 @@ def test_cli_transition_survives_a_lost_answer(monkeypatch: pytest.MonkeyPatch) 
                'get_state': _Client([GetState.Response(current_state=State(id=3, label='active'))])}
     with pytest.raises(introspect.IntrospectionError, match='^arc_controller: deactivate refused .*; it is active'):
         introspect.lifecycle_set(_Session(refused), 'arc_controller', 'deactivate')
+
+
+class _Gone(_Client):
+    """get_state of a node whose process ended after a shutdown: there until asked, then gone."""
+
+    def __init__(self) -> None:
+        super().__init__([])
+
+    def service_is_ready(self) -> bool:
+        return self.asked == 0
+
+
+def test_a_slow_answer_counts_and_a_shutdown_ends_the_node(monkeypatch: pytest.MonkeyPatch) -> None:
+    """An answer that comes after the request was sent again still counts (a slow node is not
+    asked for ever); a shutdown whose answer was lost is made once the node's services are gone
+    (its process ends), not while they stay; every transition the CLI offers has a target state."""
+    monkeypatch.setattr(managed, 'ANSWER_WAIT', 0.05)
+    active = GetState.Response(current_state=State(id=State.PRIMARY_STATE_ACTIVE, label='active'))
+    slow = _Client([active], delay=0.12)               # the first request's answer, after 2.4 waits
+    assert introspect.lifecycle_get(_Session({'get_state': slow}), 'arc_controller') == 'active [3]'
+    assert slow.asked >= 3
+    shutdown = Transition.TRANSITION_ACTIVE_SHUTDOWN
+    assert managed.request_transition(_Idle(), _Client([None]), _Gone(), 'plant_sim', 'shutdown', shutdown, 0.3) is None
+    stays = managed.request_transition(_Idle(), _Client([None]), _Client([]), 'plant_sim', 'shutdown', shutdown, 0.3)
+    assert stays == 'plant_sim: shutdown not answered within 0.3 s'
+    assert set(managed._TARGET) == set(introspect.TRANSITIONS)

@@ -34,16 +34,19 @@ WAIT = 10.0
 
 
 def _common(p: argparse.ArgumentParser, named: bool = True) -> None:
-    """The options every subcommand has; ``named``: it names a node or a topic (not a listing)."""
+    """The options every subcommand has; ``named``: it names a node or a topic (not a listing).
+
+    A listing needs the fixed discovery spin (``--spin-time``, 3 s); a command that names a
+    node or topic needs none (default 0) and waits for what it names instead (``--wait``).
+    """
     p.add_argument('--domain-id', type=domain_id, default=None, metavar='N',
                    help='ROS_DOMAIN_ID of the graph (default: the environment\'s)')
+    spin = 0.0 if named else SPIN_TIME
+    p.add_argument('--spin-time', type=float, default=spin, metavar='S',
+                   help=f'seconds of discovery before the graph is asked (default {spin:g})')
     if named:
-        p.add_argument('--spin-time', type=float, default=WAIT, metavar='S',
+        p.add_argument('--wait', type=float, default=WAIT, metavar='S',
                        help=f'longest wait for the node or topic to be discovered (default {WAIT:g})')
-    else:
-        p.add_argument('--spin-time', type=float, default=SPIN_TIME, metavar='S',
-                       help=f'seconds of discovery before the graph is listed (default {SPIN_TIME:g})')
-    p.set_defaults(named=named)
     p.add_argument('-a', '--include-hidden', action='store_true', help='also hidden topics and nodes (_name)')
 
 
@@ -51,20 +54,23 @@ def _common(p: argparse.ArgumentParser, named: bool = True) -> None:
 def _session(args: argparse.Namespace) -> Iterator[tuple[Any, Any]]:
     """The ROS module and the open Session (its node: ``session.node``) for the options.
 
-    The domain is set first. A listing spins ``--spin-time`` first; a command naming a node
-    or topic waits at most ``--spin-time`` for it instead (discovery took 1-3 s here, and
-    no fixed wait is needed once it is found). An IntrospectionError (no such topic, node,
+    The domain is set first. The session spins ``--spin-time``, then a command naming a
+    node or topic waits up to ``--wait`` for it. An IntrospectionError (no such topic, node,
     parameter or transition; no answer) ends the command with its message.
 
     Raises:
-        CommandError: A negative ``--spin-time`` (exit code 2); an IntrospectionError (exit code 1).
+        CommandError: A negative ``--spin-time`` or a ``--wait`` not > 0 (exit code 2); an
+            IntrospectionError (exit code 1).
     """
     if args.domain_id is not None:
         os.environ['ROS_DOMAIN_ID'] = str(args.domain_id)
     if not args.spin_time >= 0:
         raise CommandError(2, f'--spin-time must be >= 0, got {args.spin_time}')
+    wait = getattr(args, 'wait', WAIT)          # (a listing names nothing to wait for)
+    if not wait > 0:
+        raise CommandError(2, f'--wait must be > 0, got {wait}')
     ros = graph.ros_module('arc_servo_ros.introspect')
-    session = ros.Session(0.0, args.spin_time) if args.named else ros.Session(args.spin_time, WAIT)
+    session = ros.Session(args.spin_time, wait)
     try:
         with session:
             yield ros, session

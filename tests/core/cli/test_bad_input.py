@@ -116,3 +116,14 @@ def test_param_null_is_refused_and_an_empty_value_is_the_empty_string(tmp_path: 
     assert _one_line(proc.stderr) == ("arc-servo: error: --param: arc_controller.resume_file: 'null' is no value "
                                       '(for an empty string: arc_controller.resume_file=)')
     assert not (tmp_path / 'bags').exists()                       # nothing started
+
+
+@pytest.mark.parametrize(('args', 'message'), [
+    (['param', 'get', 'plant_sim', 'period', '--wait', '0'], 'arc-servo param: --wait must be > 0, got 0.0'),
+    (['lifecycle', 'plant_sim', 'get', '--wait', 'nan'], 'arc-servo lifecycle: --wait must be > 0, got nan'),
+    (['topic', 'list', '--spin-time', '-1'], 'arc-servo topic: --spin-time must be >= 0, got -1.0'),
+])
+def test_introspection_waits_out_of_range_are_usage_errors(args: list[str], message: str, tmp_path: Path) -> None:
+    """Checked before any ROS is imported: one line, exit 2."""
+    proc = _cli(*args, cwd=tmp_path)
+    assert proc.returncode == 2 and _one_line(proc.stderr) == message

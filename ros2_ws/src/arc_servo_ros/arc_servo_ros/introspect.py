@@ -1,13 +1,13 @@
 """What ``ros2 topic``, ``ros2 node`` and ``ros2 param`` do, for the wheels that have no ros2cli.
 
-``arc-servo topic list | echo TOPIC | hz TOPIC``, ``arc-servo node list`` and ``arc-servo
-param get | set | dump`` (:mod:`arc_servo.cli.introspect`) call these. Each opens one
+``arc-servo topic list | echo TOPIC | hz TOPIC``, ``arc-servo node list``, ``arc-servo
+param get | set | dump`` and ``arc-servo lifecycle`` (:mod:`arc_servo.cli.introspect`) call these. Each opens one
 short-lived, hidden node (``_arc_servo_cli_<pid>``, hidden as ros2cli's own) on the
 caller's ROS_DOMAIN_ID with loopback-only discovery and prints what ros2cli prints where
 that makes sense. There is no ros2 daemon here, and discovery takes up to 2–3 s on this
-machine: a listing (``topic list``, ``node list``) spins ``spin_time`` seconds first; a
-command that names a node or a topic starts at once and waits for that node's service or
-that topic's publisher (at most ``wait`` seconds), as ros2cli's own commands do.
+machine: the session spins ``spin_time`` seconds first (a listing needs it), and a command
+that names a node or a topic then waits for that node's service or that topic's publisher
+(at most ``wait`` seconds), as ros2cli's ``--timeout`` does.
 """
 
 from __future__ import annotations
@@ -231,7 +231,20 @@ def topic_hz(s: Session, topic: str, *, window: int = 10000, duration: float = 0
 
 
 def _client(s: Session, node_name: str, srv: Any, suffix: str) -> Any:
-    """A client of the node's service, once the service is there (at most ``s.wait``)."""
+    """A client of the node's service, once the service is there.
+
+    Args:
+        s: The session (``s.wait``: the longest wait).
+        node_name: The node.
+        srv: The service type.
+        suffix: The service's name under the node (``get_state``).
+
+    Returns:
+        The client.
+
+    Raises:
+        IntrospectionError: The service did not appear within ``s.wait``.
+    """
     name = node_name if node_name.startswith('/') else '/' + node_name
     client = s.node.create_client(srv, f'{name}/{suffix}')
     end = time.monotonic() + s.wait
@@ -252,16 +265,33 @@ def _call(s: Session, node_name: str, srv: Any, suffix: str, request: Any, timeo
 
     A request not answered within ``managed.ANSWER_WAIT`` is sent again: rmw_fastrtps drops a
     response the server could not match to the client within 100 ms (``managed.request_transition``).
+    The first answer to any of the requests counts (a slow node's is not thrown away).
+
+    Args:
+        s: The session.
+        node_name: The node.
+        srv: The service type.
+        suffix: The service's name under the node.
+        request: The request.
+        timeout: Seconds for an answer.
+
+    Returns:
+        The response.
+
+    Raises:
+        IntrospectionError: No such service (``_client``), or no answer within ``timeout``.
     """
     client = _client(s, node_name, srv, suffix)
     end = time.monotonic() + timeout
+    futures: list[Any] = []
     while time.monotonic() < end:
-        future = client.call_async(request)
+        futures.append(client.call_async(request))
         until = min(end, time.monotonic() + managed.ANSWER_WAIT)
-        while not future.done() and time.monotonic() < until:
+        while time.monotonic() < until:
+            for future in futures:
+                if future.done():
+                    return future.result()
             s.executor.spin_once(timeout_sec=0.05)
-        if future.done():
-            return future.result()
     raise IntrospectionError(f'{client.service_name} did not answer within {timeout:g} s')
 
 
@@ -339,8 +369,12 @@ def lifecycle_set(s: Session, node_name: str, transition: str) -> str:
 
     Raises:
         IntrospectionError: No such node; the transition is not available from its current
-            state (the available ones are named); or the node's callback refused it.
+            state (the available ones are named); the node's callback refused it; or it was
+            not made within :data:`ANSWER_TIMEOUT`.
     """
+    # the transition's clients first: they match while the node answers the query
+    change = _client(s, node_name, ChangeState, 'change_state')
+    get = _client(s, node_name, GetState, 'get_state')
     available = _call(s, node_name, GetAvailableTransitions, 'get_available_transitions',
                       GetAvailableTransitions.Request()).available_transitions
     ids = {t.transition.label: t.transition.id for t in available}
@@ -348,10 +382,12 @@ def lifecycle_set(s: Session, node_name: str, transition: str) -> str:
         state = lifecycle_get(s, node_name)
         raise IntrospectionError(f'cannot {transition} {node_name} in state {state}; available: '
                                  f'{", ".join(sorted(ids)) or "none"}')
-    change = _client(s, node_name, ChangeState, 'change_state')
-    get = _client(s, node_name, GetState, 'get_state')
     failed = managed.request_transition(s.executor, change, get, node_name.lstrip('/'), transition,
                                         ids[transition], ANSWER_TIMEOUT)
     if failed is not None:
-        raise IntrospectionError(f'{failed}; it is {lifecycle_get(s, node_name)}')
+        try:
+            state = lifecycle_get(s, node_name)
+        except IntrospectionError:
+            state = 'unknown (no answer)'
+        raise IntrospectionError(f'{failed}; it is {state}')
     return 'Transitioning successful'

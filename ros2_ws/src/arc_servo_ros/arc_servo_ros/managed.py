@@ -164,9 +164,9 @@ def request_transition(executor: Any, change: Any, get: Any, name: str, transiti
     matched the client's response reader within 100 ms of the request ("failed to send
     response (timeout)" in the node's log; seen once in a benchmark, which then waited out the
     whole timeout). So a request not answered within :data:`ANSWER_WAIT` is followed by a
-    ``get_state``: the transition is done if the node is in its target state, else it is
-    asked again (a repeated transition the node already made is refused, and judged by its
-    state too).
+    ``get_state``: the transition is done if the node is in its target state (after a
+    shutdown: if its services are gone, since its process ends), else it is asked again (a
+    repeated transition the node already made is refused, and judged by its state too).
 
     Args:
         executor: The executor serving the clients' node.
@@ -196,6 +196,8 @@ def request_transition(executor: Any, change: Any, get: Any, name: str, transiti
         state = _answer(executor, get.call_async(GetState.Request()), min(end, time.monotonic() + ANSWER_WAIT))
         if state is not None and state.current_state.id == _TARGET[transition]:
             return None                 # done: the answer to an earlier request was lost
+        if state is None and transition == 'shutdown' and not get.service_is_ready():
+            return None                 # its services are gone: the process ended, as a shutdown does
         if answer is not None:          # a repeated request refused, and the node is not there
             return refused
     return f'{name}: {transition} not answered within {timeout:g} s'
