@@ -180,14 +180,13 @@ class _Future:
 class _Client:
     """A service client whose answers are scripted: None is an answer that never comes."""
 
-    def __init__(self, answers: list[object | None], delay: float = 0.0, ready: bool = True) -> None:
+    def __init__(self, answers: list[object | None], delay: float = 0.0) -> None:
         self.answers = answers
         self.asked = 0
         self.delay = delay
-        self.ready = ready
 
     def service_is_ready(self) -> bool:
-        return self.ready
+        return True
 
     def call_async(self, _request: object) -> _Future:
         self.asked += 1

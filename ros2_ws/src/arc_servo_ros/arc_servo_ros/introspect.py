@@ -1,10 +1,10 @@
-"""What ``ros2 topic``, ``ros2 node`` and ``ros2 param`` do, for the wheels that have no ros2cli.
+"""What ``ros2 topic``, ``node``, ``param`` and ``lifecycle`` do, for the wheels that have no ros2cli.
 
 ``arc-servo topic list | echo TOPIC | hz TOPIC``, ``arc-servo node list``, ``arc-servo
-param get | set | dump`` and ``arc-servo lifecycle`` (:mod:`arc_servo.cli.introspect`) call these. Each opens one
-short-lived, hidden node (``_arc_servo_cli_<pid>``, hidden as ros2cli's own) on the
-caller's ROS_DOMAIN_ID with loopback-only discovery and prints what ros2cli prints where
-that makes sense. There is no ros2 daemon here, and discovery takes up to 2–3 s on this
+param get | set | dump`` and ``arc-servo lifecycle`` (:mod:`arc_servo.cli.introspect`)
+call these. Each opens one short-lived, hidden node (``_arc_servo_cli_<pid>``, hidden as
+ros2cli's own) on the caller's ROS_DOMAIN_ID with loopback-only discovery and prints what
+ros2cli prints where that makes sense. There is no ros2 daemon here, and discovery takes up to 2–3 s on this
 machine: the session spins ``spin_time`` seconds first (a listing needs it), and a command
 that names a node or a topic then waits for that node's service or that topic's publisher
 (at most ``wait`` seconds), as ros2cli's ``--timeout`` does.
