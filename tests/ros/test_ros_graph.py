@@ -32,7 +32,7 @@ from arc_servo_ros.common import (
 from arc_servo_ros.params_file import node_parameters
 from arc_servo_ros.plant_sim import PlantSim
 from arc_servo_ros.recorder import Recorder
-from arc_servo_ros.trajectory import TrajectoryNode
+from arc_servo_ros.trajectory import TrajectoryNode, first_burst
 
 pytestmark = pytest.mark.ros
 
@@ -122,6 +122,23 @@ def test_realtime_closed_loop_tracks(ros: None, tmp_path: Path) -> None:
     assert np.max(e) < 5e-2
     assert set(contract.contract(2, 2)) <= set(bag.topics)
     assert read_with_mcap(tmp_path / 'bag')[contract.TOPIC_STATE] == len(st)
+
+
+def test_trajectory_bursts_start_three_quarters_into_a_plant_period(ros: None, tmp_path: Path) -> None:
+    """The bursts lie on j·publish_period + burst_phase·period of run time (the plant steps at
+    k·period): 12.3 ms into the run the next one is at 20.75 ms."""
+    assert first_burst(0.0123, 0.01, 7.5e-4) == 2 * 0.01 + 7.5e-4
+    assert first_burst(7.5e-4, 0.01, 7.5e-4) == 7.5e-4                 # on the grid: now
+    assert first_burst(0.0, 0.01, 0.0) == 0.0
+    params = node_parameters(load_scenario('paper'), 'realtime', 1.0, tmp_path / 'bag', 'test')
+    node = TrajectoryNode(parameter_overrides=_overrides(params['trajectory']))
+    try:
+        node.gate.t0_ns = wall_ns(node) - 12_300_000                     # t = 12.3 ms
+        clock = node.burst_clock()
+        ahead = clock.next - time.monotonic()
+        assert 0.00845 - 5e-4 < ahead <= 0.00845 and clock.period == 0.01     # (phase 0: 0.0077)
+    finally:
+        node.destroy_node()
 
 
 @pytest.mark.parametrize(('node', 'name', 'value', 'needle'), [

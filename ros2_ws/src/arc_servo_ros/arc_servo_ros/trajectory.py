@@ -4,15 +4,18 @@ Samples lie on the grid t_j = j·period. The node publishes each sample ``previe
 seconds ahead of its time, so the controller always holds the sample (or the two around
 it) that belongs to a state's time stamp instead of the one that arrived last; a
 reference one period stale would cost |ẏ_d|·T ≈ 4e-3 of tracking error here. In realtime
-mode it publishes in bursts every ``publish_period``: as a process on absolute deadlines of its
-own loop (no executor timer, docs/node_graph.md "The 1 kHz path"), in a shared executor on a
-timer. In lockstep mode the plant's progress messages (every 100 steps) pace it, with at
-least 0.25 s of preview, which keeps the trajectory off the plant→controller→plant critical
-path of a lockstep step.
+mode it publishes in bursts every ``publish_period``: as a process on absolute deadlines of
+its own loop (no executor timer, docs/node_graph.md "The 1 kHz path"), each starting
+``burst_phase`` of a period after a plant step (off the state -> command path); in a shared
+executor on a timer. In lockstep mode the plant's progress messages (every 100 steps) pace
+it, with at least 0.25 s of preview, which keeps the trajectory off the
+plant→controller→plant critical path of a lockstep step.
 """
 
 from __future__ import annotations
 
+import math
+import time
 from typing import Any, Callable
 
 from rclpy.node import Node
@@ -65,6 +68,14 @@ def trajectory_params() -> list[Param]:
               'reader holds 1000 samples, which must cover preview plus any backlog: at most '
               '0.3 s, and at most 900 periods with one burst', 0.0, 0.3),
         Param('publish_period', 0.01, 'realtime: seconds between bursts of samples (<= preview/2)', 1e-4, 1.0),
+        # 0.75: a burst (ten samples to two readers, ~0.5 ms of CPU on this 2-core VM) that
+        # starts with the plant's state competes with the state -> command exchange (median
+        # 0.3 ms): 56-104 late cycles per 11 s in the 1 ms slot after it against ~30 in the
+        # others. Three quarters into the period the command is mostly in; the slot's excess
+        # fell from 31 to 13 (medians of 10 pairs; docs/benchmarks.md, "The trajectory's
+        # burst phase")
+        Param('burst_phase', 0.75, 'realtime: where in the loop period a burst starts, as a fraction of '
+              'the period after the plant\'s state (the plant steps at t = k*period)', 0.0, 1.0),
         scenario_param('trajectory.type', defaults['type'], ' | '.join(TRAJECTORY_TYPES)),
         *(scenario_param(f'trajectory.{key}', defaults[key], f'{kind}: {_MEANING.get(key, key)}')
           for kind, keys in TRAJECTORY_KEYS.items() for key in keys),
@@ -89,6 +100,7 @@ class TrajectoryNode(Node):
             raise ParameterError(f"parameter 'publish_period': {values['publish_period']} exceeds "
                                  f'preview/2 = {self.preview / 2}; samples would arrive late')
         self.publish_period = values['publish_period']
+        self.burst_phase = values['burst_phase']
         window = (self.preview + self.publish_period) / self.period
         if window > 1000 - 100 and self.mode == 'realtime':
             # the controller's reference reader keeps 1000 samples (QOS_REFERENCE_LIVE); leave
@@ -148,6 +160,12 @@ class TrajectoryNode(Node):
             self.publish(self.j)
             self.j += 1
 
+    def burst_clock(self) -> Deadlines:
+        """Realtime: the bursts' deadlines, from now on, each ``burst_phase`` of a period after a plant step."""
+        now = self.gate.now()
+        first = first_burst(now, self.publish_period, self.burst_phase * self.period)
+        return Deadlines(self.publish_period, time.monotonic() + (first - now))
+
     def spin_polling(self, stop: Callable[[], bool]) -> None:
         """Process mode: realtime bursts on deadlines of its own; lockstep under the executor; until ``stop()``.
 
@@ -160,8 +178,25 @@ class TrajectoryNode(Node):
             spin_until(executor, stop)
             executor.remove_node(self)
             return
-        deadline_loop(self, stop, self.on_tick, lambda: Deadlines(self.publish_period),
+        deadline_loop(self, stop, self.on_tick, self.burst_clock,
                       until=lambda: self.j > self.last)       # every sample out: stay until SIGINT
+
+
+def first_burst(now: float, publish_period: float, offset: float) -> float:
+    """The first burst time at or after ``now`` on the grid ``j * publish_period + offset`` (run time, s).
+
+    With ``publish_period`` a whole number of loop periods every burst then starts ``offset``
+    after a plant step (the plant steps at t = k·period from the start stamp).
+
+    Args:
+        now: Run time (s since t = 0).
+        publish_period: Seconds between bursts.
+        offset: Seconds after a plant step.
+
+    Returns:
+        The run time of the first burst.
+    """
+    return math.ceil((now - offset) / publish_period - 1e-9) * publish_period + offset
 
 
 def main(args: list[str] | None = None) -> int:
