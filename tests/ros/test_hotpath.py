@@ -6,6 +6,7 @@
 - FileWriter: the checkpoint written by a thread, the newest text last, errors kept.
 - RawReader: the fast path (our own canonical bytes) and the long way (another writer's
   bytes, rclpy's deserializer and the Validator) give the same values and the same verdicts.
+- RawWriter and RawReader without rclpy's handle guard: delivered, and a clean error once destroyed.
 - The recorder's per-message loss count (sequence gaps per publisher).
 - wall_ns: the system clock read directly, /clock's time under use_sim_time.
 - The separate-process graph (deadline loop, wait-set controller, raw messages) and the
@@ -28,6 +29,7 @@ import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.parameter import Parameter
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
@@ -207,6 +209,25 @@ def test_raw_reader_fast_path_equals_the_long_way(node: rclpy.node.Node) -> None
     assert RawReader(sub, v).decode(serialize_message(_message([1.0, 2.0], 't,x1', 2))) is None
     assert v.invalid == 2                                   # wrong layout: counted too
 
+
+
+def test_raw_writer_and_reader_deliver_and_fail_cleanly_once_destroyed(node: rclpy.node.Node) -> None:
+    """They skip rclpy's ``with handle:`` guard: a message still goes through, and a destroyed
+    publisher or subscription raises rclpy's error instead of touching freed memory."""
+    fields = state_fields(2)
+    pub = node.create_publisher(Float64MultiArray, '/hp_raw', 10)
+    sub = node.create_subscription(Float64MultiArray, '/hp_raw', lambda _: None, 10, raw=True)
+    writer, reader = RawWriter(pub, fields), RawReader(sub, Validator(node, '/hp_raw', fields))
+    writer.publish((0.5, -1.0, 2.0))
+    got = reader.take()
+    assert got is not None and list(reader.decode(got[0])) == [0.5, -1.0, 2.0] and got[1] > 0
+    assert reader.take() is None
+    node.destroy_publisher(pub)
+    node.destroy_subscription(sub)
+    with pytest.raises(_rclpy.RCLError, match='publisher pointer is invalid'):
+        writer.publish((1.0, 0.0, 0.0))
+    with pytest.raises(_rclpy.RCLError, match='subscription pointer is invalid'):
+        reader.take()
 
 def _run(bag: Path, *extra: str) -> subprocess.CompletedProcess[str]:
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')

@@ -19,6 +19,16 @@ controller_manager:
 - :class:`ExecutorGate`: the 20 Hz executor pass only when it has something to do.
 - :class:`FileWriter`: a file the loop keeps up to date (a checkpoint), written by a thread.
 
+:class:`RawReader`, :class:`RawWriter` and :func:`raw_publish` call the rclpy handle's method
+directly, not through ``Publisher.publish`` and ``with handle:``: the context manager's enter
+and exit alone cost 0.8-0.9 µs per call here, more than an empty take (0.5 µs); a publish went
+from 4.5-5.1 to 3.1-3.4 µs, and the composed lockstep loop without a recorder from 95 to 61 µs
+of CPU per step (medians of 8 pairs; 2026-12-16). The guard keeps a destroy from another thread
+out of a call; the installed rclpy's ``publish_raw`` and ``take_message`` hold the GIL
+throughout (seen in gdb: no release around rcl's publish or take), so no destroy can come in
+between, and a call on a destroyed handle raises ``RCLError`` ("publisher pointer is invalid")
+instead of ``InvalidHandle``: never a dangling pointer.
+
 No allocation-heavy work and no I/O happen in the loop's thread (``FileWriter`` writes from its
 own); the callers keep the logging throttled (``common.LogThrottle``).
 """
@@ -44,7 +54,7 @@ from arc_servo.contract import PLANT_TIMING_FIELDS, TOPIC_COMMAND, TOPIC_PLANT_T
 from .common import QOS_CONTROL, QOS_LATCHED, QOS_LATEST, QOS_PUBLISH, TOPIC_DONE, TOPIC_PROGRESS
 
 __all__ = ['SERVICE_PERIOD', 'Deadlines', 'ExecutorGate', 'FileWriter', 'RawReader', 'RawWriter', 'Waiter',
-           'deadline_loop', 'plant_side_topics', 'serve_loop', 'take_message']
+           'deadline_loop', 'plant_side_topics', 'raw_publish', 'serve_loop', 'take_message']
 
 SERVICE_PERIOD = 0.05
 """Seconds between the executor passes of a node in its own loop (start stamp, parameter and
@@ -85,6 +95,18 @@ class Deadlines:
         self.next += self.period
 
 
+def raw_publish(publisher: Any) -> Callable[[bytes], None]:
+    """The publisher's own ``publish_raw``: serialized bytes out without rclpy's wrapper (module docstring).
+
+    Args:
+        publisher: An rclpy publisher.
+
+    Returns:
+        A function publishing one serialized message of the publisher's type.
+    """
+    return publisher.handle.publish_raw
+
+
 class RawWriter:
     """Publishes one contract layout as pre-serialized CDR.
 
@@ -99,6 +121,7 @@ class RawWriter:
     def __init__(self, publisher: Any, labels: Sequence[str]) -> None:
         codec = get_codec(labels)
         self.publisher = publisher
+        self._publish = raw_publish(publisher)
         self._prefix = codec.prefix
         self._pack = codec.packer.pack
         self.last: Sequence[float] = ()
@@ -112,7 +135,7 @@ class RawWriter:
         Raises:
             struct.error: Wrong number of values (a programming error, not input).
         """
-        self.publisher.publish(self._prefix + self._pack(*values))
+        self._publish(self._prefix + self._pack(*values))
         self.last = values          # what went out last, for diagnostics and tests
 
 
@@ -131,7 +154,7 @@ class RawReader:
         codec = get_codec(validator.fields)
         self.subscription = subscription
         self.validator = validator
-        self._handle = subscription.handle
+        self._take = subscription.handle.take_message      # without ``with handle:`` (module docstring)
         self._type = subscription.msg_type
         self._prefix = codec.prefix
         self._offset = len(codec.prefix)
@@ -144,8 +167,7 @@ class RawReader:
         The receive time is the system clock's (the time base of realtime runs): a loop that
         takes a message at its next cycle still knows when it arrived.
         """
-        with self._handle:
-            got = self._handle.take_message(self._type, True)
+        got = self._take(self._type, True)
         return None if got is None else (got[0], got[1]['received_timestamp'])
 
     def decode(self, raw: bytes) -> Sequence[float] | None:
@@ -173,8 +195,7 @@ def take_message(subscription: Any) -> Any:
     Returns:
         The message, or None when nothing is queued.
     """
-    with subscription.handle:
-        got = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+    got = subscription.handle.take_message(subscription.msg_type, subscription.raw)
     return None if got is None else got[0]
 
 

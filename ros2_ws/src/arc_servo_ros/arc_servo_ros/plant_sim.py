@@ -59,7 +59,7 @@ from arc_servo.scenario import PLANT_KEYS, parse_plant_spec, parse_plant_truth
 from . import common
 from .common import Param, ParameterError, StartGate, Validator, declare, log_watchdog, nest, run_node
 from .diagnostics import DiagnosticsPublisher, LoopWindow, diagnostics_params
-from .hotpath import Deadlines, RawWriter, deadline_loop, plant_side_topics, serve_loop, take_message
+from .hotpath import Deadlines, RawWriter, deadline_loop, plant_side_topics, raw_publish, serve_loop, take_message
 from .managed import ManagedLoopNode, lifecycle_params
 from .params import common_params, scenario_error, section_params
 from .ros2_control_io import (
@@ -156,6 +156,7 @@ class PlantSim(ManagedLoopNode):
                 self, self.cmd_valid, self.on_command_raw, lockstep=self.mode == 'lockstep')
         self.pub_clock = (self.create_publisher(Clock, TOPIC_CLOCK, common.QOS_PUBLISH)
                           if self.mode == 'lockstep' else None)
+        self.publish_clock = raw_publish(self.pub_clock) if self.pub_clock is not None else None   # once per step
         self.recorder_progress = (
             self.create_subscription(Float64, common.TOPIC_RECORDER_PROGRESS, self.on_recorder, common.QOS_CONTROL)
             if self.mode == 'lockstep' and self.recorder_lag > 0 else None)
@@ -227,8 +228,8 @@ class PlantSim(ManagedLoopNode):
         """Publish x(t) (and then /clock in lockstep: the state is on the critical path)."""
         self.out_state.publish((t, *self.sensor(self.plant.x)))   # what the sensor reports
         self.last_state_t = t
-        if self.pub_clock is not None:
-            self.pub_clock.publish(encode_clock(int(round(t * 1e9))))
+        if self.publish_clock is not None:
+            self.publish_clock(encode_clock(int(round(t * 1e9))))
         if self.k % 100 == 0:
             self.pub_progress.publish(Float64(data=t))
 
