@@ -27,7 +27,8 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake
 from websockets.typing import Subprotocol
 
 from arc_servo.bag import read_bag
-from arc_servo.contract import MSGTYPE, PLANT_TIMING_FIELDS, contract
+from arc_servo.contract import MSGTYPE, PLANT_TIMING_FIELDS, contract, desired_fields
+from arc_servo.model.trajectory import SumOfSines
 from arc_servo.shm import clean_shm
 from arc_servo_ros.live import LAYOUT_FILE, LiveFeed, channel_fields, layout_text, parse_address
 from arc_servo_ros.params import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_RATE
@@ -274,6 +275,24 @@ def test_layout_file_is_current_and_names_real_fields() -> None:
         return [node] if isinstance(node, str) else leaves(node['first']) + leaves(node['second'])
     assert sorted(leaves(layout['layout'])) == sorted(layout['configById'])
 
+
+
+def test_feed_keeps_the_reference_before_anyone_watches() -> None:
+    """A viewer who subscribes mid-run gets states whose reference came before it did: the
+    exact y_d, not an extrapolation from the first sample taken once it watched."""
+    feed = LiveFeed('127.0.0.1', 0, 50.0, 0.001, ESTIMATES)
+    try:
+        assert feed.wanted() == {'/servo/desired'}            # nobody watches: the reference only
+        traj = SumOfSines((0.5, 0.5), (1.0, 2.7), (0.0, 0.0))
+        feed.feed({'/servo/desired': [(dict(zip(desired_fields(2), (t, *traj.derivatives(t, 2)),
+                                                strict=True)), 0) for t in (i * 0.001 for i in range(300))]})
+        _, _, msg = feed._tracking({'t': 0.0, 'x1': 0.25}, 0)
+        assert msg['y_d'] == 0.0 and msg['e'] == 0.25       # the sample at t = 0 itself
+        _, _, msg = feed._tracking({'t': 0.0505, 'x1': 0.0}, 0)
+        y0, y1 = traj.derivatives(0.050, 2)[0], traj.derivatives(0.051, 2)[0]
+        assert msg['y_d'] == pytest.approx(0.5 * (y0 + y1), rel=1e-12)    # between two samples
+    finally:
+        feed.close()
 
 def test_feed_picks_one_sample_per_output_period_of_receive_time() -> None:
     """The recorder feeds the view what each 50 ms poll took: 50 Hz of it, by receive time."""

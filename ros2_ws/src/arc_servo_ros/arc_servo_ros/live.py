@@ -6,7 +6,8 @@ sample per ``1/rate`` (the newest of a poll at that rate, or :meth:`LiveFeed.pic
 by receive time), at ``rate`` 0 every sample.
 Fields are read by name from each message's layout label, so a layout with more fields
 (``eps_eff`` after ``envelope``) or fewer works; a field a message lacks is left out of its
-channel (or null). Nothing is decoded or encoded for a channel nobody has subscribed to.
+channel (or null). Nothing is encoded for a channel nobody has subscribed to, and nothing
+decoded but the reference (:meth:`LiveFeed.wanted`).
 
 Who feeds it:
 
@@ -306,8 +307,17 @@ class LiveFeed:
                 f'{"every sample" if self.every else f"{self.rate:g} Hz"} on {", ".join(self.channels)}')
 
     def wanted(self) -> set[str]:
-        """The loop topics some subscribed channel needs now (nobody watches: nothing to decode)."""
-        return {src for topic, ch in self.channels.items() if ch.has_sinks() for src in CHANNEL_SOURCES[topic]}
+        """The loop topics to decode now: the reference always, the others while a channel needs them.
+
+        The reference is kept whether anyone watches or not: a viewer who subscribes later
+        gets states whose reference samples came before it did (in lockstep the trajectory
+        runs 0.25 s or more ahead), and their y_d was then extrapolated backwards from the
+        oldest sample the view had, 10⁻³ off (a CI run, 2026-12-16). Decoding and keeping a
+        sample costs 2.5 µs here, 0.0025 core at 1 kHz. Nobody watching, the other topics are
+        not decoded at all.
+        """
+        return {contract.TOPIC_DESIRED} | {src for topic, ch in self.channels.items() if ch.has_sinks()
+                                           for src in CHANNEL_SOURCES[topic]}
 
     def newest_only(self, topic: str) -> bool:
         """Whether a poll at the output rate needs only the newest sample of ``topic``."""
