@@ -210,7 +210,6 @@ def test_raw_reader_fast_path_equals_the_long_way(node: rclpy.node.Node) -> None
     assert v.invalid == 2                                   # wrong layout: counted too
 
 
-
 def test_raw_writer_and_reader_deliver_and_fail_cleanly_once_destroyed(node: rclpy.node.Node) -> None:
     """They skip rclpy's ``with handle:`` guard: a message still goes through, and a destroyed
     publisher or subscription raises rclpy's error instead of touching freed memory."""
@@ -228,6 +227,7 @@ def test_raw_writer_and_reader_deliver_and_fail_cleanly_once_destroyed(node: rcl
         writer.publish((1.0, 0.0, 0.0))
     with pytest.raises(_rclpy.RCLError, match='subscription pointer is invalid'):
         reader.take()
+
 
 def _run(bag: Path, *extra: str) -> subprocess.CompletedProcess[str]:
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')

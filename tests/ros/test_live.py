@@ -276,7 +276,6 @@ def test_layout_file_is_current_and_names_real_fields() -> None:
     assert sorted(leaves(layout['layout'])) == sorted(layout['configById'])
 
 
-
 def test_feed_keeps_the_reference_before_anyone_watches() -> None:
     """A viewer who subscribes mid-run gets states whose reference came before it did: the
     exact y_d, not an extrapolation from the first sample taken once it watched."""
@@ -293,6 +292,7 @@ def test_feed_keeps_the_reference_before_anyone_watches() -> None:
         assert msg['y_d'] == pytest.approx(0.5 * (y0 + y1), rel=1e-12)    # between two samples
     finally:
         feed.close()
+
 
 def test_feed_picks_one_sample_per_output_period_of_receive_time() -> None:
     """The recorder feeds the view what each 50 ms poll took: 50 Hz of it, by receive time."""
