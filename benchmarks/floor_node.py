@@ -99,9 +99,8 @@ def _zeros(topic: str, t: float) -> tuple[float, ...]:
 
 
 def _take(sub: Any) -> tuple[bytes, int] | None:
-    """The oldest queued message (bytes, receive time ns), as ``RawReader.take``."""
-    with sub.handle:
-        got = sub.handle.take_message(sub.msg_type, True)
+    """The oldest queued message (bytes, receive time ns), as ``RawReader.take`` (no ``with handle:``)."""
+    got = sub.handle.take_message(sub.msg_type, True)
     return None if got is None else (got[0], got[1]['received_timestamp'])
 
 
