@@ -114,7 +114,10 @@ def test_controller_killed_plant_goes_safe_and_respawn_recovers(tmp_path: Path, 
     tt, ua = truth['t'], truth['u_applied']
     t_safe = tm['t'][out_][expect_safe][0]
     dead = (tt >= t_safe) & (tt < t_back)
-    assert dead.sum() > 500
+    # the safe command held over more than half a second of the plant's time (a count of cycles
+    # would also judge the load: with the respawn's start-up on a core, a CI run had 457 cycles
+    # in a 1 s outage, the plant skipping the deadlines it missed)
+    assert dead.sum() > 100 and tt[dead][-1] - tt[dead][0] > 0.5
     assert np.all(ua[dead] == PAPER.safety.safe_u)                 # on every cycle until it is back
     assert m['loop']['watchdog']['trips'] >= 1
     # The new instance resumed its predecessor's estimates (checkpoint file) ...

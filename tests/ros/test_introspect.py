@@ -8,12 +8,15 @@ metrics.json and in `arc-servo analyze`.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import random
 import subprocess
 import sys
 import time
+from types import SimpleNamespace
+from typing import Callable, Iterator
 
 import pytest
 import yaml
@@ -21,13 +24,15 @@ import yaml
 from arc_servo.bag import read_bag, read_messages
 from arc_servo.contract import TOPIC_ROS_DIAGNOSTICS
 from arc_servo.scenario import load_scenario
+from arc_servo_ros import introspect
 
 DURATION = 60.0
 
 
 def _cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
-    if args[:2] in (('topic', 'list'), ('node', 'list')) and '--spin-time' not in args:
-        args = (*args, '--spin-time', '2')       # the graph is known: less discovery wait per listing
+    # listings spin the CLI's default 3 s: a participant that started earlier is heard from at its
+    # next periodic announcement (every 3 s); with 2 s, three `node list` in a row missed the
+    # recorder in a CI run
     return subprocess.run([sys.executable, '-m', 'arc_servo.cli', *args], capture_output=True, text=True,
                           timeout=timeout, env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST'))
 
@@ -97,6 +102,41 @@ def test_topic_node_param_on_a_running_graph(running) -> None:
     assert missing.stderr.strip().endswith("node '/no_such_node' not found (no /no_such_node/get_parameters "
                                            "service within 0.5 s)"), missing.stderr
 
+
+
+def _late_stream(silence: float, count: int) -> Callable[..., Iterator[tuple[bytes, int]]]:
+    """A stand-in for ``introspect._messages``: nothing for ``silence`` s (the writer has not
+    matched the reader yet), then ``count`` messages 1 ms apart, each asking ``stop()`` first."""
+    def messages(_s: object, _topic: str, stop: Callable[[], bool]) -> Iterator[tuple[bytes, int]]:
+        end = time.monotonic() + silence
+        while time.monotonic() < end:
+            if stop():
+                return
+            time.sleep(0.01)
+        for _ in range(count):
+            if stop():
+                return
+            time.sleep(0.001)
+            yield b'', time.time_ns()
+    return messages
+
+
+def test_topic_hz_counts_its_duration_from_the_first_message(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A publisher known before its writer matches the reader: the clock starts at the first
+    message, which is waited for up to the session's ``wait`` (then a one-line error)."""
+    session = SimpleNamespace(wait=2.0)
+    monkeypatch.setattr(introspect, '_messages', _late_stream(0.6, 100_000))
+    out = io.StringIO()
+    t0 = time.monotonic()
+    rate = introspect.topic_hz(session, '/x', duration=1.2, out=out)
+    took = time.monotonic() - t0
+    assert rate is not None and 200 < rate < 1100 and out.getvalue().count('average rate:') == 1
+    assert 1.8 <= took < 3.0                         # 0.6 s of silence, then 1.2 s of messages
+    monkeypatch.setattr(introspect, '_messages', _late_stream(10.0, 0))
+    t0 = time.monotonic()
+    with pytest.raises(introspect.IntrospectionError, match='^no message on /x within 2 s$'):
+        introspect.topic_hz(session, '/x', duration=1.2, out=out)
+    assert 2.0 <= time.monotonic() - t0 < 3.0
 
 def test_diagnostics_report_the_injected_stalls(running) -> None:
     _, bag, proc = running

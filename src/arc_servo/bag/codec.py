@@ -28,7 +28,8 @@ if TYPE_CHECKING:
     from rosbags.typesys.store import Typestore
 
 __all__ = [
-    'CDR_LE', 'MultiArrayCodec', 'decode_multiarray', 'encode_clock', 'encode_multiarray', 'get_codec', 'get_store',
+    'CDR_LE', 'MultiArrayCodec', 'decode_multiarray', 'encode_clock', 'encode_float64', 'encode_multiarray',
+    'get_codec', 'get_store',
 ]
 
 
@@ -39,6 +40,7 @@ _U32 = struct.Struct('<I')
 _U32X2 = struct.Struct('<II')
 _U32X4 = struct.Struct('<IIII')
 _CLOCK = struct.Struct('<4siI')
+_FLOAT64 = struct.Struct('<4sd')
 _NS = 1_000_000_000
 
 
@@ -258,6 +260,18 @@ def decode_multiarray(raw: bytes | memoryview) -> tuple[tuple[str, ...], NDArray
         label = dims[0].label if dims else ''
         data = np.asarray(msg.data, dtype=np.float64)  # type: ignore[attr-defined]
     return parse_labels(label), data
+
+
+def encode_float64(value: float) -> bytes:
+    """Serialize a std_msgs/msg/Float64 (the progress topics).
+
+    Args:
+        value: The data.
+
+    Returns:
+        CDR bytes (the double follows the header at offset 0: no padding).
+    """
+    return _FLOAT64.pack(CDR_LE, value)
 
 
 def encode_clock(clock_ns: int) -> bytes:

@@ -93,7 +93,8 @@ def _add_topic(p: argparse.ArgumentParser) -> None:
     hz = sub.add_parser('hz', help='rate of a topic, printed once a second')
     hz.add_argument('topic', metavar='TOPIC')
     hz.add_argument('--window', type=int, default=10000, metavar='N', help='arrivals the statistics use')
-    hz.add_argument('--duration', type=float, default=0.0, metavar='S', help='exit after S seconds (default: Ctrl-C)')
+    hz.add_argument('--duration', type=float, default=0.0, metavar='S',
+                    help='exit S seconds after the first message (waited for up to --wait; default: Ctrl-C)')
     _common(ls, named=False)
     for q in (echo, hz):
         _common(q)
@@ -111,7 +112,8 @@ def run_topic(args: argparse.Namespace) -> int:
         else:
             rate = ros.topic_hz(session, args.topic, window=args.window, duration=args.duration)
             if rate is None and args.duration > 0:
-                raise CommandError(1, f'fewer than two messages on {args.topic} in {args.duration:g} s')
+                raise CommandError(1, f'fewer than two messages on {args.topic} in the {args.duration:g} s '
+                                      'after the first')
     return 0
 
 

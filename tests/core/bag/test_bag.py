@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -21,6 +22,7 @@ from arc_servo.bag import (
     BagWriter,
     decode_multiarray,
     encode_clock,
+    encode_float64,
     encode_multiarray,
     get_codec,
     get_store,
@@ -184,6 +186,15 @@ def test_clock_matches_typestore() -> None:
     )
     reference = bytes(store.serialize_cdr(clock, 'rosgraph_msgs/msg/Clock', little_endian=True))
     assert encode_clock(12_345_000_678) == reference
+
+
+
+def test_float64_matches_typestore() -> None:
+    store = get_store()
+    for value in (0.0, 1.5, -2.25e-300, math.inf):
+        reference = bytes(store.serialize_cdr(store.types['std_msgs/msg/Float64'](data=value), 'std_msgs/msg/Float64',
+                                              little_endian=True))
+        assert encode_float64(value) == reference
 
 
 def test_raw_messages_with_padding_garbage(tmp_path: Path) -> None:

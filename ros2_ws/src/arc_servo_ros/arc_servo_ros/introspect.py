@@ -13,7 +13,6 @@ that names a node or a topic then waits for that node's service or that topic's 
 from __future__ import annotations
 
 import importlib
-import math
 import os
 import statistics
 import sys
@@ -199,26 +198,40 @@ def topic_echo(s: Session, topic: str, *, once: bool = False, field: str | None 
 
 def topic_hz(s: Session, topic: str, *, window: int = 10000, duration: float = 0.0,
              out: TextIO = sys.stdout) -> float | None:
-    """``ros2 topic hz TOPIC``: the rate of arrival, printed once a second.
+    """``ros2 topic hz TOPIC``: the rate of arrival, printed once a second from the first message.
+
+    The clock starts at the first message, not when the publisher is known: the writer
+    matches this reader only after its own discovery of it, which took up to 3 s here (a
+    2.5 s count from the start once caught no message at all, 2026-12-16).
 
     Args:
-        s: The session.
+        s: The session (``s.wait``: with a ``duration``, the longest wait for the first message).
         topic: Topic name.
         window: Arrivals the statistics are taken over (ros2's ``--window``).
-        duration: Stop after this many seconds (0: until Ctrl-C).
+        duration: Stop this many seconds after the first message (0: until Ctrl-C).
         out: Where to print.
 
     Returns:
         The last average rate (Hz), None if fewer than two messages came.
 
     Raises:
-        IntrospectionError: No such topic.
+        IntrospectionError: No such topic, or (with a ``duration``) no message within ``s.wait``.
     """
     arrivals: deque[float] = deque(maxlen=window + 1)
-    end = time.monotonic() + duration if duration > 0 else math.inf
-    next_print = time.monotonic() + 1.0
+    start = time.monotonic()
+    first: list[float] = []             # monotonic time of the first message
+
+    def stop() -> bool:
+        now = time.monotonic()
+        if not first:
+            return duration > 0 and now - start > s.wait
+        return duration > 0 and now >= first[0] + duration
+
     rate = None
-    for _, received_ns in _messages(s, topic, lambda: time.monotonic() >= end):
+    for _, received_ns in _messages(s, topic, stop):
+        if not first:
+            first.append(time.monotonic())
+            next_print = first[0] + 1.0
         arrivals.append(received_ns * 1e-9)
         if time.monotonic() >= next_print and len(arrivals) > 1:
             next_print += 1.0
@@ -227,6 +240,8 @@ def topic_hz(s: Session, topic: str, *, window: int = 10000, duration: float = 0
             out.write(f'average rate: {rate:.3f}\n\tmin: {min(gaps):.3f}s max: {max(gaps):.3f}s '
                       f'std dev: {statistics.pstdev(gaps):.5f}s window: {len(gaps)}\n')
             out.flush()
+    if not first and duration > 0:
+        raise IntrospectionError(f'no message on {topic} within {s.wait:g} s')
     return rate
 
 

@@ -41,6 +41,7 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray, Int64
 
 from arc_servo.bag import CONFIG_KEY, SOURCE_KEY, BagWriter, decode_multiarray
+from arc_servo.bag.codec import encode_float64
 from arc_servo.contract import (
     ABSURD,
     CLOCK_MSGTYPE,
@@ -76,7 +77,7 @@ from .common import (
     run_node,
     wall_ns,
 )
-from .hotpath import take_message
+from .hotpath import raw_publish, take_message
 from .params import WAIT_MATCHED, live_params
 
 SINCE_FIRST = frozenset({TOPIC_ROS_DIAGNOSTICS})
@@ -189,6 +190,10 @@ class Recorder(Node):
             self._start_live(nest(values, 'live'))
         self.create_timer(self.flush_period, self._flush)
         self.pub_progress = self.create_publisher(Float64, TOPIC_RECORDER_PROGRESS, QOS_CONTROL)
+        # pre-serialized: as a message object a progress publish took 380 µs (median; up to 100
+        # a second in lockstep), pre-serialized 112 against 194 µs in a micro-benchmark
+        # (docs/benchmarks.md, "rclpy's handle guard")
+        self.publish_progress = raw_publish(self.pub_progress)
         self.state_t = -1.0     # the progress: every progress topic is held up to here
         # In a launched run the recorder listens for the start stamp too, once its readers are
         # matched, so that t = 0 waits for it as for the loop nodes (StartGate); it needs no
@@ -265,7 +270,7 @@ class Recorder(Node):
         t = min(self.newest.values())
         if t > self.state_t:
             self.state_t = t
-            self.pub_progress.publish(Float64(data=t))
+            self.publish_progress(encode_float64(t))
 
     def poll(self) -> int:
         """Take and write every queued message; returns how many."""
@@ -277,19 +282,22 @@ class Recorder(Node):
         live = {t: raws for t, raws in self.live_raw.items() if t in wanted} if wanted else {}
         for topic, sub in self.subs:
             keep = live.get(topic)          # the live view's share (LiveFeed.pick decimates it)
-            with sub.handle:
+            handle = sub.handle             # (a property: once per topic, not per message)
+            take, mtype = handle.take_message, sub.msg_type
+            with handle:
                 while True:
-                    got = sub.handle.take_message(sub.msg_type, True)
+                    got = take(mtype, True)
                     if got is None:
                         break
                     raw, info = got
-                    write(topic, info['received_timestamp'], raw)
+                    rx = info['received_timestamp']
+                    write(topic, rx, raw)
                     self.counts[topic] += 1
                     self._check_seq(topic, info)
                     n += 1
                     last = raw
                     if keep is not None:
-                        keep.append((raw, info['received_timestamp']))
+                        keep.append((raw, rx))
             if topic in self.newest and last is not None:
                 self._advance(topic, last)
             last = None
