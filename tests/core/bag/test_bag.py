@@ -188,7 +188,6 @@ def test_clock_matches_typestore() -> None:
     assert encode_clock(12_345_000_678) == reference
 
 
-
 def test_float64_matches_typestore() -> None:
     store = get_store()
     for value in (0.0, 1.5, -2.25e-300, math.inf):
