@@ -21,7 +21,16 @@ from arc_servo.shm import clean_shm
 from arc_servo.sim.result_bag import DIVERGENCE_KEY
 from arc_servo_ros.supervisor import fresh_domain_id
 
-from .graph_procs import assert_commands_answer_states, command_lines, graph_processes
+from .graph_procs import (
+    NODE_MODULES,
+    assert_commands_answer_states,
+    command_lines,
+    graph_processes,
+    node_pids,
+    start_run,
+    stop_all,
+    wait_for_data,
+)
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -98,6 +107,30 @@ def test_run_records_bag(tmp_path: Path, mode: str, duration: float, prio: int) 
     # No process and no shared-memory segment outlives the run.
     assert graph_processes() <= before
     assert clean_shm().removed == 0
+
+
+def test_rt_priority_puts_every_thread_of_each_node_at_its_level(tmp_path: Path) -> None:
+    """--rt-priority 50: plant_sim, arc_controller and the trajectory at FIFO 50 (the trajectory
+    at the loop's level: supervisor.rt_levels), the recorder at 48, the monitor unchanged; every
+    thread, the DDS threads too (the level is set before exec, so they inherit it)."""
+    if not _can_fifo():
+        pytest.skip('SCHED_FIFO not permitted here (needs root or CAP_SYS_NICE)')
+    bag = tmp_path / 'bag'
+    proc = start_run(bag, 8.0, '--rt-priority', '50')
+    try:
+        wait_for_data(bag, proc)
+        seen = {}
+        for module in (*NODE_MODULES, 'arc_servo_ros.monitor'):
+            (pid,) = node_pids(module, proc.pid)
+            tids = [int(t) for t in os.listdir(f'/proc/{pid}/task')]
+            assert len(tids) > 3, module          # the main thread and Fast DDS's
+            seen[module.rsplit('.', 1)[1]] = {(os.sched_getscheduler(t), os.sched_getparam(t).sched_priority)
+                                              for t in tids}
+    finally:
+        stop_all([proc])
+    fifo = os.SCHED_FIFO
+    assert seen == {'plant_sim': {(fifo, 50)}, 'arc_controller': {(fifo, 50)}, 'trajectory': {(fifo, 50)},
+                    'recorder': {(fifo, 48)}, 'monitor': {(os.SCHED_OTHER, 0)}}
 
 
 def test_run_rejects_invalid_scenario(tmp_path: Path) -> None:

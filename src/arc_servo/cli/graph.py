@@ -183,7 +183,7 @@ def run_graph(args: argparse.Namespace) -> int:
                                  progress=not args.quiet, rt_priority=args.rt_priority,
                                  node_params=parse_node_params(args.node_params), port=args.port,
                                  respawn=args.respawn, domain=args.domain_id, stall_timeout=args.stall_timeout,
-                        compose=args.compose, live=args.live, live_rate=args.live_rate,
+                                 compose=args.compose, live=args.live, live_rate=args.live_rate,
                                  ros2_control=_ros2_control(args))
     try:
         data = read_bag(result.bag)

@@ -109,7 +109,8 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         progress: Print progress to stderr.
         timeout: Seconds allowed for discovery.
         rt_priority: If > 0, run plant and controller under SCHED_FIFO at this priority
-            (trajectory one below), as a servo loop would be; needs root or CAP_SYS_NICE.
+            (the trajectory too, the recorder two below), as a servo loop would be; needs root
+            or CAP_SYS_NICE.
         node_params: Extra parameters per node (``{'arc_controller': {'trigger': 'timer'}}``);
             the node checks them like any other.
         port: Serial device of the drive (``plant='driver'``).

@@ -168,8 +168,14 @@ def rt_levels(prio: int, plant: str = 'plant_sim') -> dict[str, int]:
     realtime run missing). In lockstep mode it is the bottleneck anyway (the plant waits
     for it, see ``recorder_lag``).
 
+    The trajectory runs at the loop's level, not below it: one level below, the controller's
+    Fast DDS receive thread preempted it at each sample of its bursts (10 every 10 ms) and
+    woke once per sample, 3,000-4,600 times a second instead of 1,650-1,800, and the graph
+    used about 10 % more CPU (8 pairs of realtime runs, on time 0.9882 below / 0.9887 at the
+    loop's level, medians; docs/benchmarks.md, "Threads, wake-ups and preemptions").
+
     Args:
-        prio: Level of plant and controller; <= 0: normal scheduling.
+        prio: Level of plant, controller and trajectory; <= 0: normal scheduling.
         plant: Node name of the plant side.
 
     Returns:
@@ -177,7 +183,7 @@ def rt_levels(prio: int, plant: str = 'plant_sim') -> dict[str, int]:
     """
     if prio <= 0:
         return {}
-    return {plant: prio, 'arc_controller': prio, 'trajectory': max(prio - 1, 1),
+    return {plant: prio, 'arc_controller': prio, 'trajectory': prio,
             'recorder': max(prio - 2, 1)}
 
 
