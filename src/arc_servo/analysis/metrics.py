@@ -32,7 +32,8 @@ if TYPE_CHECKING:
     from ..sim.simulate import SimResult
 
 __all__ = [
-    'BOUND_TOL', 'GAP_TOL', 'METRIC_KEYS', 'RunSeries', 'compute_metrics', 'divergence', 'in_gap', 'mb_range',
+    'BOUND_TOL', 'GAP_TOL', 'METRIC_KEYS', 'RunSeries', 'compute_metrics', 'divergence', 'envelope_outside',
+    'format_inside', 'in_gap', 'mb_range',
     'metrics_from_bag', 'metrics_from_result', 'outcome_notes', 'paper_envelope', 'series_from_bag',
     'series_from_result', 'theta_at_bound', 'theta_true_from_config', 'transient',
 ]
@@ -249,6 +250,40 @@ def theta_at_bound(run: RunSeries) -> np.ndarray | None:
     return np.column_stack(cols)
 
 
+def envelope_outside(m: Mapping[str, Any]) -> int | None:
+    """How many samples lie above the controller's Theorem-1 envelope (None without one).
+
+    Counted from ``samples`` and ``envelope_frac_inside`` (a mean over exactly those samples,
+    so the count is exact): a fraction printed to three digits says 1.000, or 100 %, for a run
+    with one sample outside in a few thousand, next to the word VIOLATED.
+
+    Args:
+        m: Output of :func:`compute_metrics`.
+
+    Returns:
+        The number of samples outside, or None if the run has no envelope.
+    """
+    frac, n = m.get('envelope_frac_inside'), m.get('samples')
+    if frac is None or not n:
+        return None
+    return int(n) - round(float(frac) * int(n))
+
+
+def format_inside(frac: float) -> str:
+    """A fraction of samples inside a bound, to three decimals rounded down.
+
+    Rounded down so that a run with samples outside never reads 1.000 (one sample in 4,868
+    would round to it).
+
+    Args:
+        frac: The fraction, 0-1.
+
+    Returns:
+        For example ``'0.999'``.
+    """
+    return f'{math.floor(frac * 1000 + 1e-9) / 1000:.3f}'
+
+
 def outcome_notes(m: Mapping[str, Any]) -> list[str]:
     """What a reader must not miss about a run, from its metrics: divergence, saturation, a violated envelope.
 
@@ -261,8 +296,8 @@ def outcome_notes(m: Mapping[str, Any]) -> list[str]:
     Returns:
         Short notes such as ``'DIVERGED at t = 0.357 s: |e| = 25.3 > run.diverged_e_max = 21'``,
         ``'u saturated 98.8 % of the time (beyond safety.u_limit, clamped)'``,
-        ``'ENVELOPE VIOLATED: |s| <= envelope in only 6.94 % of the samples'``; empty for a
-        clean run.
+        ``'ENVELOPE VIOLATED: |s| above its envelope in 2326 of 2500 samples (93 %)'``; empty for
+        a clean run.
     """
     def pct(v: float) -> str:
         return f'{100 * v:.3g} %'
@@ -274,7 +309,8 @@ def outcome_notes(m: Mapping[str, Any]) -> list[str]:
     if m.get('u_limited_fraction'):
         notes.append(f"u saturated {pct(m['u_limited_fraction'])} of the time (beyond safety.u_limit, clamped)")
     if m.get('envelope_violated'):
-        notes.append(f"ENVELOPE VIOLATED: |s| <= envelope in only {pct(m['envelope_frac_inside'])} of the samples")
+        out, n = envelope_outside(m), m['samples']
+        notes.append(f'ENVELOPE VIOLATED: |s| above its envelope in {out} of {n} samples ({pct(out / n)})')
     return notes
 
 

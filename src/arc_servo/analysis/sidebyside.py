@@ -15,11 +15,12 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .metrics import RunSeries, outcome_notes
+from .metrics import RunSeries, format_inside, outcome_notes
 from .plotting import pyplot
 
 __all__ = [
-    'COMPARISON_FILE', 'COMPARISON_PLOT', 'TABLE_COLUMNS', 'Run', 'format_cell', 'metrics_table', 'write_comparison',
+    'COMPARISON_FILE', 'COMPARISON_PLOT', 'INSIDE', 'TABLE_COLUMNS', 'Run', 'format_cell', 'metrics_table',
+    'write_comparison',
 ]
 
 COMPARISON_FILE = 'comparison.md'
@@ -28,13 +29,16 @@ COMPARISON_FILE = 'comparison.md'
 COMPARISON_PLOT = 'comparison.png'
 """The overlaid plots (:func:`write_comparison`)."""
 
+INSIDE = 'inside'
+"""The format of a fraction of samples inside a bound: :func:`~arc_servo.analysis.metrics.format_inside`."""
+
 TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ('e_max_abs', 'max \\|e\\|', '.3e'),
     ('e_rms', 'RMS e', '.3e'),
     ('s_max_abs_window', 'max \\|s\\|', '.3e'),
     ('u_max_abs_window', 'max \\|u\\|', '.4g'),
     ('du_rms_window', 'chatter RMS Δu', '.4g'),
-    ('envelope_frac_inside_window', 'in envelope', '.3f'),
+    ('envelope_frac_inside_window', 'in envelope', INSIDE),
     ('gap_fraction', 'in gap', '.3f'),
 )
 """(metrics key, column title, format) of the table's columns."""
@@ -62,12 +66,14 @@ def format_cell(v: Any, fmt: str) -> str:
 
     Args:
         v: The value (None when a metric could not be computed).
-        fmt: Format specification, e.g. ``.3e``.
+        fmt: Format specification, e.g. ``.3e``, or :data:`INSIDE`.
 
     Returns:
         The cell text.
     """
-    return '—' if v is None else format(v, fmt)
+    if v is None:
+        return '—'
+    return format_inside(v) if fmt == INSIDE else format(v, fmt)
 
 
 def metrics_table(runs: Sequence[Run]) -> str:

@@ -193,7 +193,10 @@ def summary_lines(m: Mapping[str, Any]) -> list[str]:
     line each (:func:`~arc_servo.analysis.metrics.outcome_notes`), and the envelope line is
     flagged ``ENVELOPE VIOLATED``.
     """
-    from ..analysis.metrics import outcome_notes  # noqa: PLC0415 - lazy: keeps numpy off the CLI's start-up
+    from ..analysis.metrics import format_inside, outcome_notes  # noqa: PLC0415 - lazy: keeps numpy off the CLI's start-up
+
+    def inside(v: float | None) -> str:
+        return 'n/a' if v is None else format_inside(v)
 
     w = m['window']
     lines = [f"window {w['rule']}: {m['samples_window']} of {m['samples']} samples"
@@ -202,9 +205,9 @@ def summary_lines(m: Mapping[str, Any]) -> list[str]:
                  f"max|s| {fmt(m['s_max_abs_window'])}")
     lines.append(f"  max|u| {fmt(m['u_max_abs'])} (window {fmt(m['u_max_abs_window'])})   "
                  f"chatter rms du {fmt(m['du_rms_window'])}")
-    lines.append(f"  |s| <= envelope: {fmt(m['envelope_frac_inside'], '.3f')} "
-                 f"(window {fmt(m['envelope_frac_inside_window'], '.3f')});   "
-                 f"<= (19) with eps={m['paper19_epsilon']:g}: {fmt(m['paper19_frac_inside'], '.3f')}"
+    lines.append(f"  |s| <= envelope: {inside(m['envelope_frac_inside'])} "
+                 f"(window {inside(m['envelope_frac_inside_window'])});   "
+                 f"<= (19) with eps={m['paper19_epsilon']:g}: {inside(m['paper19_frac_inside'])}"
                  + ('   ENVELOPE VIOLATED' if m.get('envelope_violated') else ''))
     each = m.get('theta_at_bound_fractions')
     lines.append(f"  theta_hat at a bound of Omega: {fmt(m.get('theta_at_bound_fraction'), '.3f')}"

@@ -63,7 +63,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     Raises:
         ArcServoError: Invalid scenario or override, output bag exists, writing fails.
     """
-    from ..analysis.metrics import metrics_from_result  # noqa: PLC0415 - lazy: only this subcommand needs it
+    from ..analysis.metrics import envelope_outside, metrics_from_result  # noqa: PLC0415 - lazy: only this subcommand needs it
     from ..scenario import load_scenario  # noqa: PLC0415 - lazy: only this subcommand needs it
     from ..sim.result_bag import write_result_bag  # noqa: PLC0415 - lazy: only this subcommand needs it
     from ..sim.simulate import simulate  # noqa: PLC0415 - lazy: only this subcommand needs it
@@ -116,8 +116,8 @@ def run_simulate(args: argparse.Namespace) -> int:
     elif code == EXIT_ENVELOPE_VIOLATED:
         # The run is complete, but the controller's own guarantee failed: not a result to
         # pass on as a success.
-        print(f'{PROG} simulate: ENVELOPE VIOLATED: |s| <= the Theorem-1 envelope in only '
-              f'{metrics["envelope_frac_inside"]:.3f} of the samples; see docs/robust_term.md', file=sys.stderr)
+        print(f'{PROG} simulate: ENVELOPE VIOLATED: |s| above the Theorem-1 envelope in '
+              f'{envelope_outside(metrics)} of {metrics["samples"]} samples; see docs/robust_term.md', file=sys.stderr)
     return code
 
 

@@ -14,11 +14,15 @@ from arc_servo.analysis.metrics import (
     METRIC_KEYS,
     RunSeries,
     compute_metrics,
+    envelope_outside,
     metrics_from_bag,
     metrics_from_result,
+    outcome_notes,
     paper_envelope,
 )
+from arc_servo.analysis.sidebyside import INSIDE, format_cell
 from arc_servo.bag import TopicSeries, read_bag
+from arc_servo.cli.common import summary_lines
 from arc_servo.scenario import load_scenario
 from arc_servo.sim.result_bag import write_result_bag
 from arc_servo.sim.simulate import simulate
@@ -102,6 +106,26 @@ def test_hand_cases() -> None:
     assert m['real_time_factor'] == pytest.approx(0.1 / 0.01)
     nan = compute_metrics(_series(envelope=np.full(K, np.nan)))
     assert nan['envelope_frac_inside'] is None and nan['envelope_frac_inside_window'] is None
+
+
+def test_one_sample_outside_in_thousands_is_not_printed_as_all_inside() -> None:
+    """A fraction to three digits reads 1.000 (100 %) for 4867 of 4868: the count and a rounded-down share say it."""
+    K = 4868
+    s = np.zeros(K)
+    s[3000] = 2.0                                             # one sample above envelope 1, in the window
+    m = compute_metrics(_series(K, s=s))
+    assert m['envelope_violated'] is True and envelope_outside(m) == 1
+    assert outcome_notes(m) == ['ENVELOPE VIOLATED: |s| above its envelope in 1 of 4868 samples (0.0205 %)']
+    (line,) = [x for x in summary_lines(m) if x.startswith('  |s| <= envelope:')]
+    assert line.startswith('  |s| <= envelope: 0.999 (window 0.999);') and line.endswith('ENVELOPE VIOLATED')
+    assert format_cell(m['envelope_frac_inside_window'], INSIDE) == '0.999'   # arc-servo compare's table
+    clean = compute_metrics(_series(K))
+    assert envelope_outside(clean) == 0 and outcome_notes(clean) == []
+    assert any(x.startswith('  |s| <= envelope: 1.000 (window 1.000);') for x in summary_lines(clean))
+    assert envelope_outside(compute_metrics(_series(K, envelope=np.full(K, np.nan)))) is None
+    mostly = np.full(K, 2.0)
+    mostly[:55] = 0.0                                         # 55/4868 * 4868 is 54.99999… in floating point
+    assert envelope_outside(compute_metrics(_series(K, s=mostly))) == K - 55
 
 
 def test_paper_envelope() -> None:

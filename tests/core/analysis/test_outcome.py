@@ -65,7 +65,9 @@ def test_literal_18_saturated_and_violated(literal: object) -> None:
     notes = outcome_notes(m)
     assert notes[0] == f"DIVERGED at t = 0.731 s: {m['diverged_reason']}"
     assert notes[1].startswith('u saturated ') and notes[2].startswith('ENVELOPE VIOLATED')
-    assert f"{100 * m['envelope_frac_inside']:.3g} %" in notes[2]
+    outside = int(np.count_nonzero(~(np.abs(literal.s) <= literal.envelope)))  # type: ignore[attr-defined]
+    assert notes[2] == (f'ENVELOPE VIOLATED: |s| above its envelope in {outside} of 2500 samples '
+                        f'({100 * outside / 2500:.3g} %)')
 
 
 def test_diverged_run_metrics_and_its_bag(diverged: object, tmp_path: Path) -> None:

@@ -24,7 +24,7 @@ def test_literal_18_with_the_actuator_limit_exits_3(tmp_path: Path, capsys: pyte
     assert lines[-4].startswith('  WARNING: DIVERGED at t = 0.731 s: u beyond safety.u_limit')
     assert any(line.startswith('  |s| <= envelope:') and line.endswith('ENVELOPE VIOLATED') for line in lines)
     assert any(line.startswith('  WARNING: u saturated ') for line in lines)
-    assert any(line.startswith('  WARNING: ENVELOPE VIOLATED: |s| <= envelope in only ') for line in lines)
+    assert any(line.startswith('  WARNING: ENVELOPE VIOLATED: |s| above its envelope in ') for line in lines)
     assert any(line.startswith('  theta_hat at a bound of Omega: ') for line in lines)
     m = json.loads((out / 'metrics.json').read_text())
     assert m['envelope_violated'] is True and m['u_limited_fraction'] > 0.9
