@@ -109,6 +109,18 @@ def test_run_records_bag(tmp_path: Path, mode: str, duration: float, prio: int) 
     assert clean_shm().removed == 0
 
 
+def test_progress_is_a_line_per_second_when_stderr_is_no_terminal(tmp_path: Path) -> None:
+    """In a log or a pipe the progress is one line a second, not one line rewritten with carriage returns."""
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration', '2.5',
+                           '--bag', str(tmp_path / 'bag'), '--no-figures'], capture_output=True, env=env, timeout=300)
+    err = proc.stderr.decode()        # bytes: text mode would turn every \r into \n
+    assert proc.returncode == 0, err
+    assert '\r' not in err
+    ticks = [line for line in err.split('\n') if line.startswith('[run] t = ')]
+    assert len(ticks) >= 2 and all(line.endswith(' s)') for line in ticks), err
+
+
 def test_rt_priority_puts_every_thread_of_each_node_at_its_level(tmp_path: Path) -> None:
     """--rt-priority 50: plant_sim, arc_controller and the trajectory at FIFO 50 (the trajectory
     at the loop's level: supervisor.rt_levels), the recorder at 48, the monitor unchanged; every

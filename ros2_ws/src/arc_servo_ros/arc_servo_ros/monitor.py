@@ -162,6 +162,7 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
         limit = wall_limit if wall_limit is not None else (
             duration + 15.0 if mode == 'realtime' else 30.0 + 50.0 * duration)
         last_print = 0.0
+        tty = sys.stderr.isatty()
         moved_t, moved_at = state['t'], t_start
         while not state['done']:
             wait(0.1)
@@ -178,10 +179,12 @@ def monitor(mode: str, duration: float, timeout: float, progress: bool,
                 return 5
             if progress and now - last_print >= 1.0:
                 last_print = now
+                # one line rewritten in a terminal; a line per second in a log or a pipe
                 say(progress, f'[{label}] t = {state["t"]:6.2f} / {t_end:.2f} s   '
-                              f'(wall {now - t_start:5.1f} s)', end='\r')
+                              f'(wall {now - t_start:5.1f} s)', end='\r' if tty else '\n')
         wall = time.monotonic() - t_start
-        say(progress, '')
+        if tty:
+            say(progress, '')
         # The writers must outlive the delivery of their last samples: a stopped process
         # takes its unsent history with it. So wait until the recorder holds every loop
         # topic up to the plant's last step (the final progress precedes done).
