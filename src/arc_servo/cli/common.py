@@ -213,7 +213,8 @@ def summary_lines(m: Mapping[str, Any]) -> list[str]:
     lines.append(f"  theta_hat at a bound of Omega: {fmt(m.get('theta_at_bound_fraction'), '.3f')}"
                  + ('' if not each else ' (per estimate ' + ', '.join(f'{v:.3f}' for v in each) + ')'))
     lines.append(f"  in backlash gap: {fmt(m['gap_fraction'], '.3f')}   "
-                 f"wall {fmt(m['wall_time'], '.3f')} s   real-time factor {fmt(m['real_time_factor'], '.1f')}")
+                 f"wall {fmt(m['wall_time'], '.3f')}{'' if m['wall_time'] is None else ' s'}   "
+                 f"real-time factor {fmt(m['real_time_factor'], '.1f')}")
     lines.extend(f'  WARNING: {note}' for note in outcome_notes(m))
     return lines
 

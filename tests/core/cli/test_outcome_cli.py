@@ -72,3 +72,4 @@ def test_summary_lines_of_a_metrics_dict_without_the_new_keys() -> None:
          'paper19_frac_inside': 1.0, 'gap_fraction': None, 'wall_time': None, 'real_time_factor': None}
     lines = summary_lines(m)
     assert '  theta_hat at a bound of Omega: n/a' in lines and not any('WARNING' in x for x in lines)
+    assert lines[-1] == '  in backlash gap: n/a   wall n/a   real-time factor n/a'   # no unit after n/a
