@@ -109,6 +109,21 @@ def test_run_records_bag(tmp_path: Path, mode: str, duration: float, prio: int) 
     assert clean_shm().removed == 0
 
 
+def test_a_parameter_the_node_does_not_declare_is_a_one_line_usage_error(tmp_path: Path) -> None:
+    """The node refuses it at its start (exit code 2): the launcher says so in one line, exits 2, and the bag
+    says why the run ended."""
+    bag = tmp_path / 'bag'
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration', '2',
+                           '--bag', str(bag), '--quiet', '--no-figures', '--param', 'arc_controller.nope=1'],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.splitlines() == ["arc-servo run: arc_controller: parameter 'nope': not a parameter of "
+                                        'arc_controller; unknown: nope']
+    assert read_bag(bag).custom_data['arc_servo.status'].startswith(
+        "interrupted: arc_controller: parameter 'nope': not a parameter of arc_controller")
+
+
 def test_progress_is_a_line_per_second_when_stderr_is_no_terminal(tmp_path: Path) -> None:
     """In a log or a pipe the progress is one line a second, not one line rewritten with carriage returns."""
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')

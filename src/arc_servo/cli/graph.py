@@ -70,9 +70,10 @@ def launcher_errors() -> Iterator[None]:
     """Around a graph run or replay: its errors as exit codes, and no shared memory left behind.
 
     Raises:
-        CommandError: Code 2 for a :class:`~arc_servo_ros.launcher.UsageError` (nothing was
-            started), 1 for a :class:`~arc_servo_ros.launcher.LaunchError` (a node died, or
-            the run did not finish).
+        CommandError: Code 2 for a :class:`~arc_servo_ros.launcher.UsageError` (the arguments
+            cannot make a run: found before the start, or a node refused its parameters), 1 for
+            a :class:`~arc_servo_ros.launcher.LaunchError` (a node died, or the run did not
+            finish).
     """
     launcher = ros_module('arc_servo_ros.launcher')
     try:

@@ -26,6 +26,9 @@ from std_msgs.msg import Float64MultiArray, Int64, MultiArrayDimension
 
 from arc_servo.contract import ABSURD, SEPARATOR, LayoutCheck
 
+FATAL = '[fatal] '
+"""How a node's log line starts that says why it refused to run (exit code 2: bad parameters)."""
+
 TOPIC_START = '/servo/start'
 TOPIC_DONE = '/servo/done'
 TOPIC_PROGRESS = '/servo/plant/progress'
@@ -370,7 +373,7 @@ def run_node(factory: Callable[[], Node] | Sequence[Callable[[], Node]], args: l
                 drain(executor)
             executor.remove_node(node)
     except ParameterError as exc:
-        print(f'[fatal] {exc}', flush=True)
+        print(f'{FATAL}{exc}', flush=True)
         code = 2
     except BaseException:
         code = 1                   # a crash: no "stopped (exit code 0)" on the way out

@@ -34,7 +34,7 @@ from arc_servo.runstatus import DIVERGED, EXIT_DIVERGED, write_reason
 from arc_servo.scenario import Scenario
 from arc_servo.shm import CKPT_PREFIX
 
-from .common import format_matched
+from .common import FATAL, format_matched
 from .monitor import expected_endpoints, start_monitor
 from .params import RATE_RANGE
 from .params_file import COMPOSED_PROCESS, LIVE_VIEW, PLANTS, node_parameters, plant_node, write_params_file
@@ -66,7 +66,11 @@ class LaunchError(Exception):
 
 
 class UsageError(LaunchError):
-    """The arguments cannot make a run (nothing was started); the message says which."""
+    """The arguments cannot make a run; the message says which.
+
+    Found before anything starts, or by a node that refused its parameters (exit code 2:
+    ``common.run_node``), such as a ``--param`` the node does not declare.
+    """
 
 
 class _Diverged(Exception):
@@ -255,6 +259,9 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
                 ending.append(f'{DIVERGED}: {p.name} stopped the loop (exit code 3)')
                 result.diverged = p.name
                 raise _Diverged
+            if rc == 2:         # the node refused its parameters: bad input, said in one line
+                fatal = [line[len(FATAL):] for line in p.tail().splitlines() if line.startswith(FATAL)]
+                raise UsageError(f'{p.name}: {fatal[-1] if fatal else "refused its parameters (exit code 2)"}')
             ending.append(f'{p.name} died (exit code {rc}) before the run ended')
             raise LaunchError(f'node {p.name} died (exit code {rc}) before the run ended:\n'
                               f'{p.tail()}')
