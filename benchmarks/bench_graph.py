@@ -15,7 +15,8 @@ Each repeat runs, one after the other (never two timing jobs at once):
    loop shapes with no math, no checks, no /diagnostics and no bag, realtime and lockstep,
    separate and composed, and the driver path's (a drive with no plant on a pty, a driver
    with servo_driver's two threads): what rclpy, Fast DDS and the pty cost for this
-   topology on the machine;
+   topology on the machine, on the CPUs ``arc-servo run`` would give the same processes
+   (``--loop-cpu auto``: lockstep with separate processes pinned);
 7. with ``--live``: the realtime graph of (2) again with ``--live`` (the Foxglove view,
    hosted by the recorder) and a viewer subscribed to every channel all the time (a
    WebSocket client in a thread of this process, as Foxglove would be; its own CPU is not the
@@ -46,7 +47,8 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from arc_servo_ros.supervisor import fresh_domain_id, graph_env
+from arc_servo_ros.launcher import resolve_loop_cpu
+from arc_servo_ros.supervisor import cpu_placement, fresh_domain_id, graph_env
 
 HERE = Path(__file__).resolve().parent
 
@@ -201,6 +203,10 @@ def _proc_cpu(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / _TICK
 
 
+FLOOR_AS = {'plant': 'plant_sim', 'controller': 'arc_controller', 'trajectory': 'trajectory', 'recorder': 'recorder',
+            'composed': 'plant_sim'}
+"""The graph's process whose CPU placement (``supervisor.cpu_placement``) each floor role gets."""
+
 FLOOR_ROLES = {'separate': ('recorder', 'trajectory', 'controller', 'plant'), 'composed': ('recorder', 'composed'),
                'driver': ('recorder', 'trajectory', 'controller', 'device', 'driver')}
 """The floor's processes per layout, started in this order (the plant side last: it waits for its readers)."""
@@ -231,11 +237,15 @@ def floor(mode: str, duration: float, prio: int, layout: str, work: Path | None 
     env = _env()
     procs: dict[str, subprocess.Popen[str]] = {}
     link = [str(work / f'floor_tty_{time.time_ns()}')] if layout == 'driver' and work is not None else []
+    # the CPUs `arc-servo run` gives the same processes by default (like with like)
+    placement = cpu_placement(resolve_loop_cpu('auto', mode, layout == 'composed'), os.sched_getaffinity(0))
     try:
         for role in FLOOR_ROLES[layout]:
+            cpus = placement.get(FLOOR_AS.get(role, ''))
             procs[role] = subprocess.Popen([*_chrt(prio), sys.executable, str(HERE / 'floor_node.py'), role, mode,
                                             str(duration), *link], env=env, stdout=subprocess.PIPE,
-                                           stderr=subprocess.DEVNULL, text=True)
+                                           stderr=subprocess.DEVNULL, text=True,
+                                           preexec_fn=(lambda c=cpus: os.sched_setaffinity(0, c)) if cpus else None)
         side = procs[FLOOR_ROLES[layout][-1]]
         assert side.stdout is not None
         if side.stdout.readline().strip() != 'start':

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -136,28 +137,70 @@ def test_progress_is_a_line_per_second_when_stderr_is_no_terminal(tmp_path: Path
     assert len(ticks) >= 2 and all(line.endswith(' s)') for line in ticks), err
 
 
+def _per_thread(launcher: int, what: Callable[[int], object]) -> dict[str, set[object]]:
+    """node (and monitor) -> the set of ``what(tid)`` over every thread of its process."""
+    seen = {}
+    for module in (*NODE_MODULES, 'arc_servo_ros.monitor'):
+        (pid,) = node_pids(module, launcher)
+        tids = [int(t) for t in os.listdir(f'/proc/{pid}/task')]
+        assert len(tids) > 3, module          # the main thread and Fast DDS's
+        seen[module.rsplit('.', 1)[1]] = {what(t) for t in tids}
+    return seen
+
+
+def test_a_loop_cpu_this_process_may_not_use_is_a_usage_error(tmp_path: Path) -> None:
+    cpu = max(os.sched_getaffinity(0)) + 1
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'lockstep', '--duration', '1',
+                           '--bag', str(tmp_path / 'bag'), '--loop-cpu', str(cpu)], capture_output=True, text=True,
+                          env=env, timeout=120)
+    allowed = ', '.join(map(str, sorted(os.sched_getaffinity(0))))
+    assert proc.returncode == 2
+    assert proc.stderr.splitlines() == [f'arc-servo run: --loop-cpu {cpu}: not a CPU this process may use ({allowed})']
+    assert not (tmp_path / 'bag').exists()                       # nothing started
+
+
 def test_rt_priority_puts_every_thread_of_each_node_at_its_level(tmp_path: Path) -> None:
     """--rt-priority 50: plant_sim, arc_controller and the trajectory at FIFO 50 (the trajectory
     at the loop's level: supervisor.rt_levels), the recorder at 48, the monitor unchanged; every
-    thread, the DDS threads too (the level is set before exec, so they inherit it)."""
+    thread, the DDS threads too (the level is set before exec, so they inherit it). Realtime: no
+    process pinned to a CPU."""
     if not _can_fifo():
         pytest.skip('SCHED_FIFO not permitted here (needs root or CAP_SYS_NICE)')
     bag = tmp_path / 'bag'
     proc = start_run(bag, 8.0, '--rt-priority', '50')
     try:
         wait_for_data(bag, proc)
-        seen = {}
-        for module in (*NODE_MODULES, 'arc_servo_ros.monitor'):
-            (pid,) = node_pids(module, proc.pid)
-            tids = [int(t) for t in os.listdir(f'/proc/{pid}/task')]
-            assert len(tids) > 3, module          # the main thread and Fast DDS's
-            seen[module.rsplit('.', 1)[1]] = {(os.sched_getscheduler(t), os.sched_getparam(t).sched_priority)
-                                              for t in tids}
+        levels = _per_thread(proc.pid, lambda t: (os.sched_getscheduler(t), os.sched_getparam(t).sched_priority))
+        cpus = _per_thread(proc.pid, lambda t: frozenset(os.sched_getaffinity(t)))
     finally:
         stop_all([proc])
     fifo = os.SCHED_FIFO
-    assert seen == {'plant_sim': {(fifo, 50)}, 'arc_controller': {(fifo, 50)}, 'trajectory': {(fifo, 50)},
-                    'recorder': {(fifo, 48)}, 'monitor': {(os.SCHED_OTHER, 0)}}
+    assert levels == {'plant_sim': {(fifo, 50)}, 'arc_controller': {(fifo, 50)}, 'trajectory': {(fifo, 50)},
+                      'recorder': {(fifo, 48)}, 'monitor': {(os.SCHED_OTHER, 0)}}
+    everywhere = {frozenset(os.sched_getaffinity(0))}
+    assert cpus == dict.fromkeys(levels, everywhere)
+
+
+@pytest.mark.parametrize('loop_cpu', ['auto', '1'])
+def test_lockstep_runs_the_loop_on_one_cpu_and_the_recorder_on_the_others(tmp_path: Path, loop_cpu: str) -> None:
+    """Lockstep with separate processes: plant_sim, arc_controller and trajectory on one CPU (the
+    first by default), the recorder and the monitor on the rest; every thread (supervisor.cpu_placement)."""
+    allowed = os.sched_getaffinity(0)
+    if len(allowed) < 2 or (loop_cpu != 'auto' and int(loop_cpu) not in allowed):
+        pytest.skip('needs two CPUs (0 and 1)')
+    bag = tmp_path / 'bag'
+    proc = start_run(bag, 60.0, '--mode', 'lockstep', '--loop-cpu', loop_cpu)
+    try:
+        wait_for_data(bag, proc)
+        cpus = _per_thread(proc.pid, lambda t: frozenset(os.sched_getaffinity(t)))
+    finally:
+        stop_all([proc])
+    loop = frozenset({min(allowed) if loop_cpu == 'auto' else int(loop_cpu)})
+    rest = frozenset(allowed) - loop
+    assert cpus == {'plant_sim': {loop}, 'arc_controller': {loop}, 'trajectory': {loop}, 'recorder': {rest},
+                    'monitor': {rest}}
+    assert json.loads(read_bag(bag).custom_data['arc_servo.graph'])['loop_cpu'] == min(loop)
 
 
 def test_run_rejects_invalid_scenario(tmp_path: Path) -> None:

@@ -91,6 +91,19 @@ def rt_priority(text: str) -> int:
     return int_in_range(text, 0, 99, 'the SCHED_FIFO priorities 1-99, or 0 for normal scheduling')
 
 
+def loop_cpu(text: str) -> int | str:
+    """Argparse type of ``--loop-cpu``: ``auto``, ``none`` or a CPU number."""
+    if text in ('auto', 'none'):
+        return text
+    try:
+        cpu = int(text)
+    except ValueError:
+        cpu = -1
+    if cpu < 0:
+        raise argparse.ArgumentTypeError(f"expected a CPU number, 'auto' or 'none', got {text!r}")
+    return cpu
+
+
 def _add_live(p: argparse.ArgumentParser) -> None:
     p.add_argument('--live', nargs='?', const='', default=None, metavar='[HOST:]PORT',
                    help='serve the loop\'s signals to Foxglove on a WebSocket, ws://HOST:PORT (default '
@@ -152,6 +165,11 @@ def _add_run(p: argparse.ArgumentParser) -> None:
     p.add_argument('--rt-priority', type=rt_priority, default=0, metavar='N',
                    help='run plant and controller under SCHED_FIFO priority N (1-99; needs root; 0, the default: '
                         'normal scheduling)')
+    p.add_argument('--loop-cpu', type=loop_cpu, default='auto', metavar='CPU',
+                   help='pin plant_sim, arc_controller and trajectory to this CPU and the recorder and the '
+                        'monitor to the others (no privilege needed); auto, the default: the first CPU in '
+                        'lockstep with separate processes, where the chain state -> command -> state runs '
+                        'faster on one CPU, no pinning otherwise; none: no pinning')
     p.add_argument('--domain-id', type=domain_id, default=None, metavar='N',
                    help='ROS_DOMAIN_ID of the graph (default: a fresh one), e.g. to attach your own nodes')
     p.add_argument('--stall-timeout', type=float, default=None, metavar='S',
@@ -185,7 +203,7 @@ def run_graph(args: argparse.Namespace) -> int:
                                  node_params=parse_node_params(args.node_params), port=args.port,
                                  respawn=args.respawn, domain=args.domain_id, stall_timeout=args.stall_timeout,
                                  compose=args.compose, live=args.live, live_rate=args.live_rate,
-                                 ros2_control=_ros2_control(args))
+                                 ros2_control=_ros2_control(args), loop_cpu=args.loop_cpu)
     try:
         data = read_bag(result.bag)
         metrics = metrics_from_bag(data) if len(data.topics.get(TOPIC_STATE, ())) else None

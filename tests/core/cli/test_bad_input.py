@@ -46,6 +46,15 @@ def test_rt_priority_out_of_range_is_a_usage_error(tmp_path: Path) -> None:
     assert not (tmp_path / 'bags').exists()                       # nothing started
 
 
+@pytest.mark.parametrize('value', ['x', '-1', '1.5'])
+def test_a_loop_cpu_that_is_no_cpu_number_is_a_usage_error(tmp_path: Path, value: str) -> None:
+    proc = _cli('run', '--loop-cpu', value, '--duration', '1', cwd=tmp_path)
+    assert proc.returncode == 2 and 'Traceback' not in proc.stderr
+    assert proc.stderr.splitlines()[-1] == ("arc-servo run: error: argument --loop-cpu: expected a CPU number, "
+                                            f"'auto' or 'none', got {value!r}")
+    assert not (tmp_path / 'bags').exists()
+
+
 @pytest.mark.parametrize(('sets', 'message'), [
     (['run.duration=1e9'], 'run.duration: duration/period x substeps = 1e+09/0.001 x 4 = 4e+12 RK4 steps '
                            'exceeds 1e+08 (limits.MAX_STEPS)'),

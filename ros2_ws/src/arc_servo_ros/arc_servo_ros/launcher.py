@@ -39,8 +39,10 @@ from .monitor import expected_endpoints, start_monitor
 from .params import RATE_RANGE
 from .params_file import COMPOSED_PROCESS, LIVE_VIEW, PLANTS, node_parameters, plant_node, write_params_file
 from .supervisor import (
+    MONITOR,
     Proc,
     RunLogs,
+    cpu_placement,
     fresh_domain_id,
     graph_env,
     rt_levels,
@@ -95,8 +97,8 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
            node_params: dict[str, dict[str, Any]] | None = None, port: str | None = None,
            respawn: Sequence[str] = (), domain: int | None = None,
            stall_timeout: float | None = None, compose: bool = False, live: str | None = None,
-           live_rate: float | None = None,
-           ros2_control: Ros2ControlSetup | None = None) -> RunResult:
+           live_rate: float | None = None, ros2_control: Ros2ControlSetup | None = None,
+           loop_cpu: int | str | None = 'auto') -> RunResult:
     """Run the node graph once and record it.
 
     The ROS side of the launcher (waiting for the graph, the start stamp, progress, the end
@@ -135,6 +137,10 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         ros2_control: Joint and topics of ``plant='ros2_control'`` (ros2_control_bridge,
             realtime only); ``simulated``: plant_sim plays the robot, else the robot must be
             on ``domain``.
+        loop_cpu: The CPU of the loop's processes, the recorder and the monitor on the
+            launcher's other CPUs (:func:`~arc_servo_ros.supervisor.cpu_placement` says why);
+            ``'auto'``: the first of them in lockstep with separate processes, else none;
+            None or ``'none'``: no pinning.
 
     Returns:
         Where the bag is, with exit codes; ``diverged`` names the plant-side node if it
@@ -178,11 +184,12 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         raise UsageError(f'--stall-timeout must be > 0 s, got {stall_timeout}')
     if bag.exists():
         raise UsageError(f'{bag} exists already; choose another --bag')
+    pinned = resolve_loop_cpu(loop_cpu, mode, compose)
     view = live_view(live, live_rate)
     domain = fresh_domain_id() if domain is None else domain
     env = graph_env(domain)
     params = node_parameters(sc, mode, duration, bag, 'node_graph',
-                             {'plant': plant, 'domain_id': domain, 'rt_priority': rt_priority,
+                             {'plant': plant, 'domain_id': domain, 'rt_priority': rt_priority, 'loop_cpu': pinned,
                               'node_params': node_params or {}, **({'port': port} if port else {}),
                               **({'ros2_control': dict(vars(ros2_control))} if ros2_control else {})},
                              plant=plant, port=port, live=view, ros2_control=ros2_control)
@@ -235,13 +242,16 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
             levels[COMPOSED_PROCESS] = levels[pnode]      # the loop's process: the plant's level
         if 'plant_sim' in modules and pnode in levels:
             levels.setdefault('plant_sim', levels[pnode])  # the simulated robot: the plant side's level
+        cpus = cpu_placement(pinned, os.sched_getaffinity(0))
+        if compose and cpus:
+            cpus[COMPOSED_PROCESS] = cpus['plant_sim']
 
         def start(name: str, respawned: bool = False) -> None:
             # a respawned managed node activates itself: the monitor brought up its predecessor
             extra = ['-p', 'autostart:=true'] if respawned and name in managed else []
             try:
                 procs[name] = start_node(name, modules[name], params_file=params_file, env=env, work=logs.path,
-                                         level=levels.get(name), ros_args=extra)
+                                         level=levels.get(name), cpus=cpus.get(name), ros_args=extra)
             except subprocess.SubprocessError as exc:
                 raise LaunchError(f'cannot start {name} under SCHED_FIFO priority {levels.get(name)} '
                                   f'({exc}; needs root or CAP_SYS_NICE): run without --rt-priority') from None
@@ -268,8 +278,8 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
 
         for name in modules:
             start(name)
-        mon = start_monitor(env, mode=mode, duration=duration, timeout=timeout, progress=progress,
-                            endpoints=endpoints, stall=stall_timeout, managed=managed)
+        mon = start_monitor(env, cpus=cpus.get(MONITOR), mode=mode, duration=duration, timeout=timeout,
+                            progress=progress, endpoints=endpoints, stall=stall_timeout, managed=managed)
         watch(mon, procs, exited, each=lambda: logs.adopt(procs))
         out = mon.stdout.read().decode() if mon.stdout else ''
         if mon.returncode != 0:       # reported with the nodes' logs once they are stopped
@@ -306,6 +316,34 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         detail = '\n'.join(f'--- {k} (exit {v}):\n{tails[k]}' for k, v in bad.items())
         raise LaunchError(f'node(s) {", ".join(bad)} exited abnormally:\n{detail}')
     return result
+
+
+def resolve_loop_cpu(loop_cpu: int | str | None, mode: str, compose: bool) -> int | None:
+    """The CPU to pin the loop's processes to for ``--loop-cpu`` (None: no pinning).
+
+    Args:
+        loop_cpu: A CPU number, ``'auto'`` (lockstep with separate processes and at least two
+            CPUs: the first; otherwise none), or None / ``'none'``.
+        mode: ``realtime`` or ``lockstep``.
+        compose: Whether the loop nodes share one process.
+
+    Returns:
+        The CPU, or None.
+
+    Raises:
+        UsageError: A CPU this process may not use, or a value that is none of these.
+    """
+    allowed = sorted(os.sched_getaffinity(0))
+    if loop_cpu == 'auto':
+        return allowed[0] if mode == 'lockstep' and not compose and len(allowed) > 1 else None
+    if loop_cpu is None or loop_cpu == 'none':
+        return None
+    if isinstance(loop_cpu, bool) or not isinstance(loop_cpu, int):
+        raise UsageError(f"--loop-cpu must be a CPU number, 'auto' or 'none', got {loop_cpu!r}")
+    if loop_cpu not in allowed:
+        raise UsageError(f'--loop-cpu {loop_cpu}: not a CPU this process may use '
+                         f'({", ".join(map(str, allowed))})')
+    return loop_cpu
 
 
 def live_view(address: str | None, rate: float | None) -> dict[str, Any] | None:

@@ -249,11 +249,12 @@ def publish_start(delay: float, linger: float, expect: int = 0, timeout: float =
     return published, count
 
 
-def start_monitor(env: dict[str, str], **kwargs: Any) -> subprocess.Popen[bytes]:
+def start_monitor(env: dict[str, str], cpus: set[int] | None = None, **kwargs: Any) -> subprocess.Popen[bytes]:
     """:func:`monitor` in a process of its own.
 
     Args:
         env: The graph's environment.
+        cpus: Its CPU set (``supervisor.cpu_placement``), or None: the launcher's.
         **kwargs: Arguments of :func:`monitor` (JSON-serialisable).
 
     Returns:
@@ -265,7 +266,8 @@ def start_monitor(env: dict[str, str], **kwargs: Any) -> subprocess.Popen[bytes]
     """
     inspect.signature(monitor).bind(**kwargs)
     args = [sys.executable, '-m', 'arc_servo_ros.monitor', json.dumps(kwargs)]
-    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, start_new_session=True, preexec_fn=preexec(None))
+    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, start_new_session=True,
+                            preexec_fn=preexec(None, cpus))
 
 
 def main(argv: list[str]) -> int:

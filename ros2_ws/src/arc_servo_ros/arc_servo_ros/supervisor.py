@@ -187,19 +187,56 @@ def rt_levels(prio: int, plant: str = 'plant_sim') -> dict[str, int]:
             'recorder': max(prio - 2, 1)}
 
 
+LOOP_PROCESSES = ('plant_sim', 'arc_controller', 'trajectory')
+"""The processes a pinned lockstep loop puts on its one CPU (:func:`cpu_placement`)."""
+
+MONITOR = 'monitor'
+"""The launcher's monitor process, in :func:`cpu_placement`'s result."""
+
+
+def cpu_placement(loop_cpu: int | None, allowed: Sequence[int] | set[int]) -> dict[str, set[int]]:
+    """CPU sets of the graph's processes with the loop on ``loop_cpu`` (empty: no pinning).
+
+    A lockstep step is one chain, state -> command -> next state, through two processes that
+    never run at once. On one CPU each hand-over is a switch on a busy CPU; spread over two,
+    each is the wake of a halted vCPU, and the recorder's receive thread (woken by nearly every
+    sample) preempts the loop's threads wherever they run. So plant_sim, arc_controller and
+    the trajectory share ``loop_cpu`` and the recorder and the monitor take the other allowed
+    CPUs: lockstep with separate processes ran 1.6x as fast (2026-12-16, 4 alternate pairs,
+    2.25 -> 3.72x real time; docs/benchmarks.md, "One CPU for the lockstep chain"). Not in
+    realtime mode, where plant and controller do overlap (on time 0.79-0.96 pinned against
+    0.88-0.97), nor composed (one process: no gain measured). The price: a pinned process
+    cannot leave its CPU when other work takes it.
+
+    Args:
+        loop_cpu: CPU of the loop's processes, or None: no pinning.
+        allowed: The CPUs this process may use (``os.sched_getaffinity(0)``).
+
+    Returns:
+        process name (:data:`LOOP_PROCESSES`, ``recorder``, :data:`MONITOR`) -> CPU set.
+    """
+    if loop_cpu is None:
+        return {}
+    loop = {loop_cpu}
+    rest = set(allowed) - loop or loop       # one CPU only: everything on it
+    return {**{name: loop for name in LOOP_PROCESSES}, 'recorder': rest, MONITOR: rest}
+
+
 _PRCTL = ctypes.CDLL(None, use_errno=True).prctl   # resolved here: no dlopen after fork
 
 
-def preexec(level: int | None) -> Callable[[], None]:
+def preexec(level: int | None, cpus: set[int] | None = None) -> Callable[[], None]:
     """A ``preexec_fn`` for a process of the graph (a node, or the monitor).
 
     It asks the kernel to send the child SIGTERM when the launcher dies
     (PR_SET_PDEATHSIG), so that a killed launcher does not leave a graph running. With a
-    level, it also puts the child under SCHED_FIFO before it execs, so that every thread
-    it ever starts (DDS, executor) inherits the policy.
+    level, it also puts the child under SCHED_FIFO before it execs, and with CPUs it pins
+    the child to them, so that every thread it ever starts (DDS, executor) inherits the
+    policy and the CPU set.
 
     Args:
         level: SCHED_FIFO level, or None for normal scheduling.
+        cpus: CPU set of the process (:func:`cpu_placement`), or None: the launcher's.
 
     Returns:
         The function to pass as ``preexec_fn``.
@@ -210,13 +247,15 @@ def preexec(level: int | None) -> Callable[[], None]:
         _PRCTL(1, signal.SIGTERM, 0, 0, 0)               # PR_SET_PDEATHSIG
         if os.getppid() != parent:                        # the launcher died before that call
             os._exit(1)
+        if cpus:
+            os.sched_setaffinity(0, cpus)
         if level is not None:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(level))
     return preexec_fn
 
 
 def start_node(name: str, module: str, *, params_file: Path, env: Mapping[str, str], work: Path,
-               level: int | None = None, ros_args: Sequence[str] = ()) -> Proc:
+               level: int | None = None, cpus: set[int] | None = None, ros_args: Sequence[str] = ()) -> Proc:
     """Start a node in a process (and session) of its own, its output in ``work/<name>.log``.
 
     A restarted node appends to the log of its predecessor.
@@ -228,6 +267,7 @@ def start_node(name: str, module: str, *, params_file: Path, env: Mapping[str, s
         env: The graph's environment (:func:`graph_env`).
         work: Folder of the logs.
         level: SCHED_FIFO level (:func:`rt_levels`), or None.
+        cpus: CPU set (:func:`cpu_placement`), or None.
         ros_args: More ``--ros-args`` (remappings).
 
     Returns:
@@ -242,7 +282,7 @@ def start_node(name: str, module: str, *, params_file: Path, env: Mapping[str, s
         rename = ['-r', f'__node:={name}'] if name != COMPOSED_PROCESS else []
         cmd = [sys.executable, '-m', module, '--ros-args', '--params-file', str(params_file), *rename, *ros_args]
         popen = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
-                                 start_new_session=True, preexec_fn=preexec(level))
+                                 start_new_session=True, preexec_fn=preexec(level, cpus))
     return Proc(name, popen, log)
 
 
