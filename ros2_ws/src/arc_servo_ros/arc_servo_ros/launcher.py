@@ -242,7 +242,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
             levels[COMPOSED_PROCESS] = levels[pnode]      # the loop's process: the plant's level
         if 'plant_sim' in modules and pnode in levels:
             levels.setdefault('plant_sim', levels[pnode])  # the simulated robot: the plant side's level
-        cpus = cpu_placement(pinned, os.sched_getaffinity(0))
+        cpus = cpu_placement(pinned, os.sched_getaffinity(0), pnode)
         if compose and cpus:
             cpus[COMPOSED_PROCESS] = cpus['plant_sim']
 

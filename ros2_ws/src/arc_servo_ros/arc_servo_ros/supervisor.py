@@ -188,13 +188,14 @@ def rt_levels(prio: int, plant: str = 'plant_sim') -> dict[str, int]:
 
 
 LOOP_PROCESSES = ('plant_sim', 'arc_controller', 'trajectory')
-"""The processes a pinned lockstep loop puts on its one CPU (:func:`cpu_placement`)."""
+"""The processes a pinned loop puts on its one CPU (:func:`cpu_placement`), with the plant side's."""
 
 MONITOR = 'monitor'
 """The launcher's monitor process, in :func:`cpu_placement`'s result."""
 
 
-def cpu_placement(loop_cpu: int | None, allowed: Sequence[int] | set[int]) -> dict[str, set[int]]:
+def cpu_placement(loop_cpu: int | None, allowed: Sequence[int] | set[int],
+                  plant: str = 'plant_sim') -> dict[str, set[int]]:
     """CPU sets of the graph's processes with the loop on ``loop_cpu`` (empty: no pinning).
 
     A lockstep step is one chain, state -> command -> next state, through two processes that
@@ -211,15 +212,16 @@ def cpu_placement(loop_cpu: int | None, allowed: Sequence[int] | set[int]) -> di
     Args:
         loop_cpu: CPU of the loop's processes, or None: no pinning.
         allowed: The CPUs this process may use (``os.sched_getaffinity(0)``).
+        plant: Node name of the plant side (a drive's driver: with the loop).
 
     Returns:
-        process name (:data:`LOOP_PROCESSES`, ``recorder``, :data:`MONITOR`) -> CPU set.
+        process name (``plant``, :data:`LOOP_PROCESSES`, ``recorder``, :data:`MONITOR`) -> CPU set.
     """
     if loop_cpu is None:
         return {}
     loop = {loop_cpu}
     rest = set(allowed) - loop or loop       # one CPU only: everything on it
-    return {**{name: loop for name in LOOP_PROCESSES}, 'recorder': rest, MONITOR: rest}
+    return {**{name: loop for name in (plant, *LOOP_PROCESSES)}, 'recorder': rest, MONITOR: rest}
 
 
 _PRCTL = ctypes.CDLL(None, use_errno=True).prctl   # resolved here: no dlopen after fork
