@@ -90,9 +90,12 @@ def test_controller_killed_plant_goes_safe_and_respawn_recovers(tmp_path: Path, 
     # The outage lasts as long as the respawn takes (2-3.6 s here under CI load) and the plant
     # drifts to |e| ~5; recovering from that held u at the limit for 0.33 s at a stretch in CI,
     # which the default divergence rule (0.25 s, docs/deviations.md row 27) calls diverged
-    # (exit 3). Recovery is judged below, by the tracking error after it.
+    # (exit 3). A 4.4 s outage in a loaded CI run let the open-loop plant reach |x2| = 98.5,
+    # past the derived bound of 98, so the state bounds are wide here too: the drift is the
+    # fault's, not the method's. Recovery is judged below, by the tracking error after it.
     m, data = kill_during_run(bag, 16.0, 'arc_servo_ros.arc_controller', runs,
-                              '--set', 'run.diverged_saturation_time=1.0')
+                              '--set', 'run.diverged_saturation_time=1.0', '--set', 'run.diverged_e_max=1e4',
+                              '--set', 'run.diverged_x_max=[1e4, 1e4]')
     cmd = data[TOPIC_COMMAND].sorted_by('t')['t']
     gaps = np.diff(cmd)
     i = int(np.argmax(gaps))
