@@ -203,9 +203,9 @@ def _proc_cpu(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / _TICK
 
 
-FLOOR_AS = {'plant': 'plant_sim', 'controller': 'arc_controller', 'trajectory': 'trajectory', 'recorder': 'recorder',
-            'composed': 'plant_sim'}
-"""The graph's process whose CPU placement (``supervisor.cpu_placement``) each floor role gets."""
+FLOOR_AS = {'plant': 'plant_sim', 'controller': 'arc_controller'}
+"""The graph's process whose CPU placement (``supervisor.cpu_placement``) a floor role gets, where
+its name differs (``trajectory`` and ``recorder`` are the same)."""
 
 FLOOR_ROLES = {'separate': ('recorder', 'trajectory', 'controller', 'plant'), 'composed': ('recorder', 'composed'),
                'driver': ('recorder', 'trajectory', 'controller', 'device', 'driver')}
@@ -241,7 +241,7 @@ def floor(mode: str, duration: float, prio: int, layout: str, work: Path | None 
     placement = cpu_placement(resolve_loop_cpu('auto', mode, layout == 'composed'), os.sched_getaffinity(0))
     try:
         for role in FLOOR_ROLES[layout]:
-            cpus = placement.get(FLOOR_AS.get(role, ''))
+            cpus = placement.get(FLOOR_AS.get(role, role))
             procs[role] = subprocess.Popen([*_chrt(prio), sys.executable, str(HERE / 'floor_node.py'), role, mode,
                                             str(duration), *link], env=env, stdout=subprocess.PIPE,
                                            stderr=subprocess.DEVNULL, text=True,

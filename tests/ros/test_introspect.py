@@ -103,7 +103,6 @@ def test_topic_node_param_on_a_running_graph(running) -> None:
                                            "service within 0.5 s)"), missing.stderr
 
 
-
 def _late_stream(silence: float, count: int) -> Callable[..., Iterator[tuple[bytes, int]]]:
     """A stand-in for ``introspect._messages``: nothing for ``silence`` s (the writer has not
     matched the reader yet), then ``count`` messages 1 ms apart, each asking ``stop()`` first."""
@@ -137,6 +136,7 @@ def test_topic_hz_counts_its_duration_from_the_first_message(monkeypatch: pytest
     with pytest.raises(introspect.IntrospectionError, match='^no message on /x within 2 s$'):
         introspect.topic_hz(session, '/x', duration=1.2, out=out)
     assert 2.0 <= time.monotonic() - t0 < 3.0
+
 
 def test_diagnostics_report_the_injected_stalls(running) -> None:
     _, bag, proc = running

@@ -23,6 +23,7 @@ from arc_servo.sim.result_bag import DIVERGENCE_KEY
 from arc_servo_ros.supervisor import fresh_domain_id
 
 from .graph_procs import (
+    ENV,
     NODE_MODULES,
     assert_commands_answer_states,
     command_lines,
@@ -114,10 +115,9 @@ def test_a_parameter_the_node_does_not_declare_is_a_one_line_usage_error(tmp_pat
     """The node refuses it at its start (exit code 2): the launcher says so in one line, exits 2, and the bag
     says why the run ended."""
     bag = tmp_path / 'bag'
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration', '2',
                            '--bag', str(bag), '--quiet', '--no-figures', '--param', 'arc_controller.nope=1'],
-                          capture_output=True, text=True, env=env, timeout=300)
+                          capture_output=True, text=True, env=ENV, timeout=300)
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.splitlines() == ["arc-servo run: arc_controller: parameter 'nope': not a parameter of "
                                         'arc_controller; unknown: nope']
@@ -127,9 +127,8 @@ def test_a_parameter_the_node_does_not_declare_is_a_one_line_usage_error(tmp_pat
 
 def test_progress_is_a_line_per_second_when_stderr_is_no_terminal(tmp_path: Path) -> None:
     """In a log or a pipe the progress is one line a second, not one line rewritten with carriage returns."""
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration', '2.5',
-                           '--bag', str(tmp_path / 'bag'), '--no-figures'], capture_output=True, env=env, timeout=300)
+                           '--bag', str(tmp_path / 'bag'), '--no-figures'], capture_output=True, env=ENV, timeout=300)
     err = proc.stderr.decode()        # bytes: text mode would turn every \r into \n
     assert proc.returncode == 0, err
     assert '\r' not in err
@@ -150,10 +149,9 @@ def _per_thread(launcher: int, what: Callable[[int], object]) -> dict[str, set[o
 
 def test_a_loop_cpu_this_process_may_not_use_is_a_usage_error(tmp_path: Path) -> None:
     cpu = max(os.sched_getaffinity(0)) + 1
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'lockstep', '--duration', '1',
                            '--bag', str(tmp_path / 'bag'), '--loop-cpu', str(cpu)], capture_output=True, text=True,
-                          env=env, timeout=120)
+                          env=ENV, timeout=120)
     allowed = ', '.join(map(str, sorted(os.sched_getaffinity(0))))
     assert proc.returncode == 2
     assert proc.stderr.splitlines() == [f'arc-servo run: --loop-cpu {cpu}: not a CPU this process may use ({allowed})']
