@@ -15,8 +15,9 @@ Each repeat runs, one after the other (never two timing jobs at once):
    loop shapes with no math, no checks, no /diagnostics and no bag, realtime and lockstep,
    separate and composed, and the driver path's (a drive with no plant on a pty, a driver
    with servo_driver's two threads): what rclpy, Fast DDS and the pty cost for this
-   topology on the machine, on the CPUs ``arc-servo run`` would give the same processes
-   (``--loop-cpu auto``: lockstep with separate processes pinned);
+   topology on the machine, on the CPUs and under the policy ``arc-servo run`` would give
+   the same processes (``--loop-cpu auto``: lockstep with separate processes pinned;
+   ``--sched-policy auto``: the same under SCHED_BATCH);
 7. with ``--live``: the realtime graph of (2) again with ``--live`` (the Foxglove view,
    hosted by the recorder) and a viewer subscribed to every channel all the time (a
    WebSocket client in a thread of this process, as Foxglove would be; its own CPU is not the
@@ -48,7 +49,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from arc_servo_ros.launcher import resolve_loop_cpu
-from arc_servo_ros.supervisor import cpu_placement, fresh_domain_id, graph_env
+from arc_servo_ros.supervisor import batch_scheduling, cpu_placement, fresh_domain_id, graph_env, preexec
 
 HERE = Path(__file__).resolve().parent
 
@@ -237,15 +238,15 @@ def floor(mode: str, duration: float, prio: int, layout: str, work: Path | None 
     env = _env()
     procs: dict[str, subprocess.Popen[str]] = {}
     link = [str(work / f'floor_tty_{time.time_ns()}')] if layout == 'driver' and work is not None else []
-    # the CPUs `arc-servo run` gives the same processes by default (like with like)
+    # the CPUs and the policy `arc-servo run` gives the same processes by default (like with like)
     placement = cpu_placement(resolve_loop_cpu('auto', mode, layout == 'composed'), os.sched_getaffinity(0))
+    batch = prio <= 0 and batch_scheduling('auto', mode, layout == 'composed')
     try:
         for role in FLOOR_ROLES[layout]:
-            cpus = placement.get(FLOOR_AS.get(role, role))
             procs[role] = subprocess.Popen([*_chrt(prio), sys.executable, str(HERE / 'floor_node.py'), role, mode,
                                             str(duration), *link], env=env, stdout=subprocess.PIPE,
                                            stderr=subprocess.DEVNULL, text=True,
-                                           preexec_fn=(lambda c=cpus: os.sched_setaffinity(0, c)) if cpus else None)
+                                           preexec_fn=preexec(None, placement.get(FLOOR_AS.get(role, role)), batch))
         side = procs[FLOOR_ROLES[layout][-1]]
         assert side.stdout is not None
         if side.stdout.readline().strip() != 'start':

@@ -170,6 +170,11 @@ def _add_run(p: argparse.ArgumentParser) -> None:
                         'monitor to the others (no privilege needed); auto, the default: the first CPU in '
                         'lockstep with separate processes, where the chain state -> command -> state runs '
                         'faster on one CPU, no pinning otherwise; none: no pinning')
+    p.add_argument('--sched-policy', choices=('auto', 'normal', 'batch'), default='auto',
+                   help='policy of the processes without --rt-priority (no privilege needed): batch, '
+                        'SCHED_BATCH, where a woken thread does not preempt the running one; normal, '
+                        'SCHED_OTHER; auto, the default: batch in lockstep with separate processes, where '
+                        'each step hands over between processes that never run at once, normal otherwise')
     p.add_argument('--domain-id', type=domain_id, default=None, metavar='N',
                    help='ROS_DOMAIN_ID of the graph (default: a fresh one), e.g. to attach your own nodes')
     p.add_argument('--stall-timeout', type=float, default=None, metavar='S',
@@ -203,7 +208,8 @@ def run_graph(args: argparse.Namespace) -> int:
                                  node_params=parse_node_params(args.node_params), port=args.port,
                                  respawn=args.respawn, domain=args.domain_id, stall_timeout=args.stall_timeout,
                                  compose=args.compose, live=args.live, live_rate=args.live_rate,
-                                 ros2_control=_ros2_control(args), loop_cpu=args.loop_cpu)
+                                 ros2_control=_ros2_control(args), loop_cpu=args.loop_cpu,
+                                 sched_policy=args.sched_policy)
     try:
         data = read_bag(result.bag)
         metrics = metrics_from_bag(data) if len(data.topics.get(TOPIC_STATE, ())) else None

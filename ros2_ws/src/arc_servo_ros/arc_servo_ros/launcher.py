@@ -40,8 +40,10 @@ from .params import RATE_RANGE
 from .params_file import COMPOSED_PROCESS, LIVE_VIEW, PLANTS, node_parameters, plant_node, write_params_file
 from .supervisor import (
     MONITOR,
+    SCHED_POLICIES,
     Proc,
     RunLogs,
+    batch_scheduling,
     cpu_placement,
     fresh_domain_id,
     graph_env,
@@ -98,7 +100,7 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
            respawn: Sequence[str] = (), domain: int | None = None,
            stall_timeout: float | None = None, compose: bool = False, live: str | None = None,
            live_rate: float | None = None, ros2_control: Ros2ControlSetup | None = None,
-           loop_cpu: int | str | None = 'auto') -> RunResult:
+           loop_cpu: int | str | None = 'auto', sched_policy: str = 'auto') -> RunResult:
     """Run the node graph once and record it.
 
     The ROS side of the launcher (waiting for the graph, the start stamp, progress, the end
@@ -141,6 +143,9 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
             launcher's other CPUs (:func:`~arc_servo_ros.supervisor.cpu_placement` says why);
             ``'auto'``: the first of them in lockstep with separate processes, else none;
             None or ``'none'``: no pinning.
+        sched_policy: The policy of the graph's processes without ``rt_priority``
+            (:func:`~arc_servo_ros.supervisor.batch_scheduling`: ``auto``, SCHED_BATCH in
+            lockstep with separate processes; ``normal``; ``batch``); with it, SCHED_FIFO.
 
     Returns:
         Where the bag is, with exit codes; ``diverged`` names the plant-side node if it
@@ -185,11 +190,15 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     if bag.exists():
         raise UsageError(f'{bag} exists already; choose another --bag')
     pinned = resolve_loop_cpu(loop_cpu, mode, compose)
+    if sched_policy not in SCHED_POLICIES:
+        raise UsageError(f'--sched-policy must be one of {", ".join(SCHED_POLICIES)}, got {sched_policy!r}')
+    batch = rt_priority <= 0 and batch_scheduling(sched_policy, mode, compose)
     view = live_view(live, live_rate)
     domain = fresh_domain_id() if domain is None else domain
     env = graph_env(domain)
     params = node_parameters(sc, mode, duration, bag, 'node_graph',
                              {'plant': plant, 'domain_id': domain, 'rt_priority': rt_priority, 'loop_cpu': pinned,
+                              'sched_policy': 'batch' if batch else 'fifo' if rt_priority > 0 else 'normal',
                               'node_params': node_params or {}, **({'port': port} if port else {}),
                               **({'ros2_control': dict(vars(ros2_control))} if ros2_control else {})},
                              plant=plant, port=port, live=view, ros2_control=ros2_control)
@@ -251,7 +260,8 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
             extra = ['-p', 'autostart:=true'] if respawned and name in managed else []
             try:
                 procs[name] = start_node(name, modules[name], params_file=params_file, env=env, work=logs.path,
-                                         level=levels.get(name), cpus=cpus.get(name), ros_args=extra)
+                                         level=levels.get(name), cpus=cpus.get(name), batch=batch,
+                                         ros_args=extra)
             except subprocess.SubprocessError as exc:
                 raise LaunchError(f'cannot start {name} under SCHED_FIFO priority {levels.get(name)} '
                                   f'({exc}; needs root or CAP_SYS_NICE): run without --rt-priority') from None
@@ -278,8 +288,9 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
 
         for name in modules:
             start(name)
-        mon = start_monitor(env, cpus=cpus.get(MONITOR), mode=mode, duration=duration, timeout=timeout,
-                            progress=progress, endpoints=endpoints, stall=stall_timeout, managed=managed)
+        mon = start_monitor(env, cpus=cpus.get(MONITOR), batch=batch, mode=mode, duration=duration,
+                            timeout=timeout, progress=progress, endpoints=endpoints, stall=stall_timeout,
+                            managed=managed)
         watch(mon, procs, exited, each=lambda: logs.adopt(procs))
         out = mon.stdout.read().decode() if mon.stdout else ''
         if mon.returncode != 0:       # reported with the nodes' logs once they are stopped

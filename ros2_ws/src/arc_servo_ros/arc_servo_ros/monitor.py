@@ -249,12 +249,14 @@ def publish_start(delay: float, linger: float, expect: int = 0, timeout: float =
     return published, count
 
 
-def start_monitor(env: dict[str, str], cpus: set[int] | None = None, **kwargs: Any) -> subprocess.Popen[bytes]:
+def start_monitor(env: dict[str, str], cpus: set[int] | None = None, batch: bool = False,
+                  **kwargs: Any) -> subprocess.Popen[bytes]:
     """:func:`monitor` in a process of its own.
 
     Args:
         env: The graph's environment.
         cpus: Its CPU set (``supervisor.cpu_placement``), or None: the launcher's.
+        batch: Under SCHED_BATCH (``supervisor.batch_scheduling``).
         **kwargs: Arguments of :func:`monitor` (JSON-serialisable).
 
     Returns:
@@ -267,7 +269,7 @@ def start_monitor(env: dict[str, str], cpus: set[int] | None = None, **kwargs: A
     inspect.signature(monitor).bind(**kwargs)
     args = [sys.executable, '-m', 'arc_servo_ros.monitor', json.dumps(kwargs)]
     return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, start_new_session=True,
-                            preexec_fn=preexec(None, cpus))
+                            preexec_fn=preexec(None, cpus, batch))
 
 
 def main(argv: list[str]) -> int:

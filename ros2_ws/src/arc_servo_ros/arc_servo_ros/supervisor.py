@@ -224,21 +224,57 @@ def cpu_placement(loop_cpu: int | None, allowed: Sequence[int] | set[int],
     return {**{name: loop for name in (plant, *LOOP_PROCESSES)}, 'recorder': rest, MONITOR: rest}
 
 
+SCHED_POLICIES = ('auto', 'normal', 'batch')
+"""Choices of ``arc-servo run --sched-policy`` for a graph without ``--rt-priority`` (:func:`batch_scheduling`)."""
+
+
+def batch_scheduling(sched_policy: str, mode: str, compose: bool) -> bool:
+    """Whether a run's processes go under SCHED_BATCH (:data:`SCHED_POLICIES`).
+
+    SCHED_BATCH, which any user may choose, keeps a woken thread from preempting the running
+    one at once. A lockstep step hands the state and the command between threads that never
+    run at once; under SCHED_OTHER each publish woke the reader's Fast DDS receive thread,
+    which preempted the writer before it had published the rest of its step (plant_sim's
+    main thread was preempted ~2.2 times a step, the controller's ~2.4). Under SCHED_BATCH
+    lockstep with separate processes ran 1.2x as fast (2026-12-16, 8 alternate pairs, 3.74 ->
+    4.51x real time; its floor 6.23 -> 7.35x; docs/benchmarks.md, "SCHED_BATCH for
+    lockstep"). ``auto`` therefore means batch there only: composed, the graph gained 10 %
+    (8 pairs, median) but its floor lost 35 % (3 pairs; not traced), and in realtime the
+    controller's wake-up on a state is the latency the plant measures (on time 0.948
+    normal, 0.940 batch, 4 pairs).
+
+    Args:
+        sched_policy: One of :data:`SCHED_POLICIES`.
+        mode: ``realtime`` or ``lockstep``.
+        compose: Whether the loop nodes share one process.
+
+    Returns:
+        True for ``batch``, and for ``auto`` in lockstep with separate processes.
+
+    Raises:
+        ValueError: An unknown policy name.
+    """
+    if sched_policy not in SCHED_POLICIES:
+        raise ValueError(f'unknown scheduling policy {sched_policy!r}; choose from {", ".join(SCHED_POLICIES)}')
+    return sched_policy == 'batch' or (sched_policy == 'auto' and mode == 'lockstep' and not compose)
+
+
 _PRCTL = ctypes.CDLL(None, use_errno=True).prctl   # resolved here: no dlopen after fork
 
 
-def preexec(level: int | None, cpus: set[int] | None = None) -> Callable[[], None]:
+def preexec(level: int | None, cpus: set[int] | None = None, batch: bool = False) -> Callable[[], None]:
     """A ``preexec_fn`` for a process of the graph (a node, or the monitor).
 
     It asks the kernel to send the child SIGTERM when the launcher dies
     (PR_SET_PDEATHSIG), so that a killed launcher does not leave a graph running. With a
-    level, it also puts the child under SCHED_FIFO before it execs, and with CPUs it pins
-    the child to them, so that every thread it ever starts (DDS, executor) inherits the
-    policy and the CPU set.
+    level, it also puts the child under SCHED_FIFO before it execs (with ``batch``, under
+    SCHED_BATCH: :func:`batch_scheduling`), and with CPUs it pins the child to them, so that
+    every thread it ever starts (DDS, executor) inherits the policy and the CPU set.
 
     Args:
         level: SCHED_FIFO level, or None for normal scheduling.
         cpus: CPU set of the process (:func:`cpu_placement`), or None: the launcher's.
+        batch: SCHED_BATCH instead of SCHED_OTHER (no privilege needed; ignored with a level).
 
     Returns:
         The function to pass as ``preexec_fn``.
@@ -253,11 +289,14 @@ def preexec(level: int | None, cpus: set[int] | None = None) -> Callable[[], Non
             os.sched_setaffinity(0, cpus)
         if level is not None:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(level))
+        elif batch:
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
     return preexec_fn
 
 
 def start_node(name: str, module: str, *, params_file: Path, env: Mapping[str, str], work: Path,
-               level: int | None = None, cpus: set[int] | None = None, ros_args: Sequence[str] = ()) -> Proc:
+               level: int | None = None, cpus: set[int] | None = None, batch: bool = False,
+               ros_args: Sequence[str] = ()) -> Proc:
     """Start a node in a process (and session) of its own, its output in ``work/<name>.log``.
 
     A restarted node appends to the log of its predecessor.
@@ -270,6 +309,7 @@ def start_node(name: str, module: str, *, params_file: Path, env: Mapping[str, s
         work: Folder of the logs.
         level: SCHED_FIFO level (:func:`rt_levels`), or None.
         cpus: CPU set (:func:`cpu_placement`), or None.
+        batch: Under SCHED_BATCH (:func:`batch_scheduling`).
         ros_args: More ``--ros-args`` (remappings).
 
     Returns:
@@ -284,7 +324,7 @@ def start_node(name: str, module: str, *, params_file: Path, env: Mapping[str, s
         rename = ['-r', f'__node:={name}'] if name != COMPOSED_PROCESS else []
         cmd = [sys.executable, '-m', module, '--ros-args', '--params-file', str(params_file), *rename, *ros_args]
         popen = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
-                                 start_new_session=True, preexec_fn=preexec(level, cpus))
+                                 start_new_session=True, preexec_fn=preexec(level, cpus, batch))
     return Proc(name, popen, log)
 
 
