@@ -16,8 +16,8 @@ Each repeat runs, one after the other (never two timing jobs at once):
    separate and composed, and the driver path's (a drive with no plant on a pty, a driver
    with servo_driver's two threads): what rclpy, Fast DDS and the pty cost for this
    topology on the machine, on the CPUs and under the policy ``arc-servo run`` would give
-   the same processes (``--loop-cpu auto``: lockstep with separate processes pinned;
-   ``--sched-policy auto``: the same under SCHED_BATCH);
+   the same processes (``--loop-cpu auto``: lockstep pinned; ``--sched-policy auto``:
+   lockstep under SCHED_BATCH);
 7. with ``--live``: the realtime graph of (2) again with ``--live`` (the Foxglove view,
    hosted by the recorder) and a viewer subscribed to every channel all the time (a
    WebSocket client in a thread of this process, as Foxglove would be; its own CPU is not the
@@ -204,9 +204,10 @@ def _proc_cpu(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / _TICK
 
 
-FLOOR_AS = {'plant': 'plant_sim', 'controller': 'arc_controller'}
+FLOOR_AS = {'plant': 'plant_sim', 'controller': 'arc_controller', 'composed': 'plant_sim'}
 """The graph's process whose CPU placement (``supervisor.cpu_placement``) a floor role gets, where
-its name differs (``trajectory`` and ``recorder`` are the same)."""
+its name differs (``trajectory`` and ``recorder`` are the same; the launcher gives the composed
+process the plant's)."""
 
 FLOOR_ROLES = {'separate': ('recorder', 'trajectory', 'controller', 'plant'), 'composed': ('recorder', 'composed'),
                'driver': ('recorder', 'trajectory', 'controller', 'device', 'driver')}
@@ -239,8 +240,8 @@ def floor(mode: str, duration: float, prio: int, layout: str, work: Path | None 
     procs: dict[str, subprocess.Popen[str]] = {}
     link = [str(work / f'floor_tty_{time.time_ns()}')] if layout == 'driver' and work is not None else []
     # the CPUs and the policy `arc-servo run` gives the same processes by default (like with like)
-    placement = cpu_placement(resolve_loop_cpu('auto', mode, layout == 'composed'), os.sched_getaffinity(0))
-    batch = prio <= 0 and batch_scheduling('auto', mode, layout == 'composed')
+    placement = cpu_placement(resolve_loop_cpu('auto', mode), os.sched_getaffinity(0))
+    batch = prio <= 0 and batch_scheduling('auto', mode)
     try:
         for role in FLOOR_ROLES[layout]:
             procs[role] = subprocess.Popen([*_chrt(prio), sys.executable, str(HERE / 'floor_node.py'), role, mode,

@@ -9,7 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import pytest
@@ -20,7 +20,7 @@ from arc_servo.contract import contract
 from arc_servo.scenario import load_scenario
 from arc_servo.shm import clean_shm
 from arc_servo.sim.result_bag import DIVERGENCE_KEY
-from arc_servo_ros.supervisor import SCHED_POLICIES, batch_scheduling, fresh_domain_id
+from arc_servo_ros.supervisor import fresh_domain_id
 
 from .graph_procs import (
     ENV,
@@ -136,10 +136,11 @@ def test_progress_is_a_line_per_second_when_stderr_is_no_terminal(tmp_path: Path
     assert len(ticks) >= 2 and all(line.endswith(' s)') for line in ticks), err
 
 
-def _per_thread(launcher: int, what: Callable[[int], object]) -> dict[str, set[object]]:
+def _per_thread(launcher: int, what: Callable[[int], object],
+                modules: Sequence[str] = NODE_MODULES) -> dict[str, set[object]]:
     """node (and monitor) -> the set of ``what(tid)`` over every thread of its process."""
     seen = {}
-    for module in (*NODE_MODULES, 'arc_servo_ros.monitor'):
+    for module in (*modules, 'arc_servo_ros.monitor'):
         (pid,) = node_pids(module, launcher)
         tids = [int(t) for t in os.listdir(f'/proc/{pid}/task')]
         assert len(tids) > 3, module          # the main thread and Fast DDS's
@@ -181,26 +182,28 @@ def test_rt_priority_puts_every_thread_of_each_node_at_its_level(tmp_path: Path)
     assert json.loads(read_bag(bag).custom_data['arc_servo.graph'])['sched_policy'] == 'fifo'
 
 
-@pytest.mark.parametrize('loop_cpu', ['auto', '1'])
-def test_lockstep_runs_the_loop_on_one_cpu_and_the_recorder_on_the_others(tmp_path: Path, loop_cpu: str) -> None:
-    """Lockstep with separate processes: plant_sim, arc_controller and trajectory on one CPU (the
-    first by default), the recorder and the monitor on the rest; every thread (supervisor.cpu_placement).
-    And by default every thread under SCHED_BATCH (supervisor.batch_scheduling)."""
+@pytest.mark.parametrize(('loop_cpu', 'compose'), [('auto', False), ('1', False), ('auto', True)])
+def test_lockstep_runs_the_loop_on_one_cpu_and_the_recorder_on_the_others(tmp_path: Path, loop_cpu: str,
+                                                                          compose: bool) -> None:
+    """Lockstep: plant_sim, arc_controller and trajectory (or their one --compose process) on one
+    CPU (the first by default), the recorder and the monitor on the rest, every thread
+    (supervisor.cpu_placement); by default every thread under SCHED_BATCH (supervisor.batch_scheduling)."""
     allowed = os.sched_getaffinity(0)
     if len(allowed) < 2 or (loop_cpu != 'auto' and int(loop_cpu) not in allowed):
         pytest.skip('needs two CPUs (0 and 1)')
     bag = tmp_path / 'bag'
-    proc = start_run(bag, 60.0, '--mode', 'lockstep', '--loop-cpu', loop_cpu)
+    proc = start_run(bag, 60.0, '--mode', 'lockstep', '--loop-cpu', loop_cpu, *(['--compose'] if compose else []))
+    modules = ('arc_servo_ros.compose', 'arc_servo_ros.recorder') if compose else NODE_MODULES
     try:
         wait_for_data(bag, proc)
-        cpus = _per_thread(proc.pid, lambda t: frozenset(os.sched_getaffinity(t)))
-        policies = _per_thread(proc.pid, os.sched_getscheduler)
+        cpus = _per_thread(proc.pid, lambda t: frozenset(os.sched_getaffinity(t)), modules)
+        policies = _per_thread(proc.pid, os.sched_getscheduler, modules)
     finally:
         stop_all([proc])
     loop = frozenset({min(allowed) if loop_cpu == 'auto' else int(loop_cpu)})
     rest = frozenset(allowed) - loop
-    assert cpus == {'plant_sim': {loop}, 'arc_controller': {loop}, 'trajectory': {loop}, 'recorder': {rest},
-                    'monitor': {rest}}
+    loop_nodes = ('compose',) if compose else ('plant_sim', 'arc_controller', 'trajectory')
+    assert cpus == {**dict.fromkeys(loop_nodes, {loop}), 'recorder': {rest}, 'monitor': {rest}}
     assert policies == dict.fromkeys(cpus, {os.SCHED_BATCH})
     graph = json.loads(read_bag(bag).custom_data['arc_servo.graph'])
     assert (graph['loop_cpu'], graph['sched_policy']) == (min(loop), 'batch')
@@ -214,7 +217,7 @@ def test_lockstep_runs_the_loop_on_one_cpu_and_the_recorder_on_the_others(tmp_pa
 def test_sched_policy_sets_the_policy_of_every_thread(tmp_path: Path, mode: str, sched_policy: str, policy: int,
                                                    recorded: str) -> None:
     """--sched-policy: every thread of every process under the policy it names (auto: SCHED_BATCH in
-    lockstep with separate processes only, above), and the bag says which."""
+    lockstep only, above), and the bag says which."""
     bag = tmp_path / 'bag'
     proc = start_run(bag, 60.0 if mode == 'lockstep' else 8.0, '--mode', mode, '--sched-policy', sched_policy)
     try:
@@ -224,14 +227,6 @@ def test_sched_policy_sets_the_policy_of_every_thread(tmp_path: Path, mode: str,
         stop_all([proc])
     assert policies == dict.fromkeys(('plant_sim', 'arc_controller', 'trajectory', 'recorder', 'monitor'), {policy})
     assert json.loads(read_bag(bag).custom_data['arc_servo.graph'])['sched_policy'] == recorded
-
-
-def test_auto_scheduling_is_batch_in_separate_process_lockstep_only() -> None:
-    """auto: composed lockstep stays SCHED_OTHER (the floor ran slower); an unknown name is refused."""
-    table = [batch_scheduling(s, m, c) for s in SCHED_POLICIES for m in ('realtime', 'lockstep') for c in (False, True)]
-    assert table == [False] * 2 + [True, False] + [False] * 4 + [True] * 4      # auto, normal, batch
-    with pytest.raises(ValueError, match='unknown scheduling policy'):
-        batch_scheduling('fifo', 'lockstep', False)
 
 
 def test_run_rejects_invalid_scenario(tmp_path: Path) -> None:

@@ -166,15 +166,15 @@ def _add_run(p: argparse.ArgumentParser) -> None:
                    help='run plant and controller under SCHED_FIFO priority N (1-99; needs root; 0, the default: '
                         'normal scheduling)')
     p.add_argument('--loop-cpu', type=loop_cpu, default='auto', metavar='CPU',
-                   help='pin plant_sim, arc_controller and trajectory to this CPU and the recorder and the '
-                        'monitor to the others (no privilege needed); auto, the default: the first CPU in '
-                        'lockstep with separate processes, where the chain state -> command -> state runs '
+                   help='pin plant_sim, arc_controller and trajectory (or their --compose process) to this '
+                        'CPU and the recorder and the monitor to the others (no privilege needed); auto, the '
+                        'default: the first CPU in lockstep, where the chain state -> command -> state runs '
                         'faster on one CPU, no pinning otherwise; none: no pinning')
     p.add_argument('--sched-policy', choices=('auto', 'normal', 'batch'), default='auto',
                    help='policy of the processes without --rt-priority (no privilege needed): batch, '
                         'SCHED_BATCH, where a woken thread does not preempt the running one; normal, '
-                        'SCHED_OTHER; auto, the default: batch in lockstep with separate processes, where '
-                        'each step hands over between processes that never run at once, normal otherwise')
+                        'SCHED_OTHER; auto, the default: batch in lockstep, where only throughput counts, '
+                        'normal in realtime')
     p.add_argument('--domain-id', type=domain_id, default=None, metavar='N',
                    help='ROS_DOMAIN_ID of the graph (default: a fresh one), e.g. to attach your own nodes')
     p.add_argument('--stall-timeout', type=float, default=None, metavar='S',

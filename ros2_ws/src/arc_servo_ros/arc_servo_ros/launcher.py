@@ -40,7 +40,6 @@ from .params import RATE_RANGE
 from .params_file import COMPOSED_PROCESS, LIVE_VIEW, PLANTS, node_parameters, plant_node, write_params_file
 from .supervisor import (
     MONITOR,
-    SCHED_POLICIES,
     Proc,
     RunLogs,
     batch_scheduling,
@@ -141,11 +140,11 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
             on ``domain``.
         loop_cpu: The CPU of the loop's processes, the recorder and the monitor on the
             launcher's other CPUs (:func:`~arc_servo_ros.supervisor.cpu_placement` says why);
-            ``'auto'``: the first of them in lockstep with separate processes, else none;
+            ``'auto'``: the first of them in lockstep, else none;
             None or ``'none'``: no pinning.
         sched_policy: The policy of the graph's processes without ``rt_priority``
             (:func:`~arc_servo_ros.supervisor.batch_scheduling`: ``auto``, SCHED_BATCH in
-            lockstep with separate processes; ``normal``; ``batch``); with it, SCHED_FIFO.
+            lockstep; ``normal``; ``batch``); with it, SCHED_FIFO.
 
     Returns:
         Where the bag is, with exit codes; ``diverged`` names the plant-side node if it
@@ -189,10 +188,11 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         raise UsageError(f'--stall-timeout must be > 0 s, got {stall_timeout}')
     if bag.exists():
         raise UsageError(f'{bag} exists already; choose another --bag')
-    pinned = resolve_loop_cpu(loop_cpu, mode, compose)
-    if sched_policy not in SCHED_POLICIES:
-        raise UsageError(f'--sched-policy must be one of {", ".join(SCHED_POLICIES)}, got {sched_policy!r}')
-    batch = rt_priority <= 0 and batch_scheduling(sched_policy, mode, compose)
+    pinned = resolve_loop_cpu(loop_cpu, mode)
+    try:
+        batch = batch_scheduling(sched_policy, mode) and rt_priority <= 0
+    except ValueError as exc:
+        raise UsageError(f'--sched-policy: {exc}') from None
     view = live_view(live, live_rate)
     domain = fresh_domain_id() if domain is None else domain
     env = graph_env(domain)
@@ -329,14 +329,13 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
     return result
 
 
-def resolve_loop_cpu(loop_cpu: int | str | None, mode: str, compose: bool) -> int | None:
+def resolve_loop_cpu(loop_cpu: int | str | None, mode: str) -> int | None:
     """The CPU to pin the loop's processes to for ``--loop-cpu`` (None: no pinning).
 
     Args:
-        loop_cpu: A CPU number, ``'auto'`` (lockstep with separate processes and at least two
-            CPUs: the first; otherwise none), or None / ``'none'``.
+        loop_cpu: A CPU number, ``'auto'`` (lockstep with at least two CPUs: the first;
+            otherwise none), or None / ``'none'``.
         mode: ``realtime`` or ``lockstep``.
-        compose: Whether the loop nodes share one process.
 
     Returns:
         The CPU, or None.
@@ -346,7 +345,7 @@ def resolve_loop_cpu(loop_cpu: int | str | None, mode: str, compose: bool) -> in
     """
     allowed = sorted(os.sched_getaffinity(0))
     if loop_cpu == 'auto':
-        return allowed[0] if mode == 'lockstep' and not compose and len(allowed) > 1 else None
+        return allowed[0] if mode == 'lockstep' and len(allowed) > 1 else None
     if loop_cpu is None or loop_cpu == 'none':
         return None
     if isinstance(loop_cpu, bool) or not isinstance(loop_cpu, int):

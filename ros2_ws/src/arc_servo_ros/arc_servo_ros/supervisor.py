@@ -204,10 +204,12 @@ def cpu_placement(loop_cpu: int | None, allowed: Sequence[int] | set[int],
     sample) preempts the loop's threads wherever they run. So plant_sim, arc_controller and
     the trajectory share ``loop_cpu`` and the recorder and the monitor take the other allowed
     CPUs: lockstep with separate processes ran 1.6x as fast (2026-12-16, 4 alternate pairs,
-    2.25 -> 3.72x real time; docs/benchmarks.md, "One CPU for the lockstep chain"). Not in
-    realtime mode, where plant and controller do overlap (on time 0.79-0.96 pinned against
-    0.88-0.97), nor composed (one process: no gain measured). The price: a pinned process
-    cannot leave its CPU when other work takes it.
+    2.25 -> 3.72x real time; docs/benchmarks.md, "One CPU for the lockstep chain"). Composed
+    (the launcher gives the loop's one process the plant's set), pinning alone gained nothing
+    measurable, but pinned and under SCHED_BATCH (:func:`batch_scheduling`) it ran 1.27x as
+    fast as neither (10 pairs, 6.21 -> 7.91x; "SCHED_BATCH for lockstep"). Not in realtime
+    mode, where plant and controller do overlap (on time 0.79-0.96 pinned against
+    0.88-0.97). The price: a pinned process cannot leave its CPU when other work takes it.
 
     Args:
         loop_cpu: CPU of the loop's processes, or None: no pinning.
@@ -228,7 +230,7 @@ SCHED_POLICIES = ('auto', 'normal', 'batch')
 """Choices of ``arc-servo run --sched-policy`` for a graph without ``--rt-priority`` (:func:`batch_scheduling`)."""
 
 
-def batch_scheduling(sched_policy: str, mode: str, compose: bool) -> bool:
+def batch_scheduling(sched_policy: str, mode: str) -> bool:
     """Whether a run's processes go under SCHED_BATCH (:data:`SCHED_POLICIES`).
 
     SCHED_BATCH, which any user may choose, keeps a woken thread from preempting the running
@@ -237,26 +239,24 @@ def batch_scheduling(sched_policy: str, mode: str, compose: bool) -> bool:
     which preempted the writer before it had published the rest of its step (plant_sim's
     main thread was preempted ~2.2 times a step, the controller's ~2.4). Under SCHED_BATCH
     lockstep with separate processes ran 1.2x as fast (2026-12-16, 8 alternate pairs, 3.74 ->
-    4.51x real time; its floor 6.23 -> 7.35x; docs/benchmarks.md, "SCHED_BATCH for
-    lockstep"). ``auto`` therefore means batch there only: composed, the graph gained 10 %
-    (8 pairs, median) but its floor lost 35 % (3 pairs; not traced), and in realtime the
-    controller's wake-up on a state is the latency the plant measures (on time 0.948
-    normal, 0.940 batch, 4 pairs).
+    4.51x real time; its floor 6.23 -> 7.35x), composed and pinned (:func:`cpu_placement`)
+    1.27x (docs/benchmarks.md, "SCHED_BATCH for lockstep"). ``auto`` means batch in lockstep
+    only: in realtime the controller's wake-up on a state is the latency the plant measures
+    (on time 0.948 normal, 0.940 batch, 4 pairs).
 
     Args:
         sched_policy: One of :data:`SCHED_POLICIES`.
         mode: ``realtime`` or ``lockstep``.
-        compose: Whether the loop nodes share one process.
 
     Returns:
-        True for ``batch``, and for ``auto`` in lockstep with separate processes.
+        True for ``batch``, and for ``auto`` in lockstep.
 
     Raises:
         ValueError: An unknown policy name.
     """
     if sched_policy not in SCHED_POLICIES:
         raise ValueError(f'unknown scheduling policy {sched_policy!r}; choose from {", ".join(SCHED_POLICIES)}')
-    return sched_policy == 'batch' or (sched_policy == 'auto' and mode == 'lockstep' and not compose)
+    return sched_policy == 'batch' or (sched_policy == 'auto' and mode == 'lockstep')
 
 
 _PRCTL = ctypes.CDLL(None, use_errno=True).prctl   # resolved here: no dlopen after fork
