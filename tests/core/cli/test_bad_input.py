@@ -55,6 +55,14 @@ def test_a_loop_cpu_that_is_no_cpu_number_is_a_usage_error(tmp_path: Path, value
     assert not (tmp_path / 'bags').exists()
 
 
+def test_an_unknown_sched_policy_is_a_usage_error(tmp_path: Path) -> None:
+    proc = _cli('run', '--sched-policy', 'fifo', '--duration', '1', cwd=tmp_path)
+    assert proc.returncode == 2 and 'Traceback' not in proc.stderr
+    assert proc.stderr.splitlines()[-1] == ("arc-servo run: error: argument --sched-policy: invalid choice: 'fifo' "
+                                            "(choose from 'auto', 'normal', 'batch')")
+    assert not (tmp_path / 'bags').exists()
+
+
 @pytest.mark.parametrize(('sets', 'message'), [
     (['run.duration=1e9'], 'run.duration: duration/period x substeps = 1e+09/0.001 x 4 = 4e+12 RK4 steps '
                            'exceeds 1e+08 (limits.MAX_STEPS)'),
