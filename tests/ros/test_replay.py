@@ -20,6 +20,8 @@ from arc_servo.cli import main
 from arc_servo_ros.bag_player import BagPlayer
 from arc_servo_ros.common import QOS_CONTROL, make_executor
 
+from .graph_procs import ENV, node_pids, stop_all
+
 pytestmark = pytest.mark.ros
 
 
@@ -107,3 +109,33 @@ def test_replay_refuses_a_start_past_the_end(sim_bag: Path) -> None:
     proc = _replay(str(sim_bag), '--mode', 'lockstep', '--start', '5')
     assert proc.returncode == 2, proc.stderr
     assert '--start 5 s: the recording ends at t = 1.999 s' in proc.stderr
+
+
+def test_lockstep_replay_runs_player_and_controller_on_one_cpu_under_sched_batch(tmp_path: Path) -> None:
+    """A lockstep replay is the run's chain: bag_player and arc_controller on the first CPU, the
+    monitor on the others, every thread of each under SCHED_BATCH (arc-servo run's lockstep defaults)."""
+    allowed = os.sched_getaffinity(0)
+    if len(allowed) < 2:
+        pytest.skip('needs two CPUs')
+    out = tmp_path / 'run'
+    assert main(['simulate', '--scenario', 'paper', '--duration', '40', '--out', str(out), '--no-figures']) == 0
+    proc = subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'replay', str(out / 'bag'), '--mode', 'lockstep',
+                             '--quiet'], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    seen: dict[str, set[tuple[frozenset[int], int]]] = {}
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and len(seen) < 3:
+            assert proc.poll() is None, proc.communicate()
+            for module in ('arc_servo_ros.bag_player', 'arc_servo_ros.arc_controller', 'arc_servo_ros.monitor'):
+                pids = node_pids(module, proc.pid)
+                tids = os.listdir(f'/proc/{pids[0]}/task') if pids else []
+                if len(tids) > 3:           # the main thread and Fast DDS's
+                    seen[module.rsplit('.', 1)[1]] = {(frozenset(os.sched_getaffinity(int(t))),
+                                                       os.sched_getscheduler(int(t))) for t in tids}
+            time.sleep(0.2)
+    finally:
+        stop_all([proc])
+    loop = frozenset({min(allowed)})
+    batch = os.SCHED_BATCH
+    assert seen == {'bag_player': {(loop, batch)}, 'arc_controller': {(loop, batch)},
+                    'monitor': {(frozenset(allowed) - loop, batch)}}

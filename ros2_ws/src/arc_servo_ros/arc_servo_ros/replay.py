@@ -2,13 +2,18 @@
 
 The bag_player node (:mod:`arc_servo_ros.bag_player`) plays them to the controller (or your
 own), optionally checking the new commands against the recorded ones; this module starts
-both, as the launcher starts a run.
+both, as the launcher starts a run. A lockstep replay is the run's chain, state -> command
+-> next state, between the player and the controller: it gets ``arc-servo run``'s defaults
+for lockstep (``--loop-cpu auto``, ``--sched-policy auto``: both on one CPU, the monitor on
+the others, all under SCHED_BATCH; a 60 s bag in 15.5-19.2 s instead of 28.1-34.1 s,
+2026-12-16, 3 pairs, docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -18,11 +23,23 @@ from arc_servo.contract import TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_STATE
 from arc_servo.scenario import load_scenario
 
 from .common import TOPIC_START, format_matched
-from .launcher import LOCKSTEP_STALL, LaunchError, UsageError, live_view
+from .launcher import LOCKSTEP_STALL, LaunchError, UsageError, live_view, resolve_loop_cpu
 from .live import watched
 from .monitor import start_monitor
 from .params_file import LIVE_VIEW, node_parameters, write_params_file
-from .supervisor import Proc, fresh_domain_id, graph_env, say, shut_down, start_node, watch, work_dir
+from .supervisor import (
+    MONITOR,
+    Proc,
+    batch_scheduling,
+    cpu_placement,
+    fresh_domain_id,
+    graph_env,
+    say,
+    shut_down,
+    start_node,
+    watch,
+    work_dir,
+)
 
 
 def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start_offset: float = 0.0,
@@ -97,18 +114,22 @@ def replay(bag: Path, *, mode: str, rate: float = 1.0, loop: bool = False, start
     write_params_file(params, params_file)
     procs: dict[str, Proc] = {}
     mon = None
+    # the player stands in the plant's place of the chain (the view only watches realtime)
+    cpus = cpu_placement(resolve_loop_cpu('auto', mode), os.sched_getaffinity(0), 'bag_player')
+    batch = batch_scheduling('auto', mode)
     try:
         for name in started:
             extra = [a for r in (remaps or []) for a in ('-r', r)] if name == 'bag_player' else []
             procs[name] = start_node(name, f'arc_servo_ros.{name}', params_file=params_file, env=env, work=work,
-                                     ros_args=extra)
+                                     cpus=cpus.get(name), batch=batch, ros_args=extra)
         if not controller:
             say(progress, f'[replay] ROS_DOMAIN_ID={domain}: waiting up to {timeout:g} s for your '
                           f'controller to subscribe to {state_topic}')
         # progress in the bag's own t (from --start to the recording's end); the time
         # limit in wall seconds of playback
-        mon = start_monitor(env, mode=mode, duration=duration, timeout=timeout, progress=progress,
-                            endpoints=endpoints, stall=LOCKSTEP_STALL, t_end=float(st.max()), label='replay',
+        mon = start_monitor(env, cpus=cpus.get(MONITOR), batch=batch, mode=mode, duration=duration,
+                            timeout=timeout, progress=progress, endpoints=endpoints, stall=LOCKSTEP_STALL,
+                            t_end=float(st.max()), label='replay',
                             wall_limit=(math.inf if loop else (float(st.max() - st.min()) / rate + 15.0)
                                         if mode == 'realtime' else None))
 
