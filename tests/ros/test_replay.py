@@ -128,10 +128,13 @@ def test_lockstep_replay_runs_player_and_controller_on_one_cpu_under_sched_batch
             assert proc.poll() is None, proc.communicate()
             for module in ('arc_servo_ros.bag_player', 'arc_servo_ros.arc_controller', 'arc_servo_ros.monitor'):
                 pids = node_pids(module, proc.pid)
-                tids = os.listdir(f'/proc/{pids[0]}/task') if pids else []
-                if len(tids) > 3:           # the main thread and Fast DDS's
-                    seen[module.rsplit('.', 1)[1]] = {(frozenset(os.sched_getaffinity(int(t))),
-                                                       os.sched_getscheduler(int(t))) for t in tids}
+                try:
+                    tids = os.listdir(f'/proc/{pids[0]}/task') if pids else []
+                    if len(tids) > 3:           # the main thread and Fast DDS's
+                        seen[module.rsplit('.', 1)[1]] = {(frozenset(os.sched_getaffinity(int(t))),
+                                                           os.sched_getscheduler(int(t))) for t in tids}
+                except (FileNotFoundError, ProcessLookupError):
+                    continue                    # a thread (or the process) ended while read: look again
             time.sleep(0.2)
     finally:
         stop_all([proc])
