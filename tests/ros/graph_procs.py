@@ -8,7 +8,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -45,6 +45,22 @@ def node_pids(module: str, parent: int | None = None) -> list[int]:
         if b'-m' in argv and module.encode() in argv:
             out.append(pid)
     return out
+
+
+def per_thread(parent: int, what: Callable[[int], object],
+               modules: Sequence[str] = NODE_MODULES) -> dict[str, set[object]]:
+    """Process name (``modules`` and the monitor, children of ``parent``) -> ``what(tid)`` over its threads.
+
+    Raises:
+        AssertionError: A process is not there, or has not started Fast DDS's threads yet.
+    """
+    seen = {}
+    for module in (*modules, 'arc_servo_ros.monitor'):
+        (pid,) = node_pids(module, parent)
+        tids = [int(t) for t in os.listdir(f'/proc/{pid}/task')]
+        assert len(tids) > 3, module          # the main thread and Fast DDS's
+        seen[module.rsplit('.', 1)[1]] = {what(t) for t in tids}
+    return seen
 
 
 def command_lines(*needles: str) -> dict[int, str]:

@@ -20,7 +20,7 @@ from arc_servo.cli import main
 from arc_servo_ros.bag_player import BagPlayer
 from arc_servo_ros.common import QOS_CONTROL, make_executor
 
-from .graph_procs import ENV, node_pids, stop_all
+from .graph_procs import ENV, per_thread, stop_all
 
 pytestmark = pytest.mark.ros
 
@@ -121,21 +121,18 @@ def test_lockstep_replay_runs_player_and_controller_on_one_cpu_under_sched_batch
     assert main(['simulate', '--scenario', 'paper', '--duration', '40', '--out', str(out), '--no-figures']) == 0
     proc = subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'replay', str(out / 'bag'), '--mode', 'lockstep',
                              '--quiet'], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
-    seen: dict[str, set[tuple[frozenset[int], int]]] = {}
+    modules = ('arc_servo_ros.bag_player', 'arc_servo_ros.arc_controller')
     try:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and len(seen) < 3:
+        while True:                         # until every process has started its DDS threads
             assert proc.poll() is None, proc.communicate()
-            for module in ('arc_servo_ros.bag_player', 'arc_servo_ros.arc_controller', 'arc_servo_ros.monitor'):
-                pids = node_pids(module, proc.pid)
-                try:
-                    tids = os.listdir(f'/proc/{pids[0]}/task') if pids else []
-                    if len(tids) > 3:           # the main thread and Fast DDS's
-                        seen[module.rsplit('.', 1)[1]] = {(frozenset(os.sched_getaffinity(int(t))),
-                                                           os.sched_getscheduler(int(t))) for t in tids}
-                except (FileNotFoundError, ProcessLookupError):
-                    continue                    # a thread (or the process) ended while read: look again
-            time.sleep(0.2)
+            try:
+                seen = per_thread(proc.pid, lambda t: (frozenset(os.sched_getaffinity(t)), os.sched_getscheduler(t)),
+                                  modules)
+                break
+            except (AssertionError, ValueError, FileNotFoundError, ProcessLookupError):
+                assert time.monotonic() < deadline, 'the replay\'s processes did not come up'
+                time.sleep(0.2)
     finally:
         stop_all([proc])
     loop = frozenset({min(allowed)})

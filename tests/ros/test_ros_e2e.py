@@ -9,7 +9,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 import pytest
@@ -28,7 +27,7 @@ from .graph_procs import (
     assert_commands_answer_states,
     command_lines,
     graph_processes,
-    node_pids,
+    per_thread,
     start_run,
     stop_all,
     wait_for_data,
@@ -136,18 +135,6 @@ def test_progress_is_a_line_per_second_when_stderr_is_no_terminal(tmp_path: Path
     assert len(ticks) >= 2 and all(line.endswith(' s)') for line in ticks), err
 
 
-def _per_thread(launcher: int, what: Callable[[int], object],
-                modules: Sequence[str] = NODE_MODULES) -> dict[str, set[object]]:
-    """node (and monitor) -> the set of ``what(tid)`` over every thread of its process."""
-    seen = {}
-    for module in (*modules, 'arc_servo_ros.monitor'):
-        (pid,) = node_pids(module, launcher)
-        tids = [int(t) for t in os.listdir(f'/proc/{pid}/task')]
-        assert len(tids) > 3, module          # the main thread and Fast DDS's
-        seen[module.rsplit('.', 1)[1]] = {what(t) for t in tids}
-    return seen
-
-
 def test_a_loop_cpu_this_process_may_not_use_is_a_usage_error(tmp_path: Path) -> None:
     cpu = max(os.sched_getaffinity(0)) + 1
     proc = subprocess.run([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'lockstep', '--duration', '1',
@@ -170,8 +157,8 @@ def test_rt_priority_puts_every_thread_of_each_node_at_its_level(tmp_path: Path)
     proc = start_run(bag, 8.0, '--rt-priority', '50')
     try:
         wait_for_data(bag, proc)
-        levels = _per_thread(proc.pid, lambda t: (os.sched_getscheduler(t), os.sched_getparam(t).sched_priority))
-        cpus = _per_thread(proc.pid, lambda t: frozenset(os.sched_getaffinity(t)))
+        levels = per_thread(proc.pid, lambda t: (os.sched_getscheduler(t), os.sched_getparam(t).sched_priority))
+        cpus = per_thread(proc.pid, lambda t: frozenset(os.sched_getaffinity(t)))
     finally:
         stop_all([proc])
     fifo = os.SCHED_FIFO
@@ -196,8 +183,8 @@ def test_lockstep_runs_the_loop_on_one_cpu_and_the_recorder_on_the_others(tmp_pa
     modules = ('arc_servo_ros.compose', 'arc_servo_ros.recorder') if compose else NODE_MODULES
     try:
         wait_for_data(bag, proc)
-        cpus = _per_thread(proc.pid, lambda t: frozenset(os.sched_getaffinity(t)), modules)
-        policies = _per_thread(proc.pid, os.sched_getscheduler, modules)
+        cpus = per_thread(proc.pid, lambda t: frozenset(os.sched_getaffinity(t)), modules)
+        policies = per_thread(proc.pid, os.sched_getscheduler, modules)
     finally:
         stop_all([proc])
     loop = frozenset({min(allowed) if loop_cpu == 'auto' else int(loop_cpu)})
@@ -222,7 +209,7 @@ def test_sched_policy_sets_the_policy_of_every_thread(tmp_path: Path, mode: str,
     proc = start_run(bag, 60.0 if mode == 'lockstep' else 8.0, '--mode', mode, '--sched-policy', sched_policy)
     try:
         wait_for_data(bag, proc)
-        policies = _per_thread(proc.pid, os.sched_getscheduler)
+        policies = per_thread(proc.pid, os.sched_getscheduler)
     finally:
         stop_all([proc])
     assert policies == dict.fromkeys(('plant_sim', 'arc_controller', 'trajectory', 'recorder', 'monitor'), {policy})

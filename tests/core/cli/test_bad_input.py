@@ -38,11 +38,16 @@ def test_binary_scenario_file(tmp_path: Path) -> None:
     assert not (tmp_path / 'out').exists()
 
 
-def test_rt_priority_out_of_range_is_a_usage_error(tmp_path: Path) -> None:
-    proc = _cli('run', '--rt-priority', '100', '--duration', '1', cwd=tmp_path)
+@pytest.mark.parametrize(('args', 'message'), [
+    (['--rt-priority', '100'], 'argument --rt-priority: 100 is outside 0-99 (the SCHED_FIFO priorities 1-99, or 0 '
+                               'for normal scheduling)'),
+    (['--sched-policy', 'fifo'], "argument --sched-policy: invalid choice: 'fifo' (choose from 'auto', 'normal', "
+                                 "'batch')"),
+])
+def test_a_run_option_out_of_its_range_is_a_usage_error(tmp_path: Path, args: list[str], message: str) -> None:
+    proc = _cli('run', *args, '--duration', '1', cwd=tmp_path)
     assert proc.returncode == 2 and 'Traceback' not in proc.stderr
-    assert proc.stderr.splitlines()[-1] == ('arc-servo run: error: argument --rt-priority: 100 is outside 0-99 '
-                                            '(the SCHED_FIFO priorities 1-99, or 0 for normal scheduling)')
+    assert proc.stderr.splitlines()[-1] == f'arc-servo run: error: {message}'
     assert not (tmp_path / 'bags').exists()                       # nothing started
 
 
@@ -52,14 +57,6 @@ def test_a_loop_cpu_that_is_no_cpu_number_is_a_usage_error(tmp_path: Path, value
     assert proc.returncode == 2 and 'Traceback' not in proc.stderr
     assert proc.stderr.splitlines()[-1] == ("arc-servo run: error: argument --loop-cpu: expected a CPU number, "
                                             f"'auto' or 'none', got {value!r}")
-    assert not (tmp_path / 'bags').exists()
-
-
-def test_an_unknown_sched_policy_is_a_usage_error(tmp_path: Path) -> None:
-    proc = _cli('run', '--sched-policy', 'fifo', '--duration', '1', cwd=tmp_path)
-    assert proc.returncode == 2 and 'Traceback' not in proc.stderr
-    assert proc.stderr.splitlines()[-1] == ("arc-servo run: error: argument --sched-policy: invalid choice: 'fifo' "
-                                            "(choose from 'auto', 'normal', 'batch')")
     assert not (tmp_path / 'bags').exists()
 
 
