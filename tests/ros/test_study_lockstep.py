@@ -20,8 +20,9 @@ def test_lockstep_equals_offline(tmp_path: Path) -> None:
     study = st.run_study(_base(), 0.8, tmp_path, controllers=['arc', 'pid'], noises=['on'],
                          lockstep=lockstep_runner())
     assert len(study.results) == 4 and len(study.agreement) == 2
+    notes = {f'{r.case.controller}/{r.case.engine}': r.note for r in study.results if r.note}
     for a in study.agreement:
-        assert a['same_times'] and a['samples'] == [800, 800], a
+        assert a['same_times'] and a['samples'] == [800, 800], (a, notes)
         assert a['max_abs_du'] <= 1e-9 and a['max_abs_dy'] <= 1e-9, a
         assert a['max_abs_metric_diff'] <= 1e-9, a
     assert st.agreement_ok(study)
