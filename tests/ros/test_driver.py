@@ -115,6 +115,9 @@ def _checked_driver_run(tmp: Path, procs: list) -> tuple[Path, dict]:
     assert all(counts.get(t, 0) == len(s) for t, s in data.topics.items())
     m = json.loads((bag / 'metrics.json').read_text())
     assert m['loop']['invalid_commands'] == 0
+    # the drive was idle (drifting) before t = 0: its divergence bounds start where it stood
+    first = data[contract.TOPIC_STATE].sorted_by('t')
+    assert m['divergence_start'] == {'t': first['t'][0], 'x': [first['x1'][0], first['x2'][0]]}
     summary = _stop(dev)
     assert ' 0 crc errors' in summary, summary
     return bag, m

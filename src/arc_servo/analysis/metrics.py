@@ -49,7 +49,7 @@ METRIC_KEYS = (
     'paper19_epsilon', 'paper19_frac_inside', 'paper19_frac_inside_window',
     'envelope_violated', 'gap_fraction', 'u_limited_fraction', 'theta_at_bound_fraction',
     'theta_at_bound_fractions', 'theta_final', 'theta_true', 'diverged', 'diverged_at', 'diverged_reason',
-    'wall_time', 'real_time_factor',
+    'divergence_start', 'wall_time', 'real_time_factor',
 )
 """Keys of the dict :func:`compute_metrics` returns (documented in its docstring)."""
 
@@ -79,6 +79,10 @@ class RunSeries:
             the diagnostics had the field).
         extra: ``diverged_at`` / ``diverged_reason`` when the producer knows them (an
             offline run, a bag of one); otherwise :func:`divergence` finds them in the data.
+        start: ``(t, x)`` of the plant side's first reported state when the record has no
+            simulator truth (a hardware drive starts wherever it was, not at ``plant.x0``):
+            the divergence rule's e(0) (:meth:`~arc_servo.model.divergence.DivergenceRule.from_config`).
+            None: ``plant.x0``.
     """
 
     config: Mapping[str, Any]
@@ -96,6 +100,7 @@ class RunSeries:
     wall_time: float | None = None
     eps_eff: np.ndarray | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    start: tuple[float, tuple[float, ...]] | None = None
 
     @property
     def window(self) -> np.ndarray:
@@ -219,7 +224,7 @@ def divergence(run: RunSeries) -> tuple[float | None, str | None]:
         (t of the first diverged sample, reason), or (None, None).
     """
     x = run.x if run.x is not None else run.y[:, None]
-    return DivergenceRule.from_config(run.config).verdict(
+    return DivergenceRule.from_config(run.config, run.start).verdict(
         run.t, run.y - run.yd, x, run.u, (run.extra.get('diverged_at'), run.extra.get('diverged_reason')))
 
 
@@ -341,7 +346,9 @@ def compute_metrics(run: RunSeries) -> dict[str, Any]:
       Ω; ``theta_at_bound_fractions``: the same per estimate (``None`` without ARC estimates).
     - ``theta_final``: last ϑ̂; ``theta_true``: true ϑ when known, else ``None``.
     - ``diverged`` (bool), ``diverged_at`` (t of the first diverged sample, or ``None``),
-      ``diverged_reason``: see :func:`divergence`.
+      ``diverged_reason``: see :func:`divergence`; ``divergence_start``: ``{'t', 'x'}`` of
+      the measured state the rule's bounds start from (``run.start``), ``None`` when they
+      start from ``plant.x0``.
     - ``wall_time``, ``real_time_factor`` (duration / wall time): ``None`` when unknown.
 
     Args:
@@ -411,6 +418,7 @@ def compute_metrics(run: RunSeries) -> dict[str, Any]:
         'diverged': diverged_at is not None,
         'diverged_at': diverged_at,
         'diverged_reason': diverged_reason,
+        'divergence_start': None if run.start is None else {'t': run.start[0], 'x': list(run.start[1])},
         'wall_time': None if wall is None else float(wall),
         'real_time_factor': duration / wall if wall else None,
     }
@@ -510,10 +518,13 @@ def series_from_bag(bag: BagData) -> RunSeries:
     wall = bag.custom_data.get(WALL_TIME_KEY)
     # read by name: bags recorded before the diagnostics carried eps_eff have no such field
     eps_eff = di['eps_eff'][i_di] if 'eps_eff' in di.fields else None
+    # Without the simulator's truth the plant side is hardware (or a stand-in for it): it
+    # started wherever it was, so the divergence rule starts from its first reported state.
+    start = None if tr is not None else (float(st['t'][0]), tuple(float(st[f'x{i}'][0]) for i in range(1, n + 1)))
     return RunSeries(cfg, t, st['x1'][keep], yd, co['u'][i_co], di['s'][i_di],
                      di['envelope'][i_di], theta, x=x, u_applied=u_app, w=w, theta_true=th_true,
                      wall_time=None if wall is None else float(wall), eps_eff=eps_eff,
-                     extra=divergence_from_custom_data(bag.custom_data))
+                     extra=divergence_from_custom_data(bag.custom_data), start=start)
 
 
 def metrics_from_result(res: SimResult) -> dict[str, Any]:

@@ -215,6 +215,10 @@ def summary_lines(m: Mapping[str, Any]) -> list[str]:
     lines.append(f"  in backlash gap: {fmt(m['gap_fraction'], '.3f')}   "
                  f"wall {fmt(m['wall_time'], '.3f')}{'' if m['wall_time'] is None else ' s'}   "
                  f"real-time factor {fmt(m['real_time_factor'], '.1f')}")
+    if (start := m.get('divergence_start')) is not None:
+        x = ', '.join(f'{v:.4g}' for v in start['x'])
+        lines.append(f"  divergence bounds from the plant's first state x = [{x}] at t = {start['t']:.4g} s "
+                     '(no simulator truth: not plant.x0)')
     lines.extend(f'  WARNING: {note}' for note in outcome_notes(m))
     return lines
 

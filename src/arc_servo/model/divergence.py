@@ -39,13 +39,20 @@ the reference, the initial state and the parameter box (docs/deviations.md, row 
 * ``diverged_saturation_time`` = 1 / (2 (mb)_min k_s1): the slowest time constant of the
   Theorem-1 envelope (19) over the parameter box. A command clamped for longer than the
   envelope takes to contract is no longer the law's.
+
+e(0) is the configuration's ``plant.x0`` against the reference at t = 0, except for a record
+whose plant side is not the simulator (no truth topic: a hardware drive, which sits wherever
+it was when the run began): there it is the first state the plant side reported
+(``start`` of :meth:`DivergenceRule.from_config`). A virtual drive left idle for 9 s before a
+run starts at x1 = 9.15 instead of 0.1; judged from ``plant.x0``, the controller's pull-in
+(|x2| up to 98.7) was called a divergence.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -119,15 +126,23 @@ class DivergenceRule:
     period: float
 
     @classmethod
-    def from_config(cls, config: Mapping[str, Any]) -> DivergenceRule:
+    def from_config(cls, config: Mapping[str, Any],
+                    start: tuple[float, Sequence[float]] | None = None) -> DivergenceRule:
         """The rule of a normalised scenario (:meth:`~arc_servo.scenario.Scenario.to_dict`, a bag's config).
 
         Args:
             config: The configuration; ``run.diverged_*`` missing or ``null`` take the defaults
                 of the module docstring (a bag recorded before these fields existed too).
+            start: ``(t, x)`` of the first state the plant side reported, for a plant whose
+                start is not the configuration's ``plant.x0`` (a hardware drive sits wherever
+                it was when the run began): the defaults then take e(0) from that state
+                against y_d(t). None: ``plant.x0`` at t = 0.
 
         Returns:
             The rule.
+
+        Raises:
+            ValueError: ``start`` does not have one value per state component.
         """
         pl, ct, bd = config['plant'], config['controller'], config['bounds']
         run = config.get('run') or {}
@@ -135,7 +150,8 @@ class DivergenceRule:
         lam = float(ct['lambda'])
         traj = make_trajectory(config['trajectory'])
         size = traj.bounds(n - 1)
-        e0 = [float(x) - yd for x, yd in zip(pl['x0'], traj.derivatives(0.0, n - 1), strict=True)]
+        t0, x0 = (0.0, pl['x0']) if start is None else (float(start[0]), start[1])
+        e0 = [float(x) - yd for x, yd in zip(x0, traj.derivatives(t0, n - 1), strict=True)]
         scale = [size[j] + sum(math.comb(j, k) * lam ** (j - k) * abs(e0[k]) for k in range(j + 1))
                  for j in range(n)]
         x_max = run.get('diverged_x_max')

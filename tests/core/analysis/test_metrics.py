@@ -67,6 +67,22 @@ def test_bag_without_truth(run_and_bag: tuple[object, Path]) -> None:
     m = metrics_from_bag(bag)
     assert m['gap_fraction'] is None and m['theta_true'] is None
     assert m['e_max_abs'] is not None
+    # no truth: the plant side may be a drive, judged from the first state it reported
+    assert m['divergence_start'] == {'t': 0.0, 'x': [0.1, 1.0]}
+    assert metrics_from_bag(read_bag(path))['divergence_start'] is None
+
+
+def test_divergence_judged_from_the_measured_start() -> None:
+    """A drive that starts at x1 = 30 (e(0) = 30 > 21 = e_max of plant.x0) has not diverged there."""
+    K = 100
+    x = np.column_stack([np.full(K, 30.0), np.zeros(K)])
+    from_x0 = compute_metrics(_series(K, y=x[:, 0], x=x))
+    assert from_x0['diverged_reason'] == '|e| = 30 > run.diverged_e_max = 21' and from_x0['diverged_at'] == 0.0
+    measured = compute_metrics(_series(K, y=x[:, 0], x=x, start=(0.0, (30.0, 0.0))))
+    assert not measured['diverged'] and measured['divergence_start'] == {'t': 0.0, 'x': [30.0, 0.0]}
+    assert "  divergence bounds from the plant's first state x = [30, 0] at t = 0 s (no simulator truth: " \
+           'not plant.x0)' in summary_lines(measured)
+    assert not any('divergence bounds' in line for line in summary_lines(from_x0))
 
 
 def _series(K: int = 100, **kw: object) -> RunSeries:

@@ -21,6 +21,22 @@ def test_paper_defaults_are_derived_from_reference_x0_and_box() -> None:
     assert (r.e_max, r.x_max, r.saturation_time, r.u_limit, r.period) == (21.0, (21.0, 98.0), 0.25, 1000.0, 0.001)
 
 
+def test_a_measured_start_replaces_x0() -> None:
+    """A hardware drive starts where it stands: e(0) is its first state against y_d at its t."""
+    cfg = load_scenario('paper').to_dict()
+    # y_d(0) = 0, ẏ_d(0) = 4.4: e(0) = 9.15, ė(0) = 2.85 - 4.4; 10·(2 + 9.15), 10·(4.4 + 20·9.15 + 1.55)
+    r = DivergenceRule.from_config(cfg, (0.0, (9.15, 2.85)))
+    assert (r.e_max, r.x_max[0], r.saturation_time) == (111.5, 111.5, 0.25)
+    assert r.x_max[1] == pytest.approx(1889.5, rel=1e-15)
+    assert DivergenceRule.from_config(cfg, (0.0, (0.1, 1.0))) == DivergenceRule.from_config(cfg)
+    # on the reference at t = 0.3: no initial error, the bounds are the reference's alone
+    sc = load_scenario('paper')
+    on_ref = DivergenceRule.from_config(cfg, (0.3, tuple(sc.trajectory.derivatives(0.3, 1))))
+    assert (on_ref.e_max, on_ref.x_max) == (20.0, (20.0, 44.0))
+    with pytest.raises(ValueError):
+        DivergenceRule.from_config(cfg, (0.0, (9.15,)))
+
+
 def test_stated_bounds_win_and_are_checked() -> None:
     sc = load_scenario('paper').with_overrides(run={'diverged_e_max': 0.5, 'diverged_x_max': [3, 7],
                                                     'diverged_saturation_time': 0.01})
