@@ -18,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from arc_servo.shm import clean_shm
+
 REQUIRED_MODULES = ('rclpy', 'arc_servo_ros')
 REQUIRE_ENV = 'ARC_SERVO_REQUIRE_ROS'
 HERE = Path(__file__).resolve().parent
@@ -74,6 +76,16 @@ def ros(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     # in /dev/shm for the rest of the test session (and the later tests' checks find them).
     gc.collect()
     rclpy.shutdown()
+
+
+@pytest.fixture(autouse=True)
+def _no_stale_shm() -> Iterator[None]:
+    """Each ROS test starts without Fast DDS files of dead processes, so its own closing
+    ``clean_shm().removed == 0`` judges what its processes left, not what an earlier test's
+    killed or timed-out process did (CI, 2026-12-16: one such file failed a test that
+    kills nothing)."""
+    clean_shm()
+    yield
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
