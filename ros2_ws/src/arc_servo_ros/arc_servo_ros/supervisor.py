@@ -28,13 +28,49 @@ STOP_WAIT = 5.0
 """Seconds a node gets to exit after SIGINT before it is killed (unless the caller says)."""
 
 
+DDS_PORT_BASE, DDS_DOMAIN_GAIN = 7400, 250
+"""The RTPS port mapping Fast DDS uses (PB, DG): every participant of domain d binds UDP ports
+in 7400 + 250·d ... 7400 + 250·d + 249 (discovery and user traffic, unicast and multicast)."""
+
+DOMAIN_IDS = range(1, 102)
+"""The ROS_DOMAIN_IDs a run may take (1–101 work with Fast DDS's default ports)."""
+
+
+def domains_in_use(tables: Sequence[str] = ('/proc/net/udp', '/proc/net/udp6')) -> set[int]:
+    """The DDS domains some participant in this network namespace uses: one of its UDP ports is bound.
+
+    Args:
+        tables: The kernel's socket tables to read.
+
+    Returns:
+        Domain ids (an unrelated socket in a domain's port range counts too: that domain is
+        only left out).
+    """
+    used = set()
+    for table in tables:
+        try:
+            with open(table) as fh:
+                rows = fh.readlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            port = int(row.split()[1].rsplit(':', 1)[1], 16)
+            if port >= DDS_PORT_BASE:
+                used.add((port - DDS_PORT_BASE) // DDS_DOMAIN_GAIN)
+    return used
+
+
 def fresh_domain_id() -> int:
-    """A ROS_DOMAIN_ID for this run, different from the caller's (1–101 work with Fast DDS)."""
+    """A ROS_DOMAIN_ID for this run: not the caller's, and not one a live participant uses.
+
+    A graph on the domain of another (a second run at the same time: 1 in 101 when drawn
+    blindly) would take its commands and states as its own. If every id is taken, any but
+    the caller's.
+    """
     current = os.environ.get('ROS_DOMAIN_ID')
-    while True:
-        d = random.SystemRandom().randint(1, 101)
-        if str(d) != current:
-            return d
+    mine = [d for d in DOMAIN_IDS if str(d) != current]
+    busy = domains_in_use()
+    return random.SystemRandom().choice([d for d in mine if d not in busy] or mine)
 
 
 def work_dir() -> Path:
