@@ -519,8 +519,15 @@ def series_from_bag(bag: BagData) -> RunSeries:
     # read by name: bags recorded before the diagnostics carried eps_eff have no such field
     eps_eff = di['eps_eff'][i_di] if 'eps_eff' in di.fields else None
     # Without the simulator's truth the plant side is hardware (or a stand-in for it): it
-    # started wherever it was, so the divergence rule starts from its first reported state.
-    start = None if tr is not None else (float(st['t'][0]), tuple(float(st[f'x{i}'][0]) for i in range(1, n + 1)))
+    # started wherever it was, so the divergence rule starts from its first reported state
+    # (the first finite one: NaN bounds would let every sample pass).
+    start = None
+    if tr is None:
+        xs = np.column_stack([st[f'x{i}'] for i in range(1, n + 1)])
+        finite = np.flatnonzero(np.isfinite(xs).all(axis=1) & np.isfinite(st['t']))
+        if finite.size:
+            k = int(finite[0])
+            start = (float(st['t'][k]), tuple(float(v) for v in xs[k]))
     return RunSeries(cfg, t, st['x1'][keep], yd, co['u'][i_co], di['s'][i_di],
                      di['envelope'][i_di], theta, x=x, u_applied=u_app, w=w, theta_true=th_true,
                      wall_time=None if wall is None else float(wall), eps_eff=eps_eff,

@@ -72,6 +72,16 @@ def test_bag_without_truth(run_and_bag: tuple[object, Path]) -> None:
     assert metrics_from_bag(read_bag(path))['divergence_start'] is None
 
 
+def test_the_measured_start_is_the_first_finite_state(tmp_path: Path) -> None:
+    """A drive's first frame without a usable state (NaN) does not make NaN bounds, which nothing exceeds."""
+    res = simulate(load_scenario('paper').with_overrides(run={'duration': 0.05, 'transient': 0.0}))
+    second = [float(v) for v in res.x[1]]
+    res.x[0, 1] = np.nan
+    path = write_result_bag(res, tmp_path / 'bag')
+    bag = read_bag(path, topics=['/servo/desired', '/servo/state', '/servo/command', '/servo/controller/diagnostics'])
+    assert metrics_from_bag(bag)['divergence_start'] == {'t': 0.001, 'x': second}
+
+
 def test_divergence_judged_from_the_measured_start() -> None:
     """A drive that starts at x1 = 30 (e(0) = 30 > 21 = e_max of plant.x0) has not diverged there."""
     K = 100
