@@ -64,8 +64,9 @@ def fresh_domain_id() -> int:
     """A ROS_DOMAIN_ID for this run: not the caller's, and not one a live participant uses.
 
     A graph on the domain of another (a second run at the same time: 1 in 101 when drawn
-    blindly) would take its commands and states as its own. If every id is taken, any but
-    the caller's.
+    blindly) would take its commands and states as its own. Two launchers that draw within
+    the same instant, before either graph has bound its ports, can still meet. If every id
+    is taken, any but the caller's.
     """
     current = os.environ.get('ROS_DOMAIN_ID')
     mine = [d for d in DOMAIN_IDS if str(d) != current]
