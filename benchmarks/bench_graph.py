@@ -49,6 +49,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from arc_servo_ros.launcher import resolve_loop_cpu
+from arc_servo_ros.params_file import COMPOSED_PROCESS
 from arc_servo_ros.supervisor import batch_scheduling, cpu_placement, fresh_domain_id, graph_env, preexec
 
 HERE = Path(__file__).resolve().parent
@@ -204,10 +205,9 @@ def _proc_cpu(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / _TICK
 
 
-FLOOR_AS = {'plant': 'plant_sim', 'controller': 'arc_controller', 'composed': 'plant_sim'}
+FLOOR_AS = {'plant': 'plant_sim', 'controller': 'arc_controller', 'composed': COMPOSED_PROCESS}
 """The graph's process whose CPU placement (``supervisor.cpu_placement``) a floor role gets, where
-its name differs (``trajectory`` and ``recorder`` are the same; the launcher gives the composed
-process the plant's)."""
+its name differs (``trajectory`` and ``recorder`` are the same)."""
 
 FLOOR_ROLES = {'separate': ('recorder', 'trajectory', 'controller', 'plant'), 'composed': ('recorder', 'composed'),
                'driver': ('recorder', 'trajectory', 'controller', 'device', 'driver')}

@@ -19,6 +19,7 @@ from arc_servo.contract import contract
 from arc_servo.scenario import load_scenario
 from arc_servo.shm import clean_shm
 from arc_servo.sim.result_bag import DIVERGENCE_KEY
+from arc_servo_ros import launcher
 from arc_servo_ros.supervisor import fresh_domain_id
 
 from .graph_procs import (
@@ -214,6 +215,15 @@ def test_sched_policy_sets_the_policy_of_every_thread(tmp_path: Path, mode: str,
         stop_all([proc])
     assert policies == dict.fromkeys(('plant_sim', 'arc_controller', 'trajectory', 'recorder', 'monitor'), {policy})
     assert json.loads(read_bag(bag).custom_data['arc_servo.graph'])['sched_policy'] == recorded
+
+
+def test_an_unknown_sched_policy_is_a_usage_error_of_the_launcher(tmp_path: Path) -> None:
+    """launch() called from Python (the CLI's choices never let one through): refused before anything starts."""
+    with pytest.raises(launcher.UsageError,
+                       match=r"^--sched-policy: unknown scheduling policy 'fifo'; choose from auto, normal, batch$"):
+        launcher.launch(load_scenario('paper'), mode='lockstep', duration=1.0, bag=tmp_path / 'bag',
+                        sched_policy='fifo')
+    assert not (tmp_path / 'bag').exists()
 
 
 def test_run_rejects_invalid_scenario(tmp_path: Path) -> None:

@@ -252,8 +252,6 @@ def launch(sc: Scenario, *, mode: str, duration: float, bag: Path, plant: str = 
         if 'plant_sim' in modules and pnode in levels:
             levels.setdefault('plant_sim', levels[pnode])  # the simulated robot: the plant side's level
         cpus = cpu_placement(pinned, os.sched_getaffinity(0), pnode)
-        if compose and cpus:
-            cpus[COMPOSED_PROCESS] = cpus['plant_sim']
 
         def start(name: str, respawned: bool = False) -> None:
             # a respawned managed node activates itself: the monitor brought up its predecessor

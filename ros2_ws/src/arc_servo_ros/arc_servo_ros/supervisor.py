@@ -224,8 +224,9 @@ def rt_levels(prio: int, plant: str = 'plant_sim') -> dict[str, int]:
             'recorder': max(prio - 2, 1)}
 
 
-LOOP_PROCESSES = ('plant_sim', 'arc_controller', 'trajectory')
-"""The processes a pinned loop puts on its one CPU (:func:`cpu_placement`), with the plant side's."""
+LOOP_PROCESSES = ('plant_sim', 'arc_controller', 'trajectory', COMPOSED_PROCESS)
+"""The processes a pinned loop puts on its one CPU (:func:`cpu_placement`), with the plant side's
+(the three loop nodes, or ``--compose``'s one process of them)."""
 
 MONITOR = 'monitor'
 """The launcher's monitor process, in :func:`cpu_placement`'s result."""
@@ -242,11 +243,11 @@ def cpu_placement(loop_cpu: int | None, allowed: Sequence[int] | set[int],
     the trajectory share ``loop_cpu`` and the recorder and the monitor take the other allowed
     CPUs: lockstep with separate processes ran 1.6x as fast (2026-12-16, 4 alternate pairs,
     2.25 -> 3.72x real time; docs/benchmarks.md, "One CPU for the lockstep chain"). Composed
-    (the launcher gives the loop's one process the plant's set), pinning alone gained nothing
-    measurable, but pinned and under SCHED_BATCH (:func:`batch_scheduling`) it ran 1.27x as
-    fast as neither (10 pairs, 6.21 -> 7.91x; "SCHED_BATCH for lockstep"). Not in realtime
-    mode, where plant and controller do overlap (on time 0.79-0.96 pinned against
-    0.88-0.97). The price: a pinned process cannot leave its CPU when other work takes it.
+    (the loop's one process with them), pinning alone gained nothing measurable, but pinned
+    and under SCHED_BATCH (:func:`batch_scheduling`) it ran 1.27x as fast as neither (10
+    pairs, 6.21 -> 7.91x; "SCHED_BATCH for lockstep"). Not in realtime mode, where plant and
+    controller do overlap (on time 0.79-0.96 pinned against 0.88-0.97). The price: a pinned
+    process cannot leave its CPU when other work takes it.
 
     Args:
         loop_cpu: CPU of the loop's processes, or None: no pinning.
