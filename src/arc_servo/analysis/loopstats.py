@@ -56,8 +56,11 @@ def loop_stats(bag: BagData, period: float) -> dict[str, Any]:
         period: Nominal loop period T (s).
 
     Returns:
-        ``rates`` (Hz per topic, from the recorder's receive times), ``longest_gap`` (s
-        per topic), ``on_time_fraction``, ``latency`` (median, p99, max in s),
+        ``rates`` (Hz per topic, from the recorder's receive times: messages over the span
+        of the plant's states plus one period; the reference over its own), ``longest_gap``
+        (s per topic, within that span: a topic that fell silent before the end has that
+        silence),
+        ``on_time_fraction``, ``latency`` (median, p99, max in s),
         ``missed_cycles`` (cycles the plant did not run on time: Σ round(dt/T) − 1),
         ``late_commands``, ``stalls`` (count and longest dt above 2 ms) and
         ``invalid_commands``, ``watchdog`` (trips, cycles and seconds in the safe state,
@@ -67,14 +70,23 @@ def loop_stats(bag: BagData, period: float) -> dict[str, Any]:
         Missing timing topic (offline or lockstep run): only rates, gaps and skipped states.
     """
     out: dict[str, Any] = {'rates': {}, 'longest_gap': {}, 'period': period}
+    # Every topic that follows the states is judged over their span (its own span without
+    # them): a respawned controller that never started (a fault test, 2026-12-16) left the
+    # commands at t = 1.9 s of 16, and over their own span they had 813 Hz and a longest
+    # gap of 0.03 s.
+    clock = bag.topics.get(TOPIC_STATE)
+    loop_span = (clock.log_time_ns[[0, -1]] * 1e-9) if clock is not None and len(clock) >= 2 else None
     for topic in (TOPIC_STATE, TOPIC_COMMAND, TOPIC_DESIRED, TOPIC_DIAGNOSTICS, TOPIC_TRUTH,
                   TOPIC_PLANT_TIMING):
         if topic not in bag.topics or len(bag.topics[topic]) < 2:
             continue
         ts = bag.topics[topic].log_time_ns * 1e-9
-        span = ts[-1] - ts[0]
-        out['rates'][topic] = (len(ts) - 1) / span if span > 0 else None
-        out['longest_gap'][topic] = float(np.max(np.diff(ts)))
+        # (the reference goes out `preview` ahead, so it ends that long before the states)
+        first, last = (ts[0], ts[-1]) if loop_span is None or topic == TOPIC_DESIRED else loop_span
+        # n messages over n periods: a loop topic on every cycle has exactly 1/T
+        out['rates'][topic] = float(len(ts) / (last - first + period))
+        # the silence before a topic's first message and after its last one counts too
+        out['longest_gap'][topic] = float(np.max(np.diff(np.concatenate(([first], ts, [last])))))
     if TOPIC_STATE in bag.topics and len(bag.topics[TOPIC_STATE]):
         cmd = bag.topics.get(TOPIC_COMMAND)
         answered = (np.isin(bag.topics[TOPIC_STATE]['t'], cmd['t_state']) if cmd is not None and len(cmd)

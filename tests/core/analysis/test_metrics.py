@@ -173,3 +173,27 @@ def test_loop_stats_counts_states_without_a_command(run_and_bag: tuple[object, P
     thinned = dataclasses.replace(bag, topics={**bag.topics, '/servo/command': TopicSeries(
         cmd.fields, cmd.log_time_ns[keep], cmd.data[keep])})
     assert loop_stats(thinned, 1e-3)['skipped_states'] == int(np.sum(~keep)) > 0
+
+
+def test_loop_stats_judge_a_topic_that_fell_silent_over_the_whole_loop(run_and_bag: tuple[object, Path]) -> None:
+    """Rates and gaps are over the states' span: commands that stop early show it."""
+    _, path = run_and_bag
+    bag = read_bag(path)
+    state = bag['/servo/state'].log_time_ns * 1e-9
+    span = state[-1] - state[0] + 1e-3
+    full = loop_stats(bag, 1e-3)
+    assert full['rates']['/servo/state'] == len(state) / span
+    assert full['longest_gap']['/servo/command'] == float(np.max(np.diff(bag['/servo/command'].log_time_ns * 1e-9)))
+    # the controller gone after its first 300 commands (a respawn that never came back)
+    cmd = bag['/servo/command']
+    keep = np.arange(len(cmd)) < 300
+    cut = dataclasses.replace(bag, topics={**bag.topics, '/servo/command': TopicSeries(
+        cmd.fields, cmd.log_time_ns[keep], cmd.data[keep])})
+    loop = loop_stats(cut, 1e-3)
+    assert loop['rates']['/servo/command'] == 300 / span
+    assert loop['longest_gap']['/servo/command'] == state[-1] - cmd.log_time_ns[299] * 1e-9 > 0.6
+    # the reference, published `preview` ahead (all of it 0.3 s early here), keeps its own span
+    ref = bag['/servo/desired']
+    early = dataclasses.replace(bag, topics={**bag.topics, '/servo/desired': TopicSeries(
+        ref.fields, ref.log_time_ns - 300_000_000, ref.data)})
+    assert loop_stats(early, 1e-3)['longest_gap']['/servo/desired'] == float(np.max(np.diff(ref.log_time_ns * 1e-9)))
