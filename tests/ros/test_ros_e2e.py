@@ -372,6 +372,9 @@ def test_nodes_started_one_by_one_as_in_the_readme(tmp_path: Path) -> None:
     n_state = len(data['/servo/state'])
     assert n_state > 0.5 * 3000
     assert_commands_answer_states(data)
+    # the loop closed from t = 0 (the params file's wait_matched): the controller's first
+    # command answers one of the first states, not one after a late match
+    assert data['/servo/command'].sorted_by('t')['t_state'][0] < 0.2
     expected_cfg = load_scenario('paper').to_dict()
     expected_cfg['run']['duration'] = 3.0
     assert json.loads(data.custom_data[CONFIG_KEY]) == expected_cfg
@@ -381,6 +384,33 @@ def test_nodes_started_one_by_one_as_in_the_readme(tmp_path: Path) -> None:
     m = json.loads((bag / 'metrics.json').read_text())
     assert 0.5 * n_state <= m['samples'] <= n_state      # the states a command answered
     assert m['loop']['on_time_fraction'] is not None     # the realtime loop statistics, from the bag alone
+
+
+def test_hand_started_nodes_wait_for_their_loop_partners(tmp_path: Path) -> None:
+    """With the params file's ``wait_matched``, plant_sim and trajectory started without the
+    controller (and the recorder) do not listen for the stamp: ``arc-servo start`` gets no
+    listener and publishes nothing; each node's log names the partner it waits for."""
+    env = _private_domain()
+    params = tmp_path / 'params.yaml'
+    made = _cli('params', '--scenario', 'paper', '--mode', 'realtime', '--duration', '3', '--bag',
+                str(tmp_path / 'bag'), '--out', str(params), env=env)
+    assert made.returncode == 0, made.stderr
+    lib = Path(__file__).resolve().parents[2] / 'ros2_ws' / 'install' / 'arc_servo_ros' / 'lib' / 'arc_servo_ros'
+    logs = {name: tmp_path / f'{name}.log' for name in ('plant_sim', 'trajectory')}
+    nodes = []
+    try:
+        for name, log in logs.items():
+            with open(log, 'wb') as fh:
+                nodes.append(subprocess.Popen([str(lib / name), '--ros-args', '--params-file', str(params)],
+                                              stdout=fh, stderr=subprocess.STDOUT, env=env))
+        started = _cli('start', '--expect', '1', '--timeout', '4', env=env)
+        assert started.returncode == 1 and 'only 0 of 1 node(s) listened' in started.stderr, started.stderr
+    finally:
+        for p in nodes:
+            p.send_signal(signal.SIGINT)
+            p.wait(30)
+    assert '/servo/command reader: 0/1 writers' in logs['plant_sim'].read_text()
+    assert '/servo/desired writer: 0/2 readers' in logs['trajectory'].read_text()
 
 
 def test_start_without_listeners_fails() -> None:

@@ -292,6 +292,12 @@ def run_params(args: argparse.Namespace) -> int:
             return 2
     params = params_file.node_parameters(sc, args.mode, sc.run.duration, args.bag, 'manual', plant=args.plant,
                                          port=args.port, ros2_control=hw)
+    # the loop nodes listen for `arc-servo start` only once matched with their partners; not
+    # the recorder, which needs no stamp (`--expect 3` counts the loop nodes)
+    loop = ros_module('arc_servo_ros.common').format_matched(ros_module('arc_servo_ros.monitor').LOOP_ENDPOINTS)
+    for name in params:
+        if name != 'recorder':
+            params[name]['wait_matched'] = loop
     params_file.write_params_file(params, args.out)
     print(f'wrote {args.out} (nodes: {", ".join(params)})')
     return 0

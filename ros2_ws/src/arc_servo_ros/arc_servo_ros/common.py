@@ -547,8 +547,8 @@ class StartGate:
     has: the launcher's monitor publishes the stamp when it has seen the graph *and* every
     node of the run listens, but each pair of participants discovers the other on its own,
     and one node once missed two others for a whole run while the monitor saw them all
-    (docs/node_graph.md, "Start"). Without it the node listens at once (a node started by
-    hand, ``arc-servo start``).
+    (docs/node_graph.md, "Start"); ``arc-servo params`` writes the loop's own table for nodes
+    started by hand. Without it the node listens at once.
 
     Args:
         node: The node.

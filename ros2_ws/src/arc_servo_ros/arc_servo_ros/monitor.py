@@ -69,6 +69,20 @@ def expected_endpoints(mode: str, plant: str = 'sim',
     return exp
 
 
+LOOP_ENDPOINTS = {contract.TOPIC_STATE: (1, 2), contract.TOPIC_COMMAND: (1, 2), contract.TOPIC_DESIRED: (1, 2)}
+"""The loop's own topics, writer and readers (the loop partner and the recorder), each node's view.
+
+``arc-servo params`` gives the loop nodes of a graph started by hand this ``wait_matched``
+(the launcher gives the whole graph, :func:`expected_endpoints`): without it a node listened
+for the stamp at once, so the loop could start before the controller was matched with the
+plant (discovery takes 2-3 s here at times), and nothing recorded why a CI run of the
+README's procedure answered 20 % of a 3 s run's states (2026-12-16). The readers count the
+recorder: a writer matched with the recorder alone does not yet send to its loop partner.
+Only these topics, so that a plant node written from the contract alone (no truth, no
+timing topic) starts as well.
+"""
+
+
 def monitor(mode: str, duration: float, timeout: float, progress: bool,
             endpoints: dict[str, tuple[int, int]] | None = None, *, stall: float,
             t_end: float | None = None, wall_limit: float | None = None, label: str = 'run',
