@@ -40,6 +40,20 @@ if TYPE_CHECKING:
     from .ros2_control_io import Ros2ControlSetup
 
 
+LOOP_ENDPOINTS = {contract.TOPIC_STATE: (1, 2), contract.TOPIC_COMMAND: (1, 2), contract.TOPIC_DESIRED: (1, 2)}
+"""The loop's own topics, writer and readers (the loop partner and the recorder), each node's view.
+
+``arc-servo params`` gives the loop nodes of a graph started by hand this ``wait_matched``
+(the launcher gives the whole graph, :func:`expected_endpoints`): without it a node listened
+for the stamp at once, so the loop could start before the controller was matched with the
+plant (discovery takes 2-3 s here at times), and nothing recorded why a CI run of the
+README's procedure answered 20 % of a 3 s run's states (2026-12-16). The readers count the
+recorder: a writer matched with the recorder alone does not yet send to its loop partner.
+Only these topics, so that a plant node written from the contract alone (no truth, no
+timing topic) starts as well.
+"""
+
+
 def expected_endpoints(mode: str, plant: str = 'sim',
                        ros2_control: Ros2ControlSetup | None = None) -> dict[str, tuple[int, int]]:
     """What the run's graph must show before t = 0.
@@ -57,8 +71,7 @@ def expected_endpoints(mode: str, plant: str = 'sim',
         :class:`arc_servo_ros.common.StartGate`).
     """
     sim = plant == 'sim' or (plant == 'ros2_control' and ros2_control is not None and ros2_control.simulated)
-    exp = {contract.TOPIC_STATE: (1, 2), contract.TOPIC_COMMAND: (1, 2), contract.TOPIC_DESIRED: (1, 2),
-           contract.TOPIC_DIAGNOSTICS: (1, 1), contract.TOPIC_TRUTH: (1, 1) if sim else (0, 1),
+    exp = {**LOOP_ENDPOINTS, contract.TOPIC_DIAGNOSTICS: (1, 1), contract.TOPIC_TRUTH: (1, 1) if sim else (0, 1),
            contract.TOPIC_PLANT_TIMING: (1, 1), TOPIC_START: (1, 4)}
     if plant == 'ros2_control' and ros2_control is not None:
         exp[ros2_control.state_topic] = (int(sim), 1)
@@ -67,20 +80,6 @@ def expected_endpoints(mode: str, plant: str = 'sim',
     if mode == 'lockstep':
         exp[contract.TOPIC_CLOCK] = (1, 1)
     return exp
-
-
-LOOP_ENDPOINTS = {contract.TOPIC_STATE: (1, 2), contract.TOPIC_COMMAND: (1, 2), contract.TOPIC_DESIRED: (1, 2)}
-"""The loop's own topics, writer and readers (the loop partner and the recorder), each node's view.
-
-``arc-servo params`` gives the loop nodes of a graph started by hand this ``wait_matched``
-(the launcher gives the whole graph, :func:`expected_endpoints`): without it a node listened
-for the stamp at once, so the loop could start before the controller was matched with the
-plant (discovery takes 2-3 s here at times), and nothing recorded why a CI run of the
-README's procedure answered 20 % of a 3 s run's states (2026-12-16). The readers count the
-recorder: a writer matched with the recorder alone does not yet send to its loop partner.
-Only these topics, so that a plant node written from the contract alone (no truth, no
-timing topic) starts as well.
-"""
 
 
 def monitor(mode: str, duration: float, timeout: float, progress: bool,
