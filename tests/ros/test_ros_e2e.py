@@ -408,7 +408,8 @@ def test_hand_started_nodes_wait_for_their_loop_partners(tmp_path: Path) -> None
     finally:
         for p in nodes:
             p.send_signal(signal.SIGINT)
-            p.wait(30)
+        codes = [p.wait(30) for p in nodes]
+    assert codes == [0, 0], {n: log.read_text()[-500:] for n, log in logs.items()}     # waiting is no fault
     assert '/servo/command reader: 0/1 writers' in logs['plant_sim'].read_text()
     assert '/servo/desired writer: 0/2 readers' in logs['trajectory'].read_text()
 
