@@ -158,7 +158,7 @@ def test_deactivate_and_reactivate_a_running_controller(tmp_path: Path) -> None:
     theta = [i for i, f in enumerate(dg.fields) if f.startswith('theta')]
     # kept estimates: the first adaptation after the pause starts from the values before it,
     # not from theta0 (the run's first sample). That first step is taken on the pause's huge
-    # s, so its size measures the pause (a CI run: s = 180 after a 4 s pause, a step of 0.097
+    # s, so its size measures the pause (a CI run: s = 180 after it, a step of 0.097
     # against 2.8 from theta0): judged against the distance a reset would show.
     first = dg.data[0][theta]
     step = np.max(np.abs(resumed[theta] - before[theta]))
