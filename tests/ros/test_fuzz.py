@@ -348,9 +348,10 @@ def test_realtime_fuzzed_still_tracks(ros: None, tmp_path: Path) -> None:
             assert let_through and let_through <= sent, (topic, sorted(let_through - sent)[:3])
         med, rms, top = float(np.median(e)), float(np.sqrt(np.mean(e ** 2))), float(np.max(e))
         print(f'attempt {n}: |e| median {med:.3g}, rms {rms:.3g}, max {top:.3g}; degraded: {degraded}')
-        if (med < 1e-3 and rms < 3e-3 and top < 5e-2) or not degraded:
+        within = med < 1e-3 and rms < 3e-3 and top < 5e-2
+        if within or not degraded:
             break
-    if degraded and not (med < 1e-3 and rms < 3e-3 and top < 5e-2):
+    if degraded and not within:
         print('tracking not judged: both runs degraded (the validators were)')
         return
     assert med < 1e-3, (med, degraded)

@@ -323,6 +323,10 @@ def test_injected_stall_is_survived_and_reported(tmp_path: Path) -> None:
     assert m['s_max_abs_window'] < 5.0
 
 
+NODE_SCRIPTS = Path(__file__).resolve().parents[2] / 'ros2_ws' / 'install' / 'arc_servo_ros' / 'lib' / 'arc_servo_ros'
+"""The workspace's installed console scripts of the nodes (the README's ``$L``)."""
+
+
 def _cli(*args: str, env: dict[str, str], timeout: float = 120) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, '-m', 'arc_servo.cli', *args], capture_output=True, text=True,
                           env=env, timeout=timeout)
@@ -341,13 +345,12 @@ def test_nodes_started_one_by_one_as_in_the_readme(tmp_path: Path) -> None:
     made = _cli('params', '--scenario', 'paper', '--mode', 'realtime', '--duration', '3', '--bag', str(bag),
                 '--out', str(params), env=env)
     assert made.returncode == 0, made.stderr
-    lib = Path(__file__).resolve().parents[2] / 'ros2_ws' / 'install' / 'arc_servo_ros' / 'lib' / 'arc_servo_ros'
     nodes: dict[str, subprocess.Popen[bytes]] = {}
     logs = {name: tmp_path / f'{name}.log' for name in ('recorder', 'plant_sim', 'arc_controller', 'trajectory')}
     try:
         for name, log in logs.items():
             with open(log, 'wb') as fh:
-                nodes[name] = subprocess.Popen([str(lib / name), '--ros-args', '--params-file', str(params)],
+                nodes[name] = subprocess.Popen([str(NODE_SCRIPTS / name), '--ros-args', '--params-file', str(params)],
                                                stdout=fh, stderr=subprocess.STDOUT, env=env)
         started = _cli('start', '--expect', '3', env=env)     # the recorder needs no start stamp
         assert started.returncode == 0, started.stderr
@@ -395,13 +398,12 @@ def test_hand_started_nodes_wait_for_their_loop_partners(tmp_path: Path) -> None
     made = _cli('params', '--scenario', 'paper', '--mode', 'realtime', '--duration', '3', '--bag',
                 str(tmp_path / 'bag'), '--out', str(params), env=env)
     assert made.returncode == 0, made.stderr
-    lib = Path(__file__).resolve().parents[2] / 'ros2_ws' / 'install' / 'arc_servo_ros' / 'lib' / 'arc_servo_ros'
     logs = {name: tmp_path / f'{name}.log' for name in ('plant_sim', 'trajectory')}
     nodes = []
     try:
         for name, log in logs.items():
             with open(log, 'wb') as fh:
-                nodes.append(subprocess.Popen([str(lib / name), '--ros-args', '--params-file', str(params)],
+                nodes.append(subprocess.Popen([str(NODE_SCRIPTS / name), '--ros-args', '--params-file', str(params)],
                                               stdout=fh, stderr=subprocess.STDOUT, env=env))
         started = _cli('start', '--expect', '1', '--timeout', '4', env=env)
         assert started.returncode == 1 and 'only 0 of 1 node(s) listened' in started.stderr, started.stderr
