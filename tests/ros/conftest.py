@@ -5,7 +5,9 @@ scripts/env.sh. Without them each module here is reported as skipped, with the r
 and is never imported (its module-level ROS imports would fail). Under
 ARC_SERVO_REQUIRE_ROS=1 (scripts/test.sh sets it) a missing import is a usage error
 instead: there a broken environment must not pass as a run with the ROS tests skipped.
-It also holds the fixture the ROS modules share: ``ros``, a fresh rclpy context.
+It also holds the fixture the ROS modules share: ``ros``, a fresh rclpy context on a domain
+of its own, and two checks around every ROS test: no Fast DDS files of dead processes before
+it, no process of the project left running after it.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ from __future__ import annotations
 import gc
 import importlib
 import os
+import signal
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -64,11 +68,18 @@ def pytest_pycollect_makemodule(module_path: Path, parent: pytest.Collector) -> 
 
 @pytest.fixture
 def ros(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
-    """A fresh rclpy context on a private, loopback-only domain (the environment restored after)."""
+    """A fresh rclpy context on a private, loopback-only domain (the environment restored after).
+
+    The domain is one no live participant uses, not the suite's: in a CI run (2026-12-16) a
+    publisher left on the suite's domain (never identified) fed extra states and references
+    into the in-process graphs of the tests after it, eight of which failed.
+    """
     import rclpy  # noqa: PLC0415 - only here: without ROS this conftest still loads and skips the modules
 
+    from arc_servo_ros.supervisor import fresh_domain_id  # noqa: PLC0415 - the same reason
+
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    monkeypatch.setenv('ROS_DOMAIN_ID', os.environ.get('ROS_DOMAIN_ID', str(10 + os.getpid() % 90)))
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(fresh_domain_id()))
     rclpy.init()
     yield
     # A LifecycleNode (the loop nodes) keeps its DDS participant alive through a reference
@@ -93,3 +104,62 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         if item.path.is_relative_to(HERE):
             item.add_marker(pytest.mark.ros)
+
+
+PROJECT_PROCESSES = (b'arc_servo_ros.', b'/lib/arc_servo_ros/', b'arc_servo.cli')
+"""Command-line parts of the project's processes: node modules, installed node scripts, the CLI."""
+LEAK_GRACE = 20.0
+"""Seconds a process of a finished test may take to exit (a killed launcher's nodes get
+SIGTERM and shut down; 1-3 s on a loaded 2-core VM)."""
+
+
+def _processes() -> dict[int, tuple[int, bytes]]:
+    """pid -> (parent pid, command line) of every process in /proc."""
+    out = {}
+    for pid in filter(str.isdigit, os.listdir('/proc')):
+        try:
+            cmd = Path(f'/proc/{pid}/cmdline').read_bytes()
+            ppid = int(Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        out[int(pid)] = (ppid, cmd)
+    return out
+
+
+def _new_project_processes(before: set[int]) -> dict[int, str]:
+    """The project's processes that neither ran before nor descend from one that did
+    (a module-scoped graph respawning a node is not a leak of the test that saw it)."""
+    procs = _processes()
+    out = {}
+    for pid, (ppid, cmd) in procs.items():
+        if pid in before or not any(part in cmd for part in PROJECT_PROCESSES):
+            continue
+        seen = set()
+        while ppid in procs and ppid not in before and ppid not in seen:
+            seen.add(ppid)
+            ppid = procs[ppid][0]
+        if ppid not in before:
+            out[pid] = cmd.replace(b'\0', b' ').decode(errors='replace').strip()
+    return out
+
+
+@pytest.fixture(autouse=True)
+def _no_leaked_processes() -> Iterator[None]:
+    """A ROS test that leaves a process of the project running fails, naming it: a node that
+    outlives its test keeps publishing on its domain into later tests. The leftovers are
+    killed (and their Fast DDS files removed) so that the tests after it stand on their own."""
+    before = {pid for pid, (_, cmd) in _processes().items() if any(p in cmd for p in PROJECT_PROCESSES)}
+    yield
+    deadline = time.monotonic() + LEAK_GRACE
+    while (left := _new_project_processes(before)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    if left:
+        for pid in left:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        time.sleep(0.5)
+        clean_shm()
+        pytest.fail(f'still running {LEAK_GRACE:g} s after the test (killed now): '
+                    + '; '.join(f'{pid}: {cmd}' for pid, cmd in sorted(left.items())), pytrace=False)

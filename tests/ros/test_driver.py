@@ -7,7 +7,6 @@ runs the unchanged controller and trajectory against it.
 
 from __future__ import annotations
 
-import gc
 import json
 import os
 import signal
@@ -223,12 +222,8 @@ class _FakeDrive:
 
 
 @pytest.fixture
-def rclpy_ctx(monkeypatch: pytest.MonkeyPatch):
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    rclpy.init()
-    yield rclpy
-    gc.collect()          # the driver is a LifecycleNode: its participant goes only then (tests/ros/conftest.py)
-    rclpy.shutdown()
+def rclpy_ctx(ros: None):
+    return rclpy          # the conftest's context, on a domain of its own
 
 
 def test_driver_resync_after_drive_reboot_and_host_safety(rclpy_ctx) -> None:

@@ -81,14 +81,12 @@ def test_deadlines_sleep_to_absolute_deadlines_and_count_overruns(monkeypatch: p
 
 
 @pytest.fixture
-def node() -> Iterator[rclpy.node.Node]:
-    rclpy.init()
+def node(ros: None) -> Iterator[rclpy.node.Node]:
     n = rclpy.create_node('hotpath_test')
     try:
         yield n
     finally:
         n.destroy_node()
-        rclpy.shutdown()
 
 
 def _message(values: list[float], label: str, stride: int) -> Float64MultiArray:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import random
 import subprocess
 import sys
 import time
@@ -25,6 +24,7 @@ from arc_servo.bag import read_bag, read_messages
 from arc_servo.contract import TOPIC_ROS_DIAGNOSTICS
 from arc_servo.scenario import load_scenario
 from arc_servo_ros import introspect
+from arc_servo_ros.supervisor import fresh_domain_id
 
 DURATION = 60.0
 
@@ -39,7 +39,7 @@ def _cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
 
 @pytest.fixture(scope='module')
 def running(tmp_path_factory: pytest.TempPathFactory):
-    domain = random.randint(30, 90)
+    domain = fresh_domain_id()
     bag = tmp_path_factory.mktemp('introspect') / 'bag'
     proc = subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration',
                              str(DURATION), '--domain-id', str(domain), '--bag', str(bag), '--quiet', '--no-figures',

@@ -2,18 +2,14 @@
 
 from __future__ import annotations
 
-import gc
 import os
-import random
 import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import pytest
-import rclpy
 from lifecycle_msgs.msg import State, Transition, TransitionDescription
 from lifecycle_msgs.srv import ChangeState, GetAvailableTransitions, GetState
 from rclpy.parameter import Parameter
@@ -26,16 +22,7 @@ from arc_servo.scenario import load_scenario
 from arc_servo_ros import introspect, managed
 from arc_servo_ros.arc_controller import ArcControllerNode
 from arc_servo_ros.common import make_executor
-
-
-@pytest.fixture
-def ros() -> Iterator[None]:
-    rclpy.init()
-    try:
-        yield
-    finally:
-        gc.collect()          # a LifecycleNode frees its participant only then (tests/ros/conftest.py)
-        rclpy.shutdown()
+from arc_servo_ros.supervisor import fresh_domain_id
 
 
 def _state(t: float, x1: float, x2: float) -> bytes:
@@ -101,7 +88,7 @@ def _cli(*args: str, timeout: float = 90.0) -> subprocess.CompletedProcess[str]:
 def test_deactivate_and_reactivate_a_running_controller(tmp_path: Path) -> None:
     """`arc-servo lifecycle`: the launcher brought the nodes up; a deactivate sends the safe command
     at once and the plant's watchdog holds it; a re-activate resumes tracking with the kept estimates."""
-    domain = str(random.randint(30, 90))
+    domain = str(fresh_domain_id())
     bag = tmp_path / 'bag'
     # While inactive (1 s plus the CLI's start and discovery: 3.7 and 4.1 s in two CI runs) the
     # plant runs open loop on the safe command and drifted past the derived divergence limits

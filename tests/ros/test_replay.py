@@ -74,34 +74,28 @@ def test_realtime_replay_options(sim_bag: Path) -> None:
     assert time.monotonic() - t0 < 60
 
 
-def test_player_loop_keeps_time_increasing(sim_bag: Path) -> None:
-
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    rclpy.init()
-    try:
-        player = BagPlayer(parameter_overrides=[Parameter('bag', value=str(sim_bag)),
-                                                Parameter('loop', value=True), Parameter('rate', value=20.0),
-                                                Parameter('start_immediately', value=True)])
-        sink = rclpy.create_node('sink')
-        got: list[float] = []
-        sink.create_subscription(Float64MultiArray, '/servo/state', lambda m: got.append(m.data[0]), QOS_CONTROL)
-        ex = make_executor()
-        ex.add_node(player)
-        ex.add_node(sink)
-        deadline = time.monotonic() + 30
-        while player.lap < 2 and time.monotonic() < deadline:
-            ex.spin_once(timeout_sec=0.01)
-        for _ in range(50):
-            ex.spin_once(timeout_sec=0.01)
-        assert player.lap >= 2 and player.sent >= 4000
-        # The sink (depth 10, 20 kHz) sees only part of it, but what it sees goes on past the
-        # recording's 2 s and never jumps back at a lap.
-        assert len(got) > 100 and got[-1] > 2.0
-        assert all(b > a for a, b in pairwise(got))
-        player.destroy_node()
-        sink.destroy_node()
-    finally:
-        rclpy.shutdown()
+def test_player_loop_keeps_time_increasing(ros: None, sim_bag: Path) -> None:
+    player = BagPlayer(parameter_overrides=[Parameter('bag', value=str(sim_bag)),
+                                            Parameter('loop', value=True), Parameter('rate', value=20.0),
+                                            Parameter('start_immediately', value=True)])
+    sink = rclpy.create_node('sink')
+    got: list[float] = []
+    sink.create_subscription(Float64MultiArray, '/servo/state', lambda m: got.append(m.data[0]), QOS_CONTROL)
+    ex = make_executor()
+    ex.add_node(player)
+    ex.add_node(sink)
+    deadline = time.monotonic() + 30
+    while player.lap < 2 and time.monotonic() < deadline:
+        ex.spin_once(timeout_sec=0.01)
+    for _ in range(50):
+        ex.spin_once(timeout_sec=0.01)
+    assert player.lap >= 2 and player.sent >= 4000
+    # The sink (depth 10, 20 kHz) sees only part of it, but what it sees goes on past the
+    # recording's 2 s and never jumps back at a lap.
+    assert len(got) > 100 and got[-1] > 2.0
+    assert all(b > a for a, b in pairwise(got))
+    player.destroy_node()
+    sink.destroy_node()
 
 
 def test_replay_refuses_a_start_past_the_end(sim_bag: Path) -> None:
