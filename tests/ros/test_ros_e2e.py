@@ -20,6 +20,7 @@ from arc_servo.scenario import load_scenario
 from arc_servo.shm import clean_shm
 from arc_servo.sim.result_bag import DIVERGENCE_KEY
 from arc_servo_ros import launcher
+from arc_servo_ros.common import FIFO_AT_START
 from arc_servo_ros.supervisor import fresh_domain_id
 
 from .graph_procs import (
@@ -150,24 +151,89 @@ def test_a_loop_cpu_this_process_may_not_use_is_a_usage_error(tmp_path: Path) ->
 def test_rt_priority_puts_every_thread_of_each_node_at_its_level(tmp_path: Path) -> None:
     """--rt-priority 50: plant_sim, arc_controller and the trajectory at FIFO 50 (the trajectory
     at the loop's level: supervisor.rt_levels), the recorder at 48, the monitor unchanged; every
-    thread, the DDS threads too (the level is set before exec, so they inherit it). Realtime: no
+    thread, the DDS threads too (taken at t = 0 by every thread there is, inherited by those made
+    later; before it, while they discover each other, under normal scheduling). Realtime: no
     process pinned to a CPU."""
     if not _can_fifo():
         pytest.skip('SCHED_FIFO not permitted here (needs root or CAP_SYS_NICE)')
     bag = tmp_path / 'bag'
     proc = start_run(bag, 8.0, '--rt-priority', '50')
+
+    def sched(t: int) -> tuple[int, int]:
+        return os.sched_getscheduler(t), os.sched_getparam(t).sched_priority
+
     try:
+        deadline = time.monotonic() + 60
+        while True:                          # as soon as every process has its DDS threads
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            seen_from = time.time()
+            try:
+                early = per_thread(proc.pid, sched)
+                break
+            except (AssertionError, ValueError, FileNotFoundError, ProcessLookupError):
+                time.sleep(0.05)
+        seen_until = time.time()
         wait_for_data(bag, proc)
-        levels = per_thread(proc.pid, lambda t: (os.sched_getscheduler(t), os.sched_getparam(t).sched_priority))
+        levels = per_thread(proc.pid, sched)
         cpus = per_thread(proc.pid, lambda t: frozenset(os.sched_getaffinity(t)))
     finally:
         stop_all([proc])
     fifo = os.SCHED_FIFO
+    # Each node's level came when its log says so: a node seen at it early had said so by then,
+    # one seen under normal scheduling said so afterwards; at least one was seen before t = 0.
+    took = {}
+    for name in ('plant_sim', 'arc_controller', 'trajectory', 'recorder'):
+        lines = [ln for ln in (bag / 'logs' / f'{name}.log').read_text().splitlines() if 'SCHED_FIFO' in ln]
+        assert len(lines) == 1 and 'for the loop' in lines[0], (name, lines)
+        took[name] = int(lines[0].split('] [', 2)[1].split(']')[0].replace('.', '')) * 1e-9
+        assert (took[name] < seen_until) if early[name] != {(os.SCHED_OTHER, 0)} else (took[name] > seen_from), \
+            (name, early[name], took[name], seen_from)
+    assert any(early[name] == {(os.SCHED_OTHER, 0)} for name in took), early
     assert levels == {'plant_sim': {(fifo, 50)}, 'arc_controller': {(fifo, 50)}, 'trajectory': {(fifo, 50)},
                       'recorder': {(fifo, 48)}, 'monitor': {(os.SCHED_OTHER, 0)}}
     everywhere = {frozenset(os.sched_getaffinity(0))}
     assert cpus == dict.fromkeys(levels, everywhere)
     assert json.loads(read_bag(bag).custom_data['arc_servo.graph'])['sched_policy'] == 'fifo'
+
+
+def test_a_node_takes_its_fifo_level_at_t0_not_before(tmp_path: Path) -> None:
+    """A node started as the launcher starts it under ``--rt-priority`` (common.FIFO_AT_START)
+    waits for the stamp under normal scheduling, every thread, and puts every thread under its
+    SCHED_FIFO level when the stamp comes (docs/node_graph.md, "Realtime priority")."""
+    if not _can_fifo():
+        pytest.skip('SCHED_FIFO not permitted here (needs root or CAP_SYS_NICE)')
+    env = {**_private_domain(), FIFO_AT_START: '7'}
+    params, log = tmp_path / 'params.yaml', tmp_path / 'trajectory.log'
+    made = _cli('params', '--scenario', 'paper', '--mode', 'realtime', '--duration', '3', '--bag',
+                str(tmp_path / 'bag'), '--out', str(params), env=env)
+    assert made.returncode == 0, made.stderr
+
+    def policies() -> set[tuple[int, int]]:
+        tids = os.listdir(f'/proc/{node.pid}/task')
+        assert len(tids) > 3                  # Fast DDS's threads are up
+        return {(os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority) for t in tids}
+
+    with open(log, 'wb') as fh:                # listening at once: no partners to wait for
+        node = subprocess.Popen([str(NODE_SCRIPTS / 'trajectory'), '--ros-args', '--params-file', str(params),
+                                 '-p', "wait_matched:=''"], stdout=fh, stderr=subprocess.STDOUT, env=env)
+    try:
+        deadline = time.monotonic() + 60
+        while len(os.listdir(f'/proc/{node.pid}/task')) <= 3:
+            assert node.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.1)
+        time.sleep(1.0)                        # discovery going on: what a FIFO start-up livelocked in
+        before = policies()
+        started = _cli('start', '--expect', '1', env=env)
+        assert started.returncode == 0, started.stderr
+        while b'SCHED_FIFO 7 for the loop' not in log.read_bytes():
+            assert node.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.1)
+        after = policies()
+    finally:
+        node.send_signal(signal.SIGINT)
+        node.wait(30)
+    assert before == {(os.SCHED_OTHER, 0)}
+    assert after == {(os.SCHED_FIFO, 7)}
 
 
 @pytest.mark.parametrize(('loop_cpu', 'compose'), [('auto', False), ('1', False), ('auto', True)])
@@ -258,8 +324,10 @@ def test_run_refuses_a_non_positive_stall_timeout(tmp_path: Path) -> None:
     assert rt.returncode == 2 and 'lockstep runs only' in rt.stderr, rt.stderr
 
 
-def test_run_reports_killed_node(tmp_path: Path) -> None:
-    """A node that dies mid-run makes ``arc-servo run`` exit non-zero, naming the node."""
+@pytest.mark.parametrize('sig', [signal.SIGKILL, signal.SIGSEGV], ids=['killed', 'crashed'])
+def test_run_reports_killed_node(tmp_path: Path, sig: signal.Signals) -> None:
+    """A node that dies mid-run makes ``arc-servo run`` exit non-zero, naming the node; one that
+    crashes leaves its Python stacks in its log, which the error shows (the graph's fault handler)."""
     bag = tmp_path / 'bag'
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     before = graph_processes()
@@ -275,10 +343,14 @@ def test_run_reports_killed_node(tmp_path: Path) -> None:
                 victim = pid
     assert victim is not None, 'controller process never appeared'
     time.sleep(3.0)                          # mid-run
-    os.kill(victim, signal.SIGKILL)
+    os.kill(victim, sig)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 1, err
-    assert 'arc_controller' in err and 'died' in err
+    assert f'node arc_controller died (exit code {-sig})' in err
+    log = (bag / 'logs' / 'arc_controller.log').read_text()
+    # the error's tail of the log shows where each thread was (its header is further up)
+    assert ('Fatal Python error: Segmentation fault' in log) is ('most recent call first' in log) \
+        is ('arc_servo_ros/' in err) is (sig == signal.SIGSEGV), err
     assert graph_processes() <= before
     assert clean_shm().removed == 0          # the launcher already removed the dead node's segments
 

@@ -480,6 +480,63 @@ def start_publisher(node: Node) -> Any:
     return node.create_publisher(Int64, TOPIC_START, QOS_LATCHED)
 
 
+FIFO_AT_START = 'ARC_SERVO_FIFO_AT_START'
+"""Environment variable with the SCHED_FIFO level a node's process takes at t = 0
+(:func:`take_fifo_level`; the launcher sets it for ``--rt-priority``)."""
+
+
+def take_fifo_level(env: MutableMapping[str, str] | None = None) -> tuple[int, int] | None:
+    """Put every thread of this process under SCHED_FIFO at the level :data:`FIFO_AT_START` names.
+
+    The launcher's nodes take their FIFO level here, at t = 0, not before they exec: started
+    under FIFO, a lockstep graph once never came up (CI, 2026-12-16: in arc_controller the
+    main thread and a Fast DDS writer thread each spun at 95 % of a CPU while its receive
+    threads, at the same level and so without time slices, waited for a CPU; no node logged
+    its first line). Discovery and construction now run under normal scheduling, and only
+    the loop runs under FIFO. Threads made later inherit the level from the thread that
+    makes them. Called once per process: the variable is removed.
+
+    Args:
+        env: The environment (default: ``os.environ``).
+
+    Returns:
+        (level, threads set), or None when no level was asked for.
+
+    Raises:
+        PermissionError: This process may not use SCHED_FIFO (the launcher checks before it
+            starts a node, so only a changed capability gets here).
+    """
+    env = os.environ if env is None else env
+    text = env.pop(FIFO_AT_START, '')
+    if not text:
+        return None
+    param = os.sched_param(int(text))
+    done: set[int] = set()
+    while todo := {int(t) for t in os.listdir('/proc/self/task')} - done:   # a thread made meanwhile too
+        for tid in todo:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            except ProcessLookupError:
+                pass                                   # ended since the listing
+        done |= todo
+    return param.sched_priority, len(done)
+
+
+def enter_fifo(node: Node) -> None:
+    """:func:`take_fifo_level` for ``node``'s process at its t = 0, said in its log.
+
+    Args:
+        node: The node (for its logger).
+    """
+    try:
+        taken = take_fifo_level()
+    except PermissionError as exc:
+        node.get_logger().error(f'cannot take the SCHED_FIFO level asked for ({exc}): normal scheduling')
+    else:
+        if taken is not None:
+            node.get_logger().info(f'SCHED_FIFO {taken[0]} for the loop: {taken[1]} threads')
+
+
 MATCH_POLL = 0.05
 """Seconds between a node's checks of its own endpoints' matches before it listens for the start stamp."""
 MATCH_NOTE = 2.0
@@ -617,12 +674,16 @@ class StartGate:
     def _fire_once(self) -> None:
         self._timer.cancel()
         self.node.destroy_timer(self._timer)
-        self._on_start()
+        self._start()
 
     def _on_msg(self, msg: Int64) -> None:
         if self.t0_ns is None:
             self.t0_ns = int(msg.data)
-            self._on_start()
+            self._start()
+
+    def _start(self) -> None:
+        enter_fifo(self.node)
+        self._on_start()
 
     @property
     def started(self) -> bool:

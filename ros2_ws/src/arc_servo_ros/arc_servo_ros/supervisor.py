@@ -21,7 +21,7 @@ from typing import Callable, Mapping, Sequence
 
 from arc_servo.shm import WORK_PREFIX
 
-from .common import ros_env_defaults
+from .common import FIFO_AT_START, ros_env_defaults
 from .params_file import COMPOSED_PROCESS
 
 STOP_WAIT = 5.0
@@ -85,8 +85,10 @@ def work_dir() -> Path:
 def graph_env(domain: int) -> dict[str, str]:
     """Environment of every process of the graph.
 
-    Its own domain, loopback-only discovery, and the project's Fast DDS profile
-    (``config/fastdds.xml``) unless the caller set one.
+    Its own domain, loopback-only discovery, the project's Fast DDS profile
+    (``config/fastdds.xml``) unless the caller set one, and Python's fault handler: a node
+    that crashes in native code writes its threads' Python stacks to its log (in a CI run
+    a trajectory died of SIGSEGV while starting and its log held nothing).
 
     Args:
         domain: ROS_DOMAIN_ID of the graph.
@@ -100,6 +102,7 @@ def graph_env(domain: int) -> dict[str, str]:
     env.pop('ROS_LOCALHOST_ONLY', None)
     ros_env_defaults(env)
     env['PYTHONUNBUFFERED'] = '1'
+    env.setdefault('PYTHONFAULTHANDLER', '1')
     return env
 
 
@@ -304,13 +307,15 @@ def preexec(level: int | None, cpus: set[int] | None = None, batch: bool = False
     """A ``preexec_fn`` for a process of the graph (a node, or the monitor).
 
     It asks the kernel to send the child SIGTERM when the launcher dies
-    (PR_SET_PDEATHSIG), so that a killed launcher does not leave a graph running. With a
-    level, it also puts the child under SCHED_FIFO before it execs (with ``batch``, under
-    SCHED_BATCH: :func:`batch_scheduling`), and with CPUs it pins the child to them, so that
-    every thread it ever starts (DDS, executor) inherits the policy and the CPU set.
+    (PR_SET_PDEATHSIG), so that a killed launcher does not leave a graph running. With CPUs
+    it pins the child to them, and with ``batch`` it puts it under SCHED_BATCH
+    (:func:`batch_scheduling`), before it execs, so that every thread it ever starts (DDS,
+    executor) inherits the CPU set and the policy. A SCHED_FIFO level is only tried here (a
+    child that may not use it fails to start) and left again: the node takes it at t = 0
+    (:func:`~arc_servo_ros.common.take_fifo_level`, which says why).
 
     Args:
-        level: SCHED_FIFO level, or None for normal scheduling.
+        level: SCHED_FIFO level to check, or None for normal scheduling.
         cpus: CPU set of the process (:func:`cpu_placement`), or None: the launcher's.
         batch: SCHED_BATCH instead of SCHED_OTHER (no privilege needed; ignored with a level).
 
@@ -326,7 +331,8 @@ def preexec(level: int | None, cpus: set[int] | None = None, batch: bool = False
         if cpus:
             os.sched_setaffinity(0, cpus)
         if level is not None:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(level))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(level))    # PermissionError: not started
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         elif batch:
             os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
     return preexec_fn
@@ -345,7 +351,7 @@ def start_node(name: str, module: str, *, params_file: Path, env: Mapping[str, s
         params_file: The graph's ``--params-file``.
         env: The graph's environment (:func:`graph_env`).
         work: Folder of the logs.
-        level: SCHED_FIFO level (:func:`rt_levels`), or None.
+        level: SCHED_FIFO level (:func:`rt_levels`) the node takes at t = 0, or None.
         cpus: CPU set (:func:`cpu_placement`), or None.
         batch: Under SCHED_BATCH (:func:`batch_scheduling`).
         ros_args: More ``--ros-args`` (remappings).
@@ -361,6 +367,7 @@ def start_node(name: str, module: str, *, params_file: Path, env: Mapping[str, s
         # a process of several nodes (--compose) keeps their own names: __node:= would rename all
         rename = ['-r', f'__node:={name}'] if name != COMPOSED_PROCESS else []
         cmd = [sys.executable, '-m', module, '--ros-args', '--params-file', str(params_file), *rename, *ros_args]
+        env = {**env, FIFO_AT_START: str(level)} if level is not None else env
         popen = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
                                  start_new_session=True, preexec_fn=preexec(level, cpus, batch))
     return Proc(name, popen, log)
