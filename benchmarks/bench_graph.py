@@ -17,7 +17,8 @@ Each repeat runs, one after the other (never two timing jobs at once):
    with servo_driver's two threads): what rclpy, Fast DDS and the pty cost for this
    topology on the machine, on the CPUs and under the policy ``arc-servo run`` would give
    the same processes (``--loop-cpu auto``: lockstep pinned; ``--sched-policy auto``:
-   lockstep under SCHED_BATCH);
+   lockstep under SCHED_BATCH; with ``--rt-priority``, SCHED_FIFO from exec by ``chrt``,
+   where the graph's nodes take it at t = 0: the same from then on);
 7. with ``--live``: the realtime graph of (2) again with ``--live`` (the Foxglove view,
    hosted by the recorder) and a viewer subscribed to every channel all the time (a
    WebSocket client in a thread of this process, as Foxglove would be; its own CPU is not the

@@ -108,50 +108,53 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 
 PROJECT_PROCESSES = (b'arc_servo_ros.', b'/lib/arc_servo_ros/', b'arc_servo.cli')
 """Command-line parts of the project's processes: node modules, installed node scripts, the CLI."""
+SESSION_MARK = 'ARC_SERVO_TEST_SESSION'
+"""Environment variable that every process of this test session inherits (this process's pid):
+the leak check judges those only, not a run someone started beside the tests."""
+os.environ[SESSION_MARK] = str(os.getpid())
 LEAK_GRACE = 20.0
 """Seconds a process of a finished test may take to exit (a killed launcher's nodes get
 SIGTERM and shut down; 1-3 s on a loaded 2-core VM)."""
 
 
-def _processes() -> dict[int, tuple[int, bytes]]:
-    """pid -> (parent pid, command line) of every process in /proc."""
+def _session_processes() -> dict[int, tuple[int, str]]:
+    """pid -> (parent pid, command line) of the project's processes this session started."""
+    mark = f'{SESSION_MARK}={os.getpid()}'.encode()
     out = {}
     for pid in filter(str.isdigit, os.listdir('/proc')):
         try:
             cmd = Path(f'/proc/{pid}/cmdline').read_bytes()
+            if not any(part in cmd for part in PROJECT_PROCESSES) \
+                    or mark not in Path(f'/proc/{pid}/environ').read_bytes().split(b'\0'):
+                continue
             ppid = int(Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[1])
         except (OSError, IndexError, ValueError):
             continue
-        out[int(pid)] = (ppid, cmd)
+        out[int(pid)] = (ppid, cmd.replace(b'\0', b' ').decode(errors='replace').strip())
     return out
 
 
-def _new_project_processes(before: set[int]) -> dict[int, str]:
-    """The project's processes that neither ran before nor descend from one that did
+def _new_processes(before: set[int]) -> dict[int, str]:
+    """The session's project processes that neither ran before nor descend from one that did
     (a module-scoped graph respawning a node is not a leak of the test that saw it)."""
-    procs = _processes()
+    procs = _session_processes()
     out = {}
     for pid, (ppid, cmd) in procs.items():
-        if pid in before or not any(part in cmd for part in PROJECT_PROCESSES):
+        if pid in before:
             continue
         seen = set()
         while ppid in procs and ppid not in before and ppid not in seen:
             seen.add(ppid)
             ppid = procs[ppid][0]
         if ppid not in before:
-            out[pid] = cmd.replace(b'\0', b' ').decode(errors='replace').strip()
+            out[pid] = cmd
     return out
 
 
-@pytest.fixture(autouse=True)
-def _no_leaked_processes() -> Iterator[None]:
-    """A ROS test that leaves a process of the project running fails, naming it: a node that
-    outlives its test keeps publishing on its domain into later tests. The leftovers are
-    killed (and their Fast DDS files removed) so that the tests after it stand on their own."""
-    before = {pid for pid, (_, cmd) in _processes().items() if any(p in cmd for p in PROJECT_PROCESSES)}
-    yield
+def _check_leaks(before: set[int], what: str) -> None:
+    """Fail (after killing them) if processes started since ``before`` still run ``LEAK_GRACE`` s on."""
     deadline = time.monotonic() + LEAK_GRACE
-    while (left := _new_project_processes(before)) and time.monotonic() < deadline:
+    while (left := _new_processes(before)) and time.monotonic() < deadline:
         time.sleep(0.2)
     if left:
         for pid in left:
@@ -161,5 +164,25 @@ def _no_leaked_processes() -> Iterator[None]:
                 pass
         time.sleep(0.5)
         clean_shm()
-        pytest.fail(f'still running {LEAK_GRACE:g} s after the test (killed now): '
+        pytest.fail(f'still running {LEAK_GRACE:g} s after {what} (killed now): '
                     + '; '.join(f'{pid}: {cmd}' for pid, cmd in sorted(left.items())), pytrace=False)
+
+
+@pytest.fixture(autouse=True)
+def _no_leaked_processes() -> Iterator[None]:
+    """A ROS test that leaves a process of the project running fails, naming it: a node that
+    outlives its test keeps publishing on its domain into later tests. The leftovers are
+    killed (and their Fast DDS files removed) so that the tests after it stand on their own.
+    The launcher's own checks (``graph_processes() <= before`` in the tests) are stricter:
+    nothing left when it returns; this one is the net under every test."""
+    before = set(_session_processes())
+    yield
+    _check_leaks(before, 'the test')
+
+
+@pytest.fixture(scope='module', autouse=True)
+def _no_leaked_processes_of_the_module() -> Iterator[None]:
+    """The same for a module's own fixtures (a graph shared by its tests), after their teardown."""
+    before = set(_session_processes())
+    yield
+    _check_leaks(before, 'the module')

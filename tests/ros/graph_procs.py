@@ -14,6 +14,7 @@ import numpy as np
 
 from arc_servo.bag import BagData, read_bag
 from arc_servo.contract import TOPIC_COMMAND, TOPIC_STATE
+from arc_servo.model.divergence import DivergenceRule
 from arc_servo.scenario import load_scenario
 
 ENV = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
@@ -79,6 +80,23 @@ def command_lines(*needles: str) -> dict[int, str]:
 def graph_processes() -> set[str]:
     """Command lines of the node processes running now (a run must leave none behind)."""
     return set(command_lines(*NODE_MODULES).values())
+
+
+def raised_divergence_limits(factor: float = 10.0) -> list[str]:
+    """``--set`` arguments for a run whose disturbance is the test's own doing (a pause, injected
+    stalls) and whose subject is not the tracking: the divergence limits of the paper scenario
+    (docs/deviations.md row 27: e, x and the saturation time) ``factor`` times the derived ones.
+
+    Args:
+        factor: How far above the derived limits.
+
+    Returns:
+        The arguments, for ``arc-servo run``.
+    """
+    rule = DivergenceRule.from_config(PAPER.to_dict())
+    return ['--set', f'run.diverged_e_max={factor * rule.e_max!r}',
+            '--set', f'run.diverged_x_max={[factor * x for x in rule.x_max]!r}',
+            '--set', f'run.diverged_saturation_time={factor * rule.saturation_time!r}']
 
 
 def start_run(bag: Path, duration: float, *extra: str) -> subprocess.Popen[str]:

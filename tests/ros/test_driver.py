@@ -221,12 +221,7 @@ class _FakeDrive:
         os.close(self.slave)
 
 
-@pytest.fixture
-def rclpy_ctx(ros: None):
-    return rclpy          # the conftest's context, on a domain of its own
-
-
-def test_driver_resync_after_drive_reboot_and_host_safety(rclpy_ctx) -> None:
+def test_driver_resync_after_drive_reboot_and_host_safety(ros: None) -> None:
     """In one process, against a scripted drive: (1) the drive reboots behind the open link
     (SEQ and clock start over, RESET set): the driver re-synchronises and keeps publishing,
     with t never going back; (2) commands are limited to safety.u_limit and a command for a
@@ -239,7 +234,7 @@ def test_driver_resync_after_drive_reboot_and_host_safety(rclpy_ctx) -> None:
                                             Parameter('start_immediately', value=True),
                                             Parameter('duration', value=30.0),
                                             Parameter('link_timeout', value=5.0)])   # pauses here are not losses
-    probe = rclpy_ctx.create_node('probe')
+    probe = rclpy.create_node('probe')
     states, timing = [], []
     probe.create_subscription(Float64MultiArray, contract.TOPIC_STATE, lambda m: states.append(tuple(m.data)),
                               QOS_CONTROL)

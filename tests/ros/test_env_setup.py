@@ -11,6 +11,9 @@ from pathlib import Path
 
 import pytest
 
+from arc_servo_ros.common import FIFO_AT_START
+from arc_servo_ros.supervisor import fresh_domain_id, graph_env
+
 ROOT = Path(__file__).resolve().parents[2]
 VENV = ROOT / ".venv"
 SCRIPT_DIR = ROOT / "ros2_ws" / "install" / "arc_servo_ros" / "lib" / "arc_servo_ros"
@@ -27,6 +30,11 @@ def _sourced_env(**overrides):
         cwd=ROOT, env=base, capture_output=True, text=True, timeout=60, check=True,
     ).stdout
     return dict(line.split("=", 1) for line in out.splitlines() if "=" in line)
+
+
+def _probe_env():
+    """The sourced environment on a domain no live participant uses (the probes count their matches)."""
+    return _sourced_env(ROS_DOMAIN_ID=str(fresh_domain_id()))
 
 
 @pytest.mark.ros
@@ -138,7 +146,7 @@ def test_fastdds_profile_takes_effect_in_a_reliable_writer():
     event thread no longer wakes for every sample sent to a reliable reader in another
     process (Fast DDS's default 0 ms: 2.55-2.61 wake-ups per sample on the project's VM, 2026-12-16)."""
 
-    env = _sourced_env()
+    env = _probe_env()
     python = str(VENV / "bin" / "python")
     reader = subprocess.Popen([python, "-c", _WAKES_PER_SAMPLE, "reader"], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -193,7 +201,7 @@ def test_stopping_node_waits_until_its_reliable_readers_acknowledged():
     not acknowledge holds it for its whole budget and it says so; a reader that goes on is
     waited for until the last sample is acknowledged (its repair, if one was lost)."""
 
-    env = _sourced_env()
+    env = _probe_env()
     python = str(VENV / "bin" / "python")
     reader = subprocess.Popen([python, "-c", _WAKES_PER_SAMPLE, "reader"], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -233,7 +241,7 @@ def test_run_node_waits_for_acknowledgements_before_it_destroys_a_node():
     """A node stopped by SIGINT while its reliable reader cannot acknowledge waits
     ``ACK_WAIT`` for it, says so in its log, and still exits 0."""
 
-    env = _sourced_env()
+    env = _probe_env()
     python = str(VENV / "bin" / "python")
     reader = subprocess.Popen([python, "-c", _WAKES_PER_SAMPLE, "reader"], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -255,3 +263,12 @@ def test_run_node_waits_for_acknowledgements_before_it_destroys_a_node():
     assert writer.returncode == 0, err
     assert "readers did not acknowledge every sample within 1 s" in err, err
     assert took >= 0.95, took
+
+
+@pytest.mark.ros
+def test_graph_env_passes_no_fifo_level_on(monkeypatch):
+    """A launcher whose own environment carries a FIFO level (started from a node's shell)
+    does not hand it to every process: only ``start_node`` gives one, to the nodes with a level."""
+    monkeypatch.setenv(FIFO_AT_START, "50")
+    env = graph_env(7)
+    assert FIFO_AT_START not in env and env["ROS_DOMAIN_ID"] == "7" and env["PYTHONFAULTHANDLER"] == "1"

@@ -26,6 +26,8 @@ from arc_servo.scenario import load_scenario
 from arc_servo_ros import introspect
 from arc_servo_ros.supervisor import fresh_domain_id
 
+from .graph_procs import raised_divergence_limits
+
 DURATION = 60.0
 
 
@@ -39,12 +41,15 @@ def _cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
 
 @pytest.fixture(scope='module')
 def running(tmp_path_factory: pytest.TempPathFactory):
+    # The stalls are this test's own doing, its subject the tools and /diagnostics: the
+    # divergence limits are ten times the derived ones (on a VM 5x slower than usual, twice in
+    # a row u stayed beyond its limit for over 0.25 s at t = 22-32 s, and the run exited 3).
     domain = fresh_domain_id()
     bag = tmp_path_factory.mktemp('introspect') / 'bag'
     proc = subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration',
                              str(DURATION), '--domain-id', str(domain), '--bag', str(bag), '--quiet', '--no-figures',
                              '--param', 'plant_sim.inject.stall_period=2.0',
-                             '--param', 'plant_sim.inject.stall_duration=0.3'],
+                             '--param', 'plant_sim.inject.stall_duration=0.3', *raised_divergence_limits()],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST'))
     deadline = time.monotonic() + 30

@@ -17,12 +17,13 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from arc_servo.bag import read_bag
-from arc_servo.model.divergence import DivergenceRule
 from arc_servo.scenario import load_scenario
 from arc_servo_ros import introspect, managed
 from arc_servo_ros.arc_controller import ArcControllerNode
 from arc_servo_ros.common import make_executor
 from arc_servo_ros.supervisor import fresh_domain_id
+
+from .graph_procs import raised_divergence_limits
 
 
 def _state(t: float, x1: float, x2: float) -> bytes:
@@ -93,11 +94,10 @@ def test_deactivate_and_reactivate_a_running_controller(tmp_path: Path) -> None:
     # While inactive (1 s plus the CLI's start and discovery: 3.7 and 4.1 s in two CI runs) the
     # plant runs open loop on the safe command and drifted past the derived divergence limits
     # (docs/deviations.md row 27): |x2| = 101 > 98 in one run, |e| = 23.8 > 21 in the other, and
-    # each exited 3. The pause is this test's own doing, so the e and x limits are ten times the
-    # derived ones here; tracking afterwards is judged below.
-    rule = DivergenceRule.from_config(load_scenario('paper').to_dict())
-    raised = ['--set', f'run.diverged_e_max={10 * rule.e_max!r}',
-              '--set', f'run.diverged_x_max={[10 * x for x in rule.x_max]!r}']
+    # each exited 3; in a third (a VM 5x slower than usual) u stayed beyond its limit for more
+    # than the 0.25 s after the pause. The pause is this test's own doing, so the limits are ten
+    # times the derived ones here; tracking afterwards is judged below.
+    raised = raised_divergence_limits()
     run = subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration', '60',
                             '--domain-id', domain, '--bag', str(bag), '--quiet', '--no-figures',
                             *raised],

@@ -21,6 +21,7 @@ from arc_servo.shm import clean_shm
 from arc_servo.sim.result_bag import DIVERGENCE_KEY
 from arc_servo_ros import launcher
 from arc_servo_ros.common import FIFO_AT_START
+from arc_servo_ros.params_file import COMPOSED_PROCESS
 from arc_servo_ros.supervisor import fresh_domain_id
 
 from .graph_procs import (
@@ -148,16 +149,19 @@ def test_a_loop_cpu_this_process_may_not_use_is_a_usage_error(tmp_path: Path) ->
     assert not (tmp_path / 'bag').exists()                       # nothing started
 
 
-def test_rt_priority_puts_every_thread_of_each_node_at_its_level(tmp_path: Path) -> None:
-    """--rt-priority 50: plant_sim, arc_controller and the trajectory at FIFO 50 (the trajectory
-    at the loop's level: supervisor.rt_levels), the recorder at 48, the monitor unchanged; every
-    thread, the DDS threads too (taken at t = 0 by every thread there is, inherited by those made
-    later; before it, while they discover each other, under normal scheduling). Realtime: no
-    process pinned to a CPU."""
+@pytest.mark.parametrize('compose', [False, True], ids=['separate', 'composed'])
+def test_rt_priority_puts_every_thread_of_each_node_at_its_level(tmp_path: Path, compose: bool) -> None:
+    """--rt-priority 50: plant_sim, arc_controller and the trajectory (or their one --compose
+    process) at FIFO 50 (the trajectory at the loop's level: supervisor.rt_levels), the recorder
+    at 48, the monitor unchanged; every thread, the DDS threads too (taken when the start stamp
+    comes by every thread there is, inherited by those made later; before it, while they
+    discover each other, under normal scheduling). Realtime: no process pinned to a CPU."""
     if not _can_fifo():
         pytest.skip('SCHED_FIFO not permitted here (needs root or CAP_SYS_NICE)')
     bag = tmp_path / 'bag'
-    proc = start_run(bag, 8.0, '--rt-priority', '50')
+    proc = start_run(bag, 8.0, '--rt-priority', '50', *(['--compose'] if compose else []))
+    modules = ('arc_servo_ros.compose', 'arc_servo_ros.recorder') if compose else NODE_MODULES
+    loop = ('compose',) if compose else ('plant_sim', 'arc_controller', 'trajectory')
 
     def sched(t: int) -> tuple[int, int]:
         return os.sched_getscheduler(t), os.sched_getparam(t).sched_priority
@@ -168,29 +172,29 @@ def test_rt_priority_puts_every_thread_of_each_node_at_its_level(tmp_path: Path)
             assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
             seen_from = time.time()
             try:
-                early = per_thread(proc.pid, sched)
+                early = per_thread(proc.pid, sched, modules)
                 break
             except (AssertionError, ValueError, FileNotFoundError, ProcessLookupError):
                 time.sleep(0.05)
         seen_until = time.time()
         wait_for_data(bag, proc)
-        levels = per_thread(proc.pid, sched)
-        cpus = per_thread(proc.pid, lambda t: frozenset(os.sched_getaffinity(t)))
+        levels = per_thread(proc.pid, sched, modules)
+        cpus = per_thread(proc.pid, lambda t: frozenset(os.sched_getaffinity(t)), modules)
     finally:
         stop_all([proc])
-    fifo = os.SCHED_FIFO
-    # Each node's level came when its log says so: a node seen at it early had said so by then,
-    # one seen under normal scheduling said so afterwards; at least one was seen before t = 0.
-    took = {}
-    for name in ('plant_sim', 'arc_controller', 'trajectory', 'recorder'):
-        lines = [ln for ln in (bag / 'logs' / f'{name}.log').read_text().splitlines() if 'SCHED_FIFO' in ln]
+    fifo, normal = os.SCHED_FIFO, {(os.SCHED_OTHER, 0)}
+    # Each process took its level when its log says so (once, whatever number of nodes it
+    # has): one seen at it early had said so by then, one seen under normal scheduling said
+    # so afterwards; at least one was seen before t = 0 (the poll above ran during discovery).
+    for name in (*loop, 'recorder'):
+        log = bag / 'logs' / f'{COMPOSED_PROCESS if name == "compose" else name}.log'
+        lines = [ln for ln in log.read_text().splitlines() if 'SCHED_FIFO' in ln]
         assert len(lines) == 1 and 'for the loop' in lines[0], (name, lines)
-        took[name] = int(lines[0].split('] [', 2)[1].split(']')[0].replace('.', '')) * 1e-9
-        assert (took[name] < seen_until) if early[name] != {(os.SCHED_OTHER, 0)} else (took[name] > seen_from), \
-            (name, early[name], took[name], seen_from)
-    assert any(early[name] == {(os.SCHED_OTHER, 0)} for name in took), early
-    assert levels == {'plant_sim': {(fifo, 50)}, 'arc_controller': {(fifo, 50)}, 'trajectory': {(fifo, 50)},
-                      'recorder': {(fifo, 48)}, 'monitor': {(os.SCHED_OTHER, 0)}}
+        took = float(lines[0].split('] [', 2)[1].split(']')[0])
+        assert (took < seen_until) if early[name] != normal else (took > seen_from), \
+            (name, early[name], took, seen_from)
+    assert any(early[name] == normal for name in (*loop, 'recorder')), early
+    assert levels == {**dict.fromkeys(loop, {(fifo, 50)}), 'recorder': {(fifo, 48)}, 'monitor': normal}
     everywhere = {frozenset(os.sched_getaffinity(0))}
     assert cpus == dict.fromkeys(levels, everywhere)
     assert json.loads(read_bag(bag).custom_data['arc_servo.graph'])['sched_policy'] == 'fifo'
@@ -202,7 +206,7 @@ def test_a_node_takes_its_fifo_level_at_t0_not_before(tmp_path: Path) -> None:
     SCHED_FIFO level when the stamp comes (docs/node_graph.md, "Realtime priority")."""
     if not _can_fifo():
         pytest.skip('SCHED_FIFO not permitted here (needs root or CAP_SYS_NICE)')
-    env = {**_private_domain(), FIFO_AT_START: '7'}
+    env = _private_domain()
     params, log = tmp_path / 'params.yaml', tmp_path / 'trajectory.log'
     made = _cli('params', '--scenario', 'paper', '--mode', 'realtime', '--duration', '3', '--bag',
                 str(tmp_path / 'bag'), '--out', str(params), env=env)
@@ -215,7 +219,8 @@ def test_a_node_takes_its_fifo_level_at_t0_not_before(tmp_path: Path) -> None:
 
     with open(log, 'wb') as fh:                # listening at once: no partners to wait for
         node = subprocess.Popen([str(NODE_SCRIPTS / 'trajectory'), '--ros-args', '--params-file', str(params),
-                                 '-p', "wait_matched:=''"], stdout=fh, stderr=subprocess.STDOUT, env=env)
+                                 '-p', "wait_matched:=''"], stdout=fh, stderr=subprocess.STDOUT,
+                                env={**env, FIFO_AT_START: '7'})
     try:
         deadline = time.monotonic() + 60
         while len(os.listdir(f'/proc/{node.pid}/task')) <= 3:
@@ -231,7 +236,11 @@ def test_a_node_takes_its_fifo_level_at_t0_not_before(tmp_path: Path) -> None:
         after = policies()
     finally:
         node.send_signal(signal.SIGINT)
-        node.wait(30)
+        try:
+            node.wait(30)
+        except subprocess.TimeoutExpired:
+            node.kill()
+            node.wait()
     assert before == {(os.SCHED_OTHER, 0)}
     assert after == {(os.SCHED_FIFO, 7)}
 

@@ -481,56 +481,62 @@ def start_publisher(node: Node) -> Any:
 
 
 FIFO_AT_START = 'ARC_SERVO_FIFO_AT_START'
-"""Environment variable with the SCHED_FIFO level a node's process takes at t = 0
-(:func:`take_fifo_level`; the launcher sets it for ``--rt-priority``)."""
+"""Environment variable with the SCHED_FIFO level a node's process takes when the start stamp
+comes (:func:`take_fifo_level`); set by the launcher for ``--rt-priority`` (``supervisor.start_node``)."""
 
 
-def take_fifo_level(env: MutableMapping[str, str] | None = None) -> tuple[int, int] | None:
+def take_fifo_level() -> tuple[int, int] | None:
     """Put every thread of this process under SCHED_FIFO at the level :data:`FIFO_AT_START` names.
 
-    The launcher's nodes take their FIFO level here, at t = 0, not before they exec: started
-    under FIFO, a lockstep graph once never came up (CI, 2026-12-16: in arc_controller the
-    main thread and a Fast DDS writer thread each spun at 95 % of a CPU while its receive
-    threads, at the same level and so without time slices, waited for a CPU; no node logged
-    its first line). Discovery and construction now run under normal scheduling, and only
-    the loop runs under FIFO. Threads made later inherit the level from the thread that
-    makes them. Called once per process: the variable is removed.
-
-    Args:
-        env: The environment (default: ``os.environ``).
+    The launcher's nodes take their level here, at t = 0, not before they exec, so that
+    construction and discovery run under normal scheduling (a FIFO start-up livelocked once:
+    docs/node_graph.md, "Realtime priority"). Threads made later inherit the level from the
+    thread that makes them; one whose creation was under way while its parent moved can
+    stay behind (a window of microseconds). All or nothing: on an error the threads already
+    moved go back. The variable is removed (once per process).
 
     Returns:
-        (level, threads set), or None when no level was asked for.
+        (level, threads moved), or None when no level was asked for.
 
     Raises:
-        PermissionError: This process may not use SCHED_FIFO (the launcher checks before it
-            starts a node, so only a changed capability gets here).
+        OSError: A thread could not be moved (PermissionError: this process may not use
+            SCHED_FIFO; the launcher checks before it starts a node). None is left moved.
+        ValueError: The variable is not an integer.
     """
-    env = os.environ if env is None else env
-    text = env.pop(FIFO_AT_START, '')
+    text = os.environ.pop(FIFO_AT_START, '')
     if not text:
         return None
     param = os.sched_param(int(text))
-    done: set[int] = set()
-    while todo := {int(t) for t in os.listdir('/proc/self/task')} - done:   # a thread made meanwhile too
-        for tid in todo:
+    seen: set[int] = set()
+    moved: list[int] = []
+    try:
+        while todo := {int(t) for t in os.listdir('/proc/self/task')} - seen:   # a thread made meanwhile too
+            seen |= todo
+            for tid in todo:
+                try:
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+                except ProcessLookupError:
+                    continue                           # ended since the listing
+                moved.append(tid)
+    except OSError:
+        for tid in moved:
             try:
-                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
-            except ProcessLookupError:
-                pass                                   # ended since the listing
-        done |= todo
-    return param.sched_priority, len(done)
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass                                   # ended meanwhile
+        raise
+    return param.sched_priority, len(moved)
 
 
 def enter_fifo(node: Node) -> None:
-    """:func:`take_fifo_level` for ``node``'s process at its t = 0, said in its log.
+    """:func:`take_fifo_level` for ``node``'s process, said in its log (an error leaves it unchanged).
 
     Args:
         node: The node (for its logger).
     """
     try:
         taken = take_fifo_level()
-    except PermissionError as exc:
+    except (OSError, ValueError) as exc:
         node.get_logger().error(f'cannot take the SCHED_FIFO level asked for ({exc}): normal scheduling')
     else:
         if taken is not None:
@@ -607,6 +613,9 @@ class StartGate:
     (docs/node_graph.md, "Start"); ``arc-servo params`` writes the loop's own table for nodes
     started by hand. Without it the node listens at once.
 
+    When the stamp comes, the process takes the SCHED_FIFO level the launcher asked for
+    (:func:`enter_fifo`), then ``on_start`` runs.
+
     Args:
         node: The node.
         on_start: Called once when the start stamp is known.
@@ -670,6 +679,13 @@ class StartGate:
             self._poll_timer = None
         self.node.get_logger().info(f'endpoints matched after {waited:.2f} s; listening for the start stamp')
         self._listen()
+
+    def take(self) -> None:
+        """Take the stamp from the node's reader itself: for a loop that never runs the executor (the recorder)."""
+        if self._sub is not None and self.t0_ns is None:
+            got = self._sub.handle.take_message(Int64, False)
+            if got is not None:
+                self._on_msg(got[0])
 
     def _fire_once(self) -> None:
         self._timer.cancel()

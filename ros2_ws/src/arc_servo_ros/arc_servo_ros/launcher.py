@@ -6,7 +6,7 @@ There is no ``launch`` package on this platform, so the project launches itself;
 1. writes one ``--params-file`` for all nodes from the scenario (:mod:`.params_file`);
 2. gives the run a fresh ROS_DOMAIN_ID and loopback-only discovery, for every process;
 3. starts plant_sim, arc_controller, trajectory and recorder, each in its own process
-   (:mod:`.supervisor`: tied to the launcher's life, optionally under SCHED_FIFO);
+   (:mod:`.supervisor`: tied to the launcher's life; with a SCHED_FIFO level taken at t = 0);
 4. waits until every publisher/subscriber pair of the graph is matched, then publishes
    the latched start stamp (t = 0 of the experiment) so that no first sample is lost;
 5. shows progress until plant_sim announces the end of the run (4 and 5 run in a

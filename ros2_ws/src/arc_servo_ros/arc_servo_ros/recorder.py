@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from typing import Any
 
@@ -63,7 +62,6 @@ from arc_servo.runstatus import DIVERGED, read_reason, run_status, status_kind
 from arc_servo.sim.result_bag import DIVERGENCE_KEY
 
 from .common import (
-    FIFO_AT_START,
     QOS_CONTROL,
     QOS_LATCHED,
     QOS_RECORD,
@@ -75,7 +73,6 @@ from .common import (
     ParameterError,
     StartGate,
     declare,
-    enter_fifo,
     nest,
     run_node,
     wall_ns,
@@ -341,16 +338,13 @@ class Recorder(Node):
     def spin_polling(self, stop: Any) -> None:
         """Process mode: take queued messages every ``poll_period`` until ``stop()``, then drain."""
         next_flush = time.monotonic() + self.flush_period
-        # The launcher's FIFO level (common.take_fifo_level), taken with the loop's first state:
-        # this loop never runs the executor, so the start stamp's callback never comes.
-        fifo = FIFO_AT_START in os.environ
         while not stop():
             if self.gate is not None:
-                self.gate.poll()        # its timer needs the executor, which this loop does not run
+                # its timer and reader need the executor, which this loop does not run; the
+                # stamp brings the launcher's FIFO level (StartGate)
+                self.gate.poll()
+                self.gate.take()
             self.poll()
-            if fifo and self.counts.get(TOPIC_STATE):
-                fifo = False
-                enter_fifo(self)
             now = time.monotonic()
             if now >= next_flush:
                 self._flush()

@@ -97,6 +97,7 @@ def graph_env(domain: int) -> dict[str, str]:
         A copy of this process's environment with those settings.
     """
     env = dict(os.environ)
+    env.pop(FIFO_AT_START, None)         # start_node's alone: a node without a level must not inherit one
     env['ROS_DOMAIN_ID'] = str(domain)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'     # forced: the graph never leaves loopback
     env.pop('ROS_LOCALHOST_ONLY', None)
