@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import signal
 import subprocess
@@ -15,6 +17,7 @@ import numpy as np
 from arc_servo.bag import BagData, read_bag
 from arc_servo.contract import TOPIC_COMMAND, TOPIC_STATE
 from arc_servo.model.divergence import DivergenceRule
+from arc_servo.runstatus import EXIT_DIVERGED
 from arc_servo.scenario import load_scenario
 
 ENV = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
@@ -145,10 +148,13 @@ def tracks_within(attempt: Callable[[int], tuple[Path, dict[str, Any]]], after: 
 
     A run that misses it while its metrics say the machine degraded it (``degraded``: a VM
     stall, a late match at the start) does not stand for the loop and is run once more; the
-    second must meet it. A run that kept its timing and misses it fails.
+    second must meet it. A run that kept its timing and misses it fails. A run the divergence
+    rule ended (exit 3, :func:`diverged_run`) is a miss like any other (CI, 2026-12-17: a
+    ros2_control run at on time 0.21 diverged at t = 3.6 s and failed on its exit code alone).
 
     Args:
-        attempt: Runs attempt 1 or 2 (checking its record) and returns its bag and metrics.
+        attempt: Runs attempt 1 or 2 (checking its record unless it diverged) and returns its
+            bag and metrics.
         after: Start of the tracking window (s).
         bound: The bound on max |e|.
 
@@ -158,11 +164,32 @@ def tracks_within(attempt: Callable[[int], tuple[Path, dict[str, Any]]], after: 
     for n in (1, 2):
         bag, m = attempt(n)
         e_max, rms = tracking_error(bag, after)
-        print(f'attempt {n}: max |e| {e_max:.3g}, rms {rms:.3g} after {after:g} s')
+        e_max = math.inf if m['diverged'] else e_max
+        print(f'attempt {n}: max |e| {e_max:.3g}, rms {rms:.3g} after {after:g} s; diverged: {m["diverged"]}')
         if e_max < bound or not m['degraded']:
             break
-    assert e_max < bound, (e_max, m['degraded_reasons'])
+    assert e_max < bound, (e_max, m.get('diverged_reason'), m['degraded_reasons'])
     return e_max
+
+
+def diverged_run(run: subprocess.CompletedProcess[str] | subprocess.Popen[str], bag: Path) -> dict[str, Any] | None:
+    """The metrics of a run the divergence rule ended (exit 3: its bag stands, short), else None.
+
+    For :func:`tracks_within`'s attempts: such a run has no full record to check and is
+    judged as a miss.
+
+    Args:
+        run: The finished ``arc-servo run``.
+        bag: Its bag.
+
+    Returns:
+        Its metrics.json, or None if it did not exit 3.
+    """
+    if run.returncode != EXIT_DIVERGED:
+        return None
+    m = json.loads((bag / 'metrics.json').read_text())
+    assert m['diverged'] is True, m
+    return m
 
 
 def assert_commands_answer_states(data: BagData, min_fraction: float = 0.5) -> float:

@@ -34,6 +34,7 @@ from .graph_procs import (
     ENV,
     assert_commands_answer_states,
     children,
+    diverged_run,
     start_run,
     stop_all,
     tracking_error,
@@ -97,6 +98,9 @@ def _checked_driver_run(tmp: Path, procs: list) -> tuple[Path, dict]:
     tmp.mkdir(exist_ok=True)
     link, dev, bag, run = _device_and_run(tmp, procs, 5.0)
     out, err = run.communicate(timeout=120)
+    if (m := diverged_run(run, bag)) is not None:
+        _stop(dev)
+        return bag, m
     assert run.returncode == 0, err + out
     data = read_bag(bag)
     # The drive and the trajectory tick on their own clocks; the controller answers the

@@ -94,9 +94,9 @@ def test_deactivate_and_reactivate_a_running_controller(tmp_path: Path) -> None:
     # While inactive (1 s plus the CLI's start and discovery: 3.7 and 4.1 s in two CI runs) the
     # plant runs open loop on the safe command and drifted past the derived divergence limits
     # (docs/deviations.md row 27): |x2| = 101 > 98 in one run, |e| = 23.8 > 21 in the other, and
-    # each exited 3; in a third (a VM 5x slower than usual) u stayed beyond its limit for more
-    # than the 0.25 s after the pause. The pause is this test's own doing, so the limits are ten
-    # times the derived ones here; tracking afterwards is judged below.
+    # each exited 3; in a third (a VM 5x slower than usual, on time 0.35) u stayed beyond its
+    # limit for over 0.25 s at t = 8.7 s. The pause is this test's own doing, so the limits are
+    # ten times the derived ones here; tracking afterwards is judged below.
     raised = raised_divergence_limits()
     run = subprocess.Popen([sys.executable, '-m', 'arc_servo.cli', 'run', '--mode', 'realtime', '--duration', '60',
                             '--domain-id', domain, '--bag', str(bag), '--quiet', '--no-figures',

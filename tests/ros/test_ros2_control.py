@@ -35,7 +35,7 @@ from arc_servo_ros.plant_sim import PlantSim
 from arc_servo_ros.ros2_control_bridge import Ros2ControlBridge
 from arc_servo_ros.ros2_control_io import QOS_HARDWARE, REJECT_REASONS, Ros2ControlSetup
 
-from .graph_procs import ENV, assert_commands_answer_states, start_run, stop_all, tracks_within
+from .graph_procs import ENV, assert_commands_answer_states, diverged_run, start_run, stop_all, tracks_within
 
 pytestmark = pytest.mark.ros
 
@@ -375,6 +375,8 @@ def _checked_ros2_control_run(bag: Path) -> tuple[Path, dict[str, Any]]:
         out, err = run.communicate(timeout=120)
     finally:
         stop_all([run])
+    if (m := diverged_run(run, bag)) is not None:
+        return bag, m
     assert run.returncode == 0, err + out
     data = read_bag(bag)
     for topic in (contract.TOPIC_STATE, contract.TOPIC_DESIRED, contract.TOPIC_PLANT_TIMING, contract.TOPIC_TRUTH):
