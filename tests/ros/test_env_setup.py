@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from arc_servo.shm import clean_shm
 from arc_servo_ros.common import FIFO_AT_START
 from arc_servo_ros.supervisor import fresh_domain_id, graph_env
 
@@ -30,6 +31,21 @@ def _sourced_env(**overrides):
         cwd=ROOT, env=base, capture_output=True, text=True, timeout=60, check=True,
     ).stdout
     return dict(line.split("=", 1) for line in out.splitlines() if "=" in line)
+
+
+def _stop_probe(probe):
+    """SIGTERM a probe process; SIGKILL it (and remove its Fast DDS files) if it has not gone in 10 s.
+
+    The reader probe, stopped and continued, once sat on its SIGTERM for over 30 s in a CI run
+    (2026-12-17); what is judged is the writer, not the probe's shutdown.
+    """
+    probe.terminate()
+    try:
+        probe.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        probe.kill()
+        probe.wait()
+        clean_shm()
 
 
 def _probe_env():
@@ -154,8 +170,7 @@ def test_fastdds_profile_takes_effect_in_a_reliable_writer():
         out = subprocess.run([python, "-c", _WAKES_PER_SAMPLE, "writer"], env=env,
                              capture_output=True, text=True, timeout=90, check=True).stdout
     finally:
-        reader.terminate()
-        reader.wait(timeout=30)
+        _stop_probe(reader)
     res = json.loads(out.splitlines()[-1])
     assert res["matched"] == 1
     # With the profile ~0.3 here: its timers fire at most ~100 times a second (the 10 ms
@@ -210,8 +225,7 @@ def test_stopping_node_waits_until_its_reliable_readers_acknowledged():
                              capture_output=True, text=True, timeout=90, check=True).stdout
     finally:
         reader.send_signal(signal.SIGCONT)
-        reader.terminate()
-        reader.wait(timeout=30)
+        _stop_probe(reader)
     res = json.loads(out.splitlines()[-1])
     assert res["stopped"] is False and res["waited"] >= 0.45, res
     assert res["going"] is True and res["took"] < 5.0, res
@@ -258,8 +272,7 @@ def test_run_node_waits_for_acknowledgements_before_it_destroys_a_node():
     finally:
         writer.kill()
         reader.send_signal(signal.SIGCONT)
-        reader.terminate()
-        reader.wait(timeout=30)
+        _stop_probe(reader)
     assert writer.returncode == 0, err
     assert "readers did not acknowledge every sample within 1 s" in err, err
     assert took >= 0.95, took

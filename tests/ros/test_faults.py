@@ -180,35 +180,47 @@ def test_plant_killed_controller_resynchronises(tmp_path: Path, no_leaks: None, 
 
 
 def test_stalled_processes_survive_and_are_reported(tmp_path: Path, no_leaks: None, runs: list) -> None:
-    bag = tmp_path / 'bag'
-    proc = start_run(bag, 7.0)
-    runs.append(proc)
-    wait_for_data(bag, proc)
-    time.sleep(0.5)
-    for module in ('arc_servo_ros.arc_controller', 'arc_servo_ros.plant_sim'):
-        (pid,) = node_pids(module, proc.pid)
-        os.kill(pid, signal.SIGSTOP)
-        time.sleep(0.1)
-        os.kill(pid, signal.SIGCONT)
-        time.sleep(1.5)
-    out, err = proc.communicate(timeout=180)
-    assert proc.returncode == 0, err + out
-    m = json.loads((bag / 'metrics.json').read_text())
-    loop = m['loop']
-    assert loop['stalls']['longest'] >= 0.1               # the plant's own stall, integrated over
-    # the controller's stall and the plant's own (its watchdog trips inside the gap, 20 ms in)
-    assert loop['watchdog']['trips'] >= 2
-    assert loop['watchdog']['safe_time'] >= 0.05
-    assert loop['longest_gap'][TOPIC_COMMAND] >= 0.1
-    data = read_bag(bag)
-    assert np.all(np.isfinite(data[TOPIC_STATE]['x1']))
-    # The plant's own 100 ms stall trips its watchdog 20 ms in (a drive's hardware timer):
-    # u = safe_u = 0 for ~80 ms, measured max |e| 2.0e-2 (1.8e-3 when the held command acted
-    # through the whole stall); afterwards the loop recovers to the undisturbed level.
-    e_max, _ = tracking_error(bag, 2.0)
-    assert e_max < 0.05, e_max
-    e_end, _ = tracking_error(bag, 5.5)
-    assert e_end < 1e-3, e_end
+    """The controller, then plant_sim, stopped for 100 ms (SIGSTOP) in a realtime run: the
+    stalls are reported, the watchdog acts, the loop recovers.
+
+    The plant's own 100 ms stall trips its watchdog 20 ms in (a drive's hardware timer):
+    u = safe_u = 0 for ~80 ms, measured max |e| 2.0e-2 (1.8e-3 when the held command acted
+    through the whole stall); afterwards the loop recovers to the undisturbed level. The two
+    stalls cost ~200 of 7,000 cycles; a run on time in fewer than ``run.degraded_on_time`` of
+    its cycles was held up by the machine as well (CI, 2026-12-17, a VM 5x slower than usual:
+    max |e| 0.059) and is run once more, as ``graph_procs.tracks_within`` does; the second
+    must meet the bounds.
+    """
+    for n in (1, 2):
+        bag = tmp_path / f'bag{n}'
+        proc = start_run(bag, 7.0)
+        runs.append(proc)
+        wait_for_data(bag, proc)
+        time.sleep(0.5)
+        for module in ('arc_servo_ros.arc_controller', 'arc_servo_ros.plant_sim'):
+            (pid,) = node_pids(module, proc.pid)
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(0.1)
+            os.kill(pid, signal.SIGCONT)
+            time.sleep(1.5)
+        out, err = proc.communicate(timeout=180)
+        assert proc.returncode == 0, err + out
+        m = json.loads((bag / 'metrics.json').read_text())
+        loop = m['loop']
+        assert loop['stalls']['longest'] >= 0.1               # the plant's own stall, integrated over
+        # the controller's stall and the plant's own (its watchdog trips inside the gap, 20 ms in)
+        assert loop['watchdog']['trips'] >= 2
+        assert loop['watchdog']['safe_time'] >= 0.05
+        assert loop['longest_gap'][TOPIC_COMMAND] >= 0.1
+        assert np.all(np.isfinite(read_bag(bag)[TOPIC_STATE]['x1']))
+        e_max, _ = tracking_error(bag, 2.0)
+        e_end, _ = tracking_error(bag, 5.5)
+        held_up = loop['on_time_fraction'] < PAPER.run.degraded_on_time
+        print(f'attempt {n}: max |e| {e_max:.3g}, after 5.5 s {e_end:.3g}; on time {loop["on_time_fraction"]:.3f}')
+        if (e_max < 0.05 and e_end < 1e-3) or not held_up:
+            break
+    assert e_max < 0.05, (e_max, loop['on_time_fraction'])
+    assert e_end < 1e-3, (e_end, loop['on_time_fraction'])
 
 
 def test_lockstep_run_with_a_stopped_controller_ends_as_stalled(tmp_path: Path, no_leaks: None,
