@@ -24,6 +24,8 @@ import pytest
 
 from arc_servo.shm import clean_shm
 
+from .graph_procs import parent_pid
+
 REQUIRED_MODULES = ('rclpy', 'arc_servo_ros')
 REQUIRE_ENV = 'ARC_SERVO_REQUIRE_ROS'
 HERE = Path(__file__).resolve().parent
@@ -127,7 +129,7 @@ def _session_processes() -> dict[int, tuple[int, str]]:
             if not any(part in cmd for part in PROJECT_PROCESSES) \
                     or mark not in Path(f'/proc/{pid}/environ').read_bytes().split(b'\0'):
                 continue
-            ppid = int(Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[1])
+            ppid = parent_pid(pid)
         except (OSError, IndexError, ValueError):
             continue
         out[int(pid)] = (ppid, cmd.replace(b'\0', b' ').decode(errors='replace').strip())

@@ -26,12 +26,21 @@ NODE_MODULES = ('arc_servo_ros.plant_sim', 'arc_servo_ros.arc_controller', 'arc_
                 'arc_servo_ros.recorder')
 
 
+NODE_SCRIPTS = Path(__file__).resolve().parents[2] / 'ros2_ws' / 'install' / 'arc_servo_ros' / 'lib' / 'arc_servo_ros'
+"""The workspace's installed console scripts of the nodes (the README's ``$L``)."""
+
+
+def parent_pid(pid: int | str) -> int:
+    """The parent of process ``pid`` (``/proc/<pid>/stat``; OSError when it is gone)."""
+    return int(Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[1])
+
+
 def children(parent: int) -> list[int]:
     """PIDs of the processes ``parent`` started."""
     out = []
     for pid in filter(str.isdigit, os.listdir('/proc')):
         try:
-            if int(Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[1]) == parent:
+            if parent_pid(pid) == parent:
                 out.append(int(pid))
         except (OSError, IndexError, ValueError):
             continue

@@ -15,9 +15,10 @@ from arc_servo.shm import clean_shm
 from arc_servo_ros.common import FIFO_AT_START
 from arc_servo_ros.supervisor import fresh_domain_id, graph_env
 
+from .graph_procs import NODE_SCRIPTS
+
 ROOT = Path(__file__).resolve().parents[2]
 VENV = ROOT / ".venv"
-SCRIPT_DIR = ROOT / "ros2_ws" / "install" / "arc_servo_ros" / "lib" / "arc_servo_ros"
 CONSOLE_SCRIPTS = ("plant_sim", "arc_controller", "trajectory", "recorder")
 
 
@@ -74,7 +75,7 @@ def test_env_sh_keeps_preset_domain_id():
 @pytest.mark.ros
 @pytest.mark.parametrize("name", CONSOLE_SCRIPTS)
 def test_console_script_installed(name):
-    script = SCRIPT_DIR / name
+    script = NODE_SCRIPTS / name
     assert script.is_file(), f"{script} missing; run scripts/setup.sh"
     assert os.access(script, os.X_OK)
     shebang = script.read_text().splitlines()[0]

@@ -20,7 +20,7 @@ from arc_servo.shm import clean_shm
 from arc_servo_ros.recorder import Recorder  # noqa: F401 - fails early if the overlay lacks the recorder
 
 from ..core.bag.test_repair import _check_readable
-from .graph_procs import graph_processes
+from .graph_procs import graph_processes, parent_pid
 
 
 def _pids(pattern: str) -> set[int]:
@@ -53,7 +53,7 @@ def test_killed_recorder_bag_is_repaired(tmp_path: Path) -> None:
             time.sleep(0.05)
         time.sleep(1.0)
         found = _pids('arc_servo_ros.recorder') - old_recorders
-        parents = {int(Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[1]) for pid in found}
+        parents = {parent_pid(pid) for pid in found}
         leaves = found - parents        # the node itself, not a wrapper that started it
         assert len(leaves) == 1, f'recorder process not found: {found}'
         victim = leaves.pop()

@@ -27,6 +27,7 @@ from arc_servo_ros.supervisor import fresh_domain_id
 from .graph_procs import (
     ENV,
     NODE_MODULES,
+    NODE_SCRIPTS,
     assert_commands_answer_states,
     command_lines,
     graph_processes,
@@ -149,6 +150,11 @@ def test_a_loop_cpu_this_process_may_not_use_is_a_usage_error(tmp_path: Path) ->
     assert not (tmp_path / 'bag').exists()                       # nothing started
 
 
+def _sched(tid: int) -> tuple[int, int]:
+    """(policy, priority) of a thread."""
+    return os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
+
+
 @pytest.mark.parametrize('compose', [False, True], ids=['separate', 'composed'])
 def test_rt_priority_puts_every_thread_of_each_node_at_its_level(tmp_path: Path, compose: bool) -> None:
     """--rt-priority 50: plant_sim, arc_controller and the trajectory (or their one --compose
@@ -162,23 +168,19 @@ def test_rt_priority_puts_every_thread_of_each_node_at_its_level(tmp_path: Path,
     proc = start_run(bag, 8.0, '--rt-priority', '50', *(['--compose'] if compose else []))
     modules = ('arc_servo_ros.compose', 'arc_servo_ros.recorder') if compose else NODE_MODULES
     loop = ('compose',) if compose else ('plant_sim', 'arc_controller', 'trajectory')
-
-    def sched(t: int) -> tuple[int, int]:
-        return os.sched_getscheduler(t), os.sched_getparam(t).sched_priority
-
     try:
         deadline = time.monotonic() + 60
         while True:                          # as soon as every process has its DDS threads
             assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
             seen_from = time.time()
             try:
-                early = per_thread(proc.pid, sched, modules)
+                early = per_thread(proc.pid, _sched, modules)
                 break
             except (AssertionError, ValueError, FileNotFoundError, ProcessLookupError):
                 time.sleep(0.05)
         seen_until = time.time()
         wait_for_data(bag, proc)
-        levels = per_thread(proc.pid, sched, modules)
+        levels = per_thread(proc.pid, _sched, modules)
         cpus = per_thread(proc.pid, lambda t: frozenset(os.sched_getaffinity(t)), modules)
     finally:
         stop_all([proc])
@@ -215,7 +217,7 @@ def test_a_node_takes_its_fifo_level_at_t0_not_before(tmp_path: Path) -> None:
     def policies() -> set[tuple[int, int]]:
         tids = os.listdir(f'/proc/{node.pid}/task')
         assert len(tids) > 3                  # Fast DDS's threads are up
-        return {(os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority) for t in tids}
+        return {_sched(int(t)) for t in tids}
 
     with open(log, 'wb') as fh:                # listening at once: no partners to wait for
         node = subprocess.Popen([str(NODE_SCRIPTS / 'trajectory'), '--ros-args', '--params-file', str(params),
@@ -402,10 +404,6 @@ def test_injected_stall_is_survived_and_reported(tmp_path: Path) -> None:
     # wait); afterwards the loop recovers: nothing runs away.
     assert m['e_max_abs'] is not None and m['e_max_abs'] < 0.1
     assert m['s_max_abs_window'] < 5.0
-
-
-NODE_SCRIPTS = Path(__file__).resolve().parents[2] / 'ros2_ws' / 'install' / 'arc_servo_ros' / 'lib' / 'arc_servo_ros'
-"""The workspace's installed console scripts of the nodes (the README's ``$L``)."""
 
 
 def _cli(*args: str, env: dict[str, str], timeout: float = 120) -> subprocess.CompletedProcess[str]:
